@@ -1,0 +1,38 @@
+"""Masked reductions shared by the functional API."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def masked_median(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Numpy-convention median of ``x`` over the ``True`` entries of ``mask`` along ``dim``.
+
+    An even count averages the two middle values. Rows without a ``True`` entry give NaN.
+    """
+    mask = mask.to(torch.bool).expand_as(x)
+    filled = x.masked_fill(~mask, float("inf"))
+    ordered = filled.sort(dim=dim).values
+    count = mask.sum(dim=dim, keepdim=True)
+    lo = ((count - 1).clamp_min(0)) // 2
+    hi = torch.minimum(count // 2, (count - 1).clamp_min(0))
+    med = 0.5 * (ordered.gather(dim, lo) + ordered.gather(dim, hi))
+    med = torch.where(count > 0, med, torch.full_like(med, float("nan")))
+    return med.squeeze(dim)
+
+
+def masked_mean(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Mean of ``x`` over ``mask`` along ``dim``; ``0`` for rows with no ``True`` entry."""
+    mask = mask.to(x.dtype)
+    total = (torch.nan_to_num(x, neginf=0.0, posinf=0.0) * mask).sum(dim)
+    return total / mask.sum(dim).clamp_min(1.0)
+
+
+def masked_std(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
+    """Population standard deviation over ``mask``; ``0`` for fewer than two entries."""
+    mean = masked_mean(x, mask, dim).unsqueeze(dim)
+    m = mask.to(x.dtype)
+    dev = torch.nan_to_num(x - mean, nan=0.0, neginf=0.0, posinf=0.0)
+    var = (dev * dev * m).sum(dim) / m.sum(dim).clamp_min(1.0)
+    return var.sqrt()

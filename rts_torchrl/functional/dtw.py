@@ -1,0 +1,155 @@
+"""Multivariate dependent DTW and the DTW trajectory-consistency filter (Sec. 3.2)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from rts_torchrl.functional._dtw_kernel import dtw_pairs
+from rts_torchrl.functional._masked import masked_median
+
+__all__ = ["dtw", "pairwise_dtw", "inconsistency_scores", "dtw_keep_mask"]
+
+
+def dtw(a: Tensor, b: Tensor) -> Tensor:
+    r"""Multivariate dependent dynamic time warping distance.
+
+    The local cost is :math:`\lVert a_i - b_j \rVert_2^2`; the result is the square root
+    of the minimal cumulative cost over warping paths (the convention of
+    ``dtaidistance.dtw_ndim.distance`` and ``tslearn.metrics.dtw``).
+
+    Args:
+        a (Tensor): ``[..., H, D]`` sequences.
+        b (Tensor): ``[..., W, D]`` sequences; batch dimensions broadcast with ``a``.
+
+    Returns:
+        ``[...]`` distances, in the dtype of the inputs.
+
+    Examples:
+        >>> import torch
+        >>> a = torch.tensor([[0.0], [1.0], [2.0]])
+        >>> b = torch.tensor([[0.0], [2.0]])
+        >>> dtw(a, b)  # path (0,0),(1,0)|(1,1),(2,1): cost 0 + 1 + 0
+        tensor(1.)
+    """
+    if a.ndim < 2 or b.ndim < 2 or a.shape[-1] != b.shape[-1]:
+        raise ValueError(
+            "dtw: expected a [..., H, D] and b [..., W, D] with the same D, got "
+            f"{tuple(a.shape)} and {tuple(b.shape)}."
+        )
+    if a.shape[-2] == 0 or b.shape[-2] == 0:
+        raise ValueError("dtw: sequences must hold at least one step.")
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    a, b = a.to(dtype), b.to(dtype)
+    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    a = a.expand(*batch, *a.shape[-2:])
+    b = b.expand(*batch, *b.shape[-2:])
+    out = dtw_pairs(a.reshape(-1, *a.shape[-2:]), b.reshape(-1, *b.shape[-2:]))
+    return out.reshape(batch)
+
+
+def pairwise_dtw(chunks: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Symmetric matrix of DTW distances between the ``K`` chunks of each batch element.
+
+    Only the ``K (K - 1) / 2`` pairs above the diagonal are computed.
+
+    Args:
+        chunks (Tensor): ``[..., K, H, D]`` action chunks (normalised actions).
+        mask (Tensor, optional): ``[..., K]`` boolean validity of each chunk.
+
+    Returns:
+        ``[..., K, K]`` distances with a zero diagonal; entries involving an invalid
+        chunk are ``inf``.
+
+    Examples:
+        >>> import torch
+        >>> chunks = torch.tensor([[[0.0], [1.0]], [[0.0], [1.0]], [[3.0], [3.0]]])
+        >>> pairwise_dtw(chunks)  # [0, 1] vs [3, 3]: sqrt(9 + 4)
+        tensor([[0.0000, 0.0000, 3.6056],
+                [0.0000, 0.0000, 3.6056],
+                [3.6056, 3.6056, 0.0000]])
+    """
+    if chunks.ndim < 3:
+        raise ValueError(
+            f"pairwise_dtw: expected chunks [..., K, H, D], got {tuple(chunks.shape)}."
+        )
+    *batch, k, h, d = chunks.shape
+    out = chunks.new_zeros(*batch, k, k)
+    if k > 1:
+        rows, cols = torch.triu_indices(k, k, offset=1, device=chunks.device)
+        first = chunks[..., rows, :, :].reshape(-1, h, d)
+        second = chunks[..., cols, :, :].reshape(-1, h, d)
+        dist = dtw_pairs(first, second).reshape(*batch, rows.numel())
+        out[..., rows, cols] = dist
+        out[..., cols, rows] = dist
+    if mask is not None:
+        pair_ok = mask.unsqueeze(-1) & mask.unsqueeze(-2)
+        eye = torch.eye(k, dtype=torch.bool, device=chunks.device)
+        out = out.masked_fill(~pair_ok & ~eye, float("inf"))
+    return out
+
+
+def inconsistency_scores(dist: Tensor, mask: Tensor) -> Tensor:
+    r"""Trajectory inconsistency :math:`r_i = \operatorname{median}_{j \ne i} d_{ij}`.
+
+    The median follows numpy's convention (mean of the two middle values for an even
+    count) and runs over valid ``j != i`` only.
+
+    Args:
+        dist (Tensor): ``[..., K, K]`` pairwise distances.
+        mask (Tensor): ``[..., K]`` boolean validity of each candidate.
+
+    Returns:
+        ``[..., K]`` scores; ``0`` where ``i`` is invalid or has no valid peer.
+
+    Examples:
+        >>> import torch
+        >>> d = torch.tensor([[0.0, 1.0, 2.0, 9.0],
+        ...                   [1.0, 0.0, 3.0, 9.0],
+        ...                   [2.0, 3.0, 0.0, 9.0],
+        ...                   [9.0, 9.0, 9.0, 0.0]])
+        >>> inconsistency_scores(d, torch.tensor([True, True, True, True]))
+        tensor([2., 3., 3., 9.])
+        >>> inconsistency_scores(d, torch.tensor([True, True, True, False]))
+        tensor([1.5000, 2.0000, 2.5000, 0.0000])
+    """
+    k = dist.shape[-1]
+    eye = torch.eye(k, dtype=torch.bool, device=dist.device)
+    peers = mask.unsqueeze(-1) & mask.unsqueeze(-2) & ~eye
+    r = masked_median(dist, peers, dim=-1)
+    return torch.where(peers.any(-1), r, torch.zeros_like(r))
+
+
+def dtw_keep_mask(r: Tensor, mask: Tensor, kappa: float = 2.0) -> Tensor:
+    r"""Candidates kept by the median/MAD outlier rule on inconsistency scores.
+
+    .. math::
+
+        \text{keep}_i = r_i \le \operatorname{median}(r) + \kappa \operatorname{MAD}(r),
+        \qquad \operatorname{MAD}(r) = \operatorname{median}(|r - \operatorname{median}(r)|)
+
+    (unscaled MAD, medians over valid candidates). With fewer than 3 valid candidates
+    every valid candidate is kept.
+
+    Args:
+        r (Tensor): ``[..., K]`` inconsistency scores.
+        mask (Tensor): ``[..., K]`` boolean validity.
+        kappa (float, optional): outlier multiplier. Defaults to ``2.0``.
+
+    Returns:
+        ``[..., K]`` boolean keep mask (a subset of ``mask``).
+
+    Examples:
+        >>> import torch
+        >>> r = torch.tensor([1.0, 1.1, 0.9, 1.0, 5.0])
+        >>> dtw_keep_mask(r, torch.ones(5, dtype=torch.bool))
+        tensor([ True,  True,  True,  True, False])
+    """
+    if kappa < 0:
+        raise ValueError(f"dtw_keep_mask: kappa must be >= 0, got {kappa}.")
+    mask = mask.to(torch.bool)
+    med = masked_median(r, mask, dim=-1)
+    mad = masked_median((r - med.unsqueeze(-1)).abs(), mask, dim=-1)
+    keep = mask & (r <= (med + kappa * mad).unsqueeze(-1))
+    few = mask.sum(-1, keepdim=True) < 3
+    return torch.where(few, mask, keep)

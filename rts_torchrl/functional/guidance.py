@@ -1,0 +1,85 @@
+"""Confidence-adaptive guidance strength and the prior-guided initial state (Sec. 3.3)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["guidance_t0", "prior_init"]
+
+
+def guidance_t0(
+    mean_sim: Tensor,
+    sigma_dtw: Tensor,
+    *,
+    s_ref: float,
+    s_scale: float = 5e-4,
+    c_max: float = 50.0,
+    alpha: float = 1.0,
+    beta: float = 0.05,
+    gamma: float = 2.0,
+    t_min: float = 0.3,
+) -> Tensor:
+    r"""Sampler start time from retrieval confidence.
+
+    .. math::
+
+        \tilde s = \operatorname{clip}\Big(\frac{\bar s - s_{ref}}{s_{scale}}, -c_{max}, c_{max}\Big),
+        \quad c = \alpha \tilde s - \beta \sigma_{DTW},
+        \quad t_0 = t_{min} + (1 - t_{min})\, \sigma(-\gamma c)
+
+    Args:
+        mean_sim (Tensor): ``[...]`` mean similarity :math:`\bar s` of the kept candidates.
+        sigma_dtw (Tensor): ``[...]`` std of their DTW inconsistency scores.
+
+    Keyword Args:
+        s_ref (float): reference similarity (the paper sets it to :math:`\gamma_{sim}`).
+        s_scale (float, optional): similarity scale. Defaults to ``5e-4``.
+        c_max (float, optional): clip range. Defaults to ``50``.
+        alpha (float, optional): similarity coefficient. Defaults to ``1``.
+        beta (float, optional): DTW-dispersion coefficient. Defaults to ``0.05``.
+        gamma (float, optional): mapping sharpness. Defaults to ``2``.
+        t_min (float, optional): strongest-guidance start time. Defaults to ``0.3``.
+
+    Returns:
+        ``[...]`` start times in ``[t_min, 1]``.
+
+    Examples:
+        >>> import torch
+        >>> guidance_t0(torch.tensor(0.9992), torch.tensor(0.0), s_ref=0.9992)
+        tensor(0.6500)
+    """
+    if s_scale <= 0:
+        raise ValueError(f"guidance_t0: s_scale must be > 0, got {s_scale!r}.")
+    if not 0.0 <= t_min <= 1.0:
+        raise ValueError(f"guidance_t0: t_min must be in [0, 1], got {t_min!r}.")
+    s_tilde = ((mean_sim - s_ref) / s_scale).clamp(-c_max, c_max)
+    confidence = alpha * s_tilde - beta * sigma_dtw
+    return t_min + (1.0 - t_min) * torch.sigmoid(-gamma * confidence)
+
+
+def prior_init(prior: Tensor, noise: Tensor, t0: Tensor | float) -> Tensor:
+    r"""Intermediate flow state :math:`x_{t_0} = (1 - t_0)\, a_{elite} + t_0\, \epsilon`.
+
+    Args:
+        prior (Tensor): ``[B, ...]`` elite prior (normalised action space).
+        noise (Tensor): ``[B, ...]`` Gaussian noise, same shape as ``prior``.
+        t0 (Tensor or float): scalar or ``[B]`` start times, broadcast per batch element.
+
+    Returns:
+        ``[B, ...]`` the initial state.
+
+    Examples:
+        >>> import torch
+        >>> prior_init(torch.ones(2, 3), torch.zeros(2, 3), torch.tensor([0.25, 1.0]))
+        tensor([[0.7500, 0.7500, 0.7500],
+                [0.0000, 0.0000, 0.0000]])
+    """
+    if prior.shape != noise.shape:
+        raise ValueError(
+            f"prior_init: prior and noise must share a shape, got {tuple(prior.shape)} "
+            f"and {tuple(noise.shape)}."
+        )
+    t0 = torch.as_tensor(t0, dtype=prior.dtype, device=prior.device)
+    t0 = t0.reshape(*t0.shape, *([1] * (prior.ndim - t0.ndim)))
+    return (1.0 - t0) * prior + t0 * noise

@@ -1,0 +1,75 @@
+"""Progress calibration: the interval-accumulation and peak rules of the paper (Sec. 3.1)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["accumulate_progress", "progress_peak"]
+
+
+def accumulate_progress(deltas: Tensor) -> Tensor:
+    r"""Accumulates signed interval progress changes into a progress trajectory.
+
+    .. math::
+
+        v_0 = 0, \qquad v_m = v_{m-1} + (100 - v_{m-1}) \frac{c_m}{100}
+
+    which has the closed form :math:`100 - v_m = 100 \prod_{k \le m} (1 - c_k / 100)`,
+    so the recursion is evaluated with one cumulative product.
+
+    Args:
+        deltas (Tensor): ``[..., M]`` signed changes :math:`c_m` on the ``[-100, 100]`` scale.
+
+    Returns:
+        ``[..., M + 1]`` progress values :math:`v_0 .. v_M`, with :math:`v_0 = 0` prepended.
+
+    Raises:
+        ValueError: if a change is outside ``[-100, 100]`` or not finite.
+
+    Examples:
+        >>> import torch
+        >>> accumulate_progress(torch.tensor([50.0, 50.0, -20.0]))
+        tensor([ 0., 50., 75., 70.])
+    """
+    if not torch.is_floating_point(deltas):
+        deltas = deltas.to(torch.get_default_dtype())
+    if deltas.numel() and (
+        not torch.isfinite(deltas).all() or deltas.abs().max() > 100.0
+    ):
+        raise ValueError(
+            "accumulate_progress: progress changes must be finite and within [-100, 100], "
+            f"got min={deltas.min().item()!r}, max={deltas.max().item()!r}."
+        )
+    remaining = torch.cumprod(1.0 - deltas / 100.0, dim=-1)
+    v = 100.0 * (1.0 - remaining)
+    return torch.cat([torch.zeros_like(v[..., :1]), v], dim=-1)
+
+
+def progress_peak(v: Tensor) -> tuple[Tensor, Tensor]:
+    """Completion score and progress-peak index of a progress trajectory.
+
+    :math:`P = \\max_m v_m / 100` and :math:`\\tau^\\star = \\arg\\max_m v_m` (the earliest
+    index attaining the maximum).
+
+    Args:
+        v (Tensor): ``[..., M + 1]`` progress values on the ``0..100`` scale.
+
+    Returns:
+        ``(P, index)``: ``[...]`` completion scores on the ``0..1`` scale and ``[...]``
+        (``int64``) earliest argmax positions.
+
+    Examples:
+        >>> import torch
+        >>> P, idx = progress_peak(torch.tensor([0.0, 60.0, 96.0, 96.0, 80.0]))
+        >>> round(P.item(), 4), idx.item()
+        (0.96, 2)
+    """
+    if v.shape[-1] == 0:
+        raise ValueError("progress_peak: v must hold at least one value (v_0 = 0).")
+    peak, index = v.max(dim=-1)
+    # torch.max does not promise the first maximiser on every backend: pick it explicitly.
+    positions = torch.arange(v.shape[-1], device=v.device).expand_as(v)
+    at_peak = v == peak.unsqueeze(-1)
+    index = torch.where(at_peak, positions, v.shape[-1]).min(dim=-1).values
+    return peak / 100.0, index

@@ -1,0 +1,79 @@
+"""Exact cosine-similarity retrieval with a similarity gate (Sec. 3.2)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["cosine_topk"]
+
+
+def cosine_topk(
+    query: Tensor,
+    keys: Tensor,
+    k: int,
+    threshold: float = float("-inf"),
+    valid: Tensor | None = None,
+    *,
+    normalized: bool = False,
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""Top-``k`` entries by cosine similarity, gated by a similarity threshold.
+
+    .. math::
+
+        s_i = \frac{\langle k_t, k_i \rangle}{\lVert k_t \rVert_2 \lVert k_i \rVert_2}
+
+    Args:
+        query (Tensor): ``[B, D]`` query keys.
+        keys (Tensor): ``[N, D]`` memory keys.
+        k (int): number of candidates per query.
+        threshold (float, optional): :math:`\gamma_{sim}`; candidates with ``s < threshold``
+            are masked out. Defaults to ``-inf`` (no gate).
+        valid (Tensor, optional): ``[N]`` boolean mask of usable memory rows.
+
+    Keyword Args:
+        normalized (bool, optional): whether ``query`` and ``keys`` are already
+            L2-normalised (skips one pass over the memory). Defaults to ``False``.
+
+    Returns:
+        ``(sims [B, k], indices [B, k], mask [B, k])`` sorted by decreasing similarity.
+        Where ``N < k`` (or fewer rows are valid) the missing slots hold ``sims = -inf``,
+        ``indices = 0`` and ``mask = False``; ``mask`` is also ``False`` where
+        ``sims < threshold``.
+
+    Examples:
+        >>> import torch
+        >>> keys = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+        >>> sims, idx, mask = cosine_topk(torch.tensor([[1.0, 0.0]]), keys, k=4, threshold=0.5)
+        >>> idx.tolist(), mask.tolist()
+        ([[0, 2, 1, 0]], [[True, True, False, False]])
+        >>> sims[0, :3]
+        tensor([1.0000, 0.7071, 0.0000])
+    """
+    if query.ndim != 2 or keys.ndim != 2 or query.shape[-1] != keys.shape[-1]:
+        raise ValueError(
+            "cosine_topk: expected query [B, D] and keys [N, D] with the same D, got "
+            f"{tuple(query.shape)} and {tuple(keys.shape)}."
+        )
+    if k < 1:
+        raise ValueError(f"cosine_topk: k must be >= 1, got {k}.")
+    batch, n = query.shape[0], keys.shape[0]
+    if not normalized:
+        query = torch.nn.functional.normalize(query, dim=-1)
+        keys = torch.nn.functional.normalize(keys, dim=-1)
+    sims_all = query @ keys.to(query.dtype).T
+    if valid is not None:
+        sims_all = sims_all.masked_fill(~valid.to(torch.bool), float("-inf"))
+    k_eff = min(k, n)
+    if k_eff > 0:
+        sims, indices = sims_all.topk(k_eff, dim=-1)
+    else:
+        sims = sims_all.new_empty(batch, 0)
+        indices = torch.empty(batch, 0, dtype=torch.long, device=query.device)
+    if k_eff < k:
+        pad = k - k_eff
+        sims = torch.cat([sims, sims.new_full((batch, pad), float("-inf"))], dim=-1)
+        indices = torch.cat([indices, indices.new_zeros(batch, pad)], dim=-1)
+    mask = torch.isfinite(sims) & (sims >= threshold)
+    indices = indices.masked_fill(~torch.isfinite(sims), 0)
+    return sims, indices, mask

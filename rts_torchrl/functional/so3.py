@@ -1,0 +1,158 @@
+"""Rotation maps and the weighted geodesic (Karcher) mean on SO(3) (App. C)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["so3_exp", "so3_log", "so3_weighted_mean"]
+
+
+def _hat(w: Tensor) -> Tensor:
+    zero = torch.zeros_like(w[..., 0])
+    x, y, z = w.unbind(-1)
+    return torch.stack(
+        [
+            torch.stack([zero, -z, y], -1),
+            torch.stack([z, zero, -x], -1),
+            torch.stack([-y, x, zero], -1),
+        ],
+        -2,
+    )
+
+
+def so3_exp(rotvec: Tensor) -> Tensor:
+    r"""Exponential map from axis-angle vectors to rotation matrices (Rodrigues).
+
+    .. math::
+
+        \operatorname{Exp}(\omega) = I + \frac{\sin\theta}{\theta}[\omega]_\times
+        + \frac{1 - \cos\theta}{\theta^2}[\omega]_\times^2, \qquad \theta = \lVert\omega\rVert
+
+    Args:
+        rotvec (Tensor): ``[..., 3]`` axis-angle vectors (radians).
+
+    Returns:
+        ``[..., 3, 3]`` rotation matrices.
+
+    Examples:
+        >>> import math, torch
+        >>> so3_exp(torch.tensor([0.0, 0.0, math.pi / 2])).round(decimals=4)
+        tensor([[ 0., -1.,  0.],
+                [ 1.,  0.,  0.],
+                [ 0.,  0.,  1.]])
+    """
+    theta2 = (rotvec * rotvec).sum(-1, keepdim=True).unsqueeze(-1)
+    theta = theta2.sqrt()
+    small = theta2 < 1e-8
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(safe) / safe)
+    b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(safe)) / (safe * safe))
+    k = _hat(rotvec)
+    eye = torch.eye(3, dtype=rotvec.dtype, device=rotvec.device).expand_as(k)
+    return eye + a * k + b * (k @ k)
+
+
+def _matrix_to_quaternion(matrix: Tensor) -> Tensor:
+    """Rotation matrices ``[..., 3, 3]`` to unit quaternions ``(w, x, y, z)`` with ``w >= 0``."""
+    m = matrix
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    # Four candidate solutions; take the numerically best-conditioned one per element.
+    q_abs = torch.stack(
+        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22],
+        -1,
+    ).clamp_min(0.0).sqrt()
+    cands = torch.stack(
+        [
+            torch.stack([q_abs[..., 0] ** 2, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
+            torch.stack([m[..., 2, 1] - m[..., 1, 2], q_abs[..., 1] ** 2, m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0]], -1),
+            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] + m[..., 0, 1], q_abs[..., 2] ** 2, m[..., 2, 1] + m[..., 1, 2]], -1),
+            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2], q_abs[..., 3] ** 2], -1),
+        ],
+        -2,
+    )
+    cands = cands / (2.0 * q_abs.clamp_min(0.1)).unsqueeze(-1)
+    best = q_abs.argmax(-1)
+    q = cands.gather(-2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    q = torch.nn.functional.normalize(q, dim=-1)
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def so3_log(matrix: Tensor) -> Tensor:
+    r"""Logarithm map from rotation matrices to axis-angle vectors, with angle in ``[0, \pi]``.
+
+    Computed through the unit quaternion, which stays accurate near both ``0`` and ``\pi``.
+
+    Args:
+        matrix (Tensor): ``[..., 3, 3]`` rotation matrices.
+
+    Returns:
+        ``[..., 3]`` axis-angle vectors.
+
+    Examples:
+        >>> import torch
+        >>> w = torch.tensor([0.3, -0.2, 0.5])
+        >>> torch.allclose(so3_log(so3_exp(w)), w, atol=1e-6)
+        True
+    """
+    if matrix.shape[-2:] != (3, 3):
+        raise ValueError(f"so3_log: expected [..., 3, 3] matrices, got {tuple(matrix.shape)}.")
+    q = _matrix_to_quaternion(matrix)
+    w, v = q[..., :1], q[..., 1:]
+    sin_half = v.norm(dim=-1, keepdim=True)
+    angle = 2.0 * torch.atan2(sin_half, w)
+    small = sin_half < 1e-7
+    scale = torch.where(small, 2.0 / w.clamp_min(1e-12), angle / sin_half.clamp_min(1e-12))
+    return v * scale
+
+
+def so3_weighted_mean(
+    rotvecs: Tensor,
+    weights: Tensor,
+    *,
+    tol: float = 1e-6,
+    max_iter: int = 100,
+) -> Tensor:
+    r"""Weighted geodesic (Karcher) mean of rotations given as axis-angle vectors.
+
+    Minimises :math:`\sum_i w_i \lVert \operatorname{Log}(R_i^\top R) \rVert_2^2` by the
+    fixed-point iteration :math:`R \leftarrow R \operatorname{Exp}(\sum_i w_i
+    \operatorname{Log}(R^\top R_i) / \sum_i w_i)`, started at the heaviest rotation and
+    stopped when every update is below ``tol`` radians.
+
+    Args:
+        rotvecs (Tensor): ``[..., K, 3]`` axis-angle vectors.
+        weights (Tensor): ``[..., K]`` non-negative weights; zero-weight rows are ignored.
+
+    Keyword Args:
+        tol (float, optional): convergence threshold on the update angle. Defaults to ``1e-6``.
+        max_iter (int, optional): iteration cap. Defaults to ``100``.
+
+    Returns:
+        ``[..., 3]`` the mean as an axis-angle vector (identity where all weights are 0).
+
+    Examples:
+        >>> import torch
+        >>> z = torch.tensor([[0.0, 0.0, 0.2], [0.0, 0.0, 0.6]])
+        >>> so3_weighted_mean(z, torch.tensor([1.0, 1.0]))
+        tensor([0.0000, 0.0000, 0.4000])
+    """
+    if rotvecs.shape[-1] != 3 or rotvecs.shape[:-1] != weights.shape:
+        raise ValueError(
+            "so3_weighted_mean: expected rotvecs [..., K, 3] and weights [..., K], got "
+            f"{tuple(rotvecs.shape)} and {tuple(weights.shape)}."
+        )
+    weights = weights.to(rotvecs.dtype).clamp_min(0.0)
+    total = weights.sum(-1, keepdim=True)
+    norm_w = weights / total.clamp_min(torch.finfo(rotvecs.dtype).tiny)
+    rots = so3_exp(rotvecs)  # [..., K, 3, 3]
+    start = weights.argmax(-1)
+    mean = rots.gather(-3, start[..., None, None, None].expand(*start.shape, 1, 3, 3)).squeeze(-3)
+    for _ in range(max_iter):
+        rel = so3_log(mean.unsqueeze(-3).transpose(-1, -2) @ rots)  # [..., K, 3]
+        step = (norm_w.unsqueeze(-1) * rel).sum(-2)
+        mean = mean @ so3_exp(step)
+        if step.norm(dim=-1).max() < tol:
+            break
+    out = so3_log(mean)
+    return torch.where(total > 0, out, torch.zeros_like(out))
