@@ -1,0 +1,24 @@
+"""Online success memory and progress calibration."""
+
+from rts_torchrl.memory.calibration import calibrate_similarity
+from rts_torchrl.memory.progress import (
+    EnvStageProgress,
+    KalmanProgressSmoother,
+    ProgressCalibration,
+    ProgressEstimator,
+    calibrate_episode,
+    evaluation_steps,
+)
+from rts_torchrl.memory.success_memory import EpisodeBuffer, SuccessMemory
+
+__all__ = [
+    "SuccessMemory",
+    "EpisodeBuffer",
+    "ProgressEstimator",
+    "EnvStageProgress",
+    "KalmanProgressSmoother",
+    "ProgressCalibration",
+    "calibrate_episode",
+    "evaluation_steps",
+    "calibrate_similarity",
+]

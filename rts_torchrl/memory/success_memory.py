@@ -1,0 +1,559 @@
+"""The online success memory: progress-verified observation-action segments (Sec. 3.1)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, RoundRobinWriter
+
+from rts_torchrl.memory.progress import (
+    EnvStageProgress,
+    ProgressCalibration,
+    ProgressEstimator,
+    calibrate_episode,
+)
+
+__all__ = ["SuccessMemory", "EpisodeBuffer"]
+
+_META = "memory.json"
+_FORMAT_VERSION = 1
+
+
+@dataclass
+class EpisodeBuffer:
+    """Temporary per-environment buffer :math:`\\mathcal{B}^{(i)}` of the running episode.
+
+    ``keys[n]`` is the retrieval key of the ``n``-th decision, taken at control step
+    ``decision_steps[n]``; ``actions`` are every executed control action, in order.
+    """
+
+    keys: list[Tensor] = field(default_factory=list)
+    decision_steps: list[int] = field(default_factory=list)
+    actions: list[Tensor] = field(default_factory=list)
+
+    def clear(self) -> None:
+        self.keys.clear()
+        self.decision_steps.clear()
+        self.actions.clear()
+
+    @property
+    def num_decisions(self) -> int:
+        return len(self.keys)
+
+
+class SuccessMemory:
+    """Online success memory backed by a TorchRL :class:`~torchrl.data.ReplayBuffer`.
+
+    One entry per decision step ``t`` of an accepted episode: the retrieval key
+    :math:`k_t`, the executed action window ``a[t:t+H]`` (padded with the last action past
+    the episode's end, flagged in ``pad_mask``), and the episode id, decision index, task id,
+    progress at that step, the episode's completion score and wall-clock time. Only
+    decisions ``t <= tau*`` of episodes with ``P >= eta`` are written.
+
+    Storage is a :class:`~torchrl.data.LazyTensorStorage` in RAM, or a
+    :class:`~torchrl.data.LazyMemmapStorage` under ``directory``; eviction at ``capacity``
+    is FIFO through TorchRL's :class:`~torchrl.data.RoundRobinWriter`. ``capacity=None`` is
+    unlimited: the storage doubles when full. Reopening a directory restores every entry
+    committed there (the dimensions must match).
+
+    Args:
+        key_dim (int): size ``D`` of a retrieval key.
+        horizon (int): chunk horizon ``H`` (control steps per entry).
+        action_dim (int): size ``A`` of one action.
+
+    Keyword Args:
+        capacity (int, optional): maximum number of entries; ``None`` = unlimited.
+            Defaults to ``None``.
+        directory (str or Path, optional): persist the memory there (memmap). Defaults to
+            ``None`` (RAM).
+        num_envs (int, optional): number of parallel episode buffers. Defaults to ``1``.
+        estimator (ProgressEstimator, optional): progress estimator used by :meth:`commit`.
+            Defaults to :class:`EnvStageProgress` with 4 stages.
+        interval (int, optional): evaluation interval :math:`\\Delta` in decision steps.
+            Defaults to ``1``.
+        eta (float, optional): success threshold on the completion score, in ``(0, 1]``.
+            Defaults to ``0.95``.
+        verify (bool, optional): ``False`` accepts every episode (the "unverified memory"
+            baseline). Defaults to ``True``.
+        truncate (bool, optional): ``False`` keeps the whole accepted episode instead of the
+            prefix up to the progress peak. Defaults to ``True``.
+
+    Examples:
+        >>> import torch
+        >>> memory = SuccessMemory(key_dim=4, horizon=3, action_dim=2, capacity=100)
+        >>> for t in range(4):  # one decision per control step here
+        ...     memory.record_decision(torch.randn(4))
+        ...     memory.record_action(torch.full((2,), float(t)))
+        >>> cal = memory.commit(0, torch.tensor([0, 1, 4, 4, 2]))  # stages 0..4, peak at t=2
+        >>> cal.accepted, cal.peak_step, len(memory)
+        (True, 2, 3)
+        >>> memory.get(2)["actions"][:, 0], memory.get(2)["pad_mask"]
+        (tensor([2., 3., 3.]), tensor([False, False,  True]))
+    """
+
+    def __init__(
+        self,
+        key_dim: int,
+        horizon: int,
+        action_dim: int,
+        *,
+        capacity: int | None = None,
+        directory: str | os.PathLike | None = None,
+        num_envs: int = 1,
+        estimator: ProgressEstimator | None = None,
+        interval: int = 1,
+        eta: float = 0.95,
+        verify: bool = True,
+        truncate: bool = True,
+        initial_size: int = 1024,
+    ) -> None:
+        for name, value in (("key_dim", key_dim), ("horizon", horizon), ("action_dim", action_dim),
+                            ("num_envs", num_envs), ("interval", interval)):
+            if int(value) < 1:
+                raise ValueError(f"SuccessMemory: {name} must be >= 1, got {value!r}.")
+        if capacity is not None and int(capacity) < 0:
+            raise ValueError(f"SuccessMemory: capacity must be >= 0 or None, got {capacity!r}.")
+        if not 0.0 < eta <= 1.0:
+            raise ValueError(f"SuccessMemory: eta must be in (0, 1], got {eta!r}.")
+        self.key_dim, self.horizon, self.action_dim = int(key_dim), int(horizon), int(action_dim)
+        self.capacity = None if capacity is None else int(capacity)
+        self.directory = None if directory is None else Path(directory)
+        self.estimator = estimator if estimator is not None else EnvStageProgress(4)
+        self.interval = int(interval)
+        self.eta = float(eta)
+        self.verify = bool(verify)
+        self.truncate = bool(truncate)
+        self.buffers = [EpisodeBuffer() for _ in range(int(num_envs))]
+        self._tasks: dict[str, int] = {}
+        self._counters = {"next_episode": 0, "committed": 0, "discarded": 0, "rejected": 0,
+                          "written": 0, "evicted": 0}
+        self._generation = 0
+        self._initial_size = max(1, int(initial_size))
+        meta = self._read_meta()
+        if meta is not None:
+            self._restore(meta)
+        else:
+            self._rb = self._make_buffer(self._start_size(), generation=0)
+
+    # ------------------------------------------------------------------ storage
+    def _start_size(self) -> int:
+        if self.capacity is None:
+            return self._initial_size
+        return max(1, self.capacity)
+
+    def _storage_dir(self, generation: int) -> Path:
+        assert self.directory is not None
+        return self.directory / f"storage_{generation}"
+
+    def _make_buffer(self, size: int, generation: int) -> ReplayBuffer:
+        if self.directory is None:
+            storage = LazyTensorStorage(size)
+        else:
+            path = self._storage_dir(generation)
+            path.mkdir(parents=True, exist_ok=True)
+            storage = LazyMemmapStorage(size, scratch_dir=path, existsok=True, auto_cleanup=False)
+        return ReplayBuffer(storage=storage, writer=RoundRobinWriter(), batch_size=1)
+
+    @property
+    def max_size(self) -> int:
+        """Current number of rows the storage holds (grows when ``capacity`` is ``None``)."""
+        return self._rb.storage.max_size
+
+    def __len__(self) -> int:
+        if self.capacity == 0:
+            return 0
+        return len(self._rb)
+
+    def _grow(self, needed: int) -> None:
+        size = self.max_size
+        while size < needed:
+            size *= 2
+        old = self._rb
+        new = self._make_buffer(size, generation=self._generation + 1)
+        if len(old):
+            new.extend(old.storage.get(slice(0, len(old))).clone())
+        self._rb = new
+        self._generation += 1
+        self._flush()
+        if self.directory is not None:
+            shutil.rmtree(self._storage_dir(self._generation - 1), ignore_errors=True)
+
+    def _write(self, entries: TensorDict) -> None:
+        n = entries.shape[0]
+        if n == 0 or self.capacity == 0:
+            return
+        if self.capacity is not None and n > self.capacity:
+            entries = entries[-self.capacity:]
+            self._counters["evicted"] += n - self.capacity
+            n = self.capacity
+        if self.capacity is None and len(self._rb) + n > self.max_size:
+            self._grow(len(self._rb) + n)
+        overflow = max(0, len(self._rb) + n - self.max_size)
+        self._rb.extend(entries)
+        self._counters["written"] += n
+        self._counters["evicted"] += overflow
+
+    # -------------------------------------------------------------- validation
+    def _check_finite(self, name: str, value: Tensor) -> None:
+        if not torch.is_floating_point(value):
+            raise TypeError(f"SuccessMemory: {name} must be a floating tensor, got {value.dtype}.")
+        if not torch.isfinite(value).all():
+            raise ValueError(f"SuccessMemory: {name} contains NaN or Inf; nothing was recorded.")
+
+    def _check_key(self, key: Tensor) -> Tensor:
+        key = torch.as_tensor(key)
+        if key.shape[-1:] != (self.key_dim,):
+            raise ValueError(
+                f"SuccessMemory: key must have size {self.key_dim} in its last dimension, "
+                f"got shape {tuple(key.shape)}."
+            )
+        self._check_finite("key", key)
+        return torch.nn.functional.normalize(key.detach().float().cpu(), dim=-1)
+
+    def _check_env(self, env_index: int) -> EpisodeBuffer:
+        if not 0 <= int(env_index) < len(self.buffers):
+            raise IndexError(
+                f"SuccessMemory: env_index {env_index} out of range for num_envs={len(self.buffers)}."
+            )
+        return self.buffers[int(env_index)]
+
+    def task_id(self, task: str | int) -> int:
+        """Integer id of a task name (assigned on first use)."""
+        if isinstance(task, int):
+            return task
+        if task not in self._tasks:
+            self._tasks[task] = len(self._tasks)
+        return self._tasks[task]
+
+    # ---------------------------------------------------------------- episodes
+    def record_decision(self, key: Tensor, env_index: int = 0) -> None:
+        """Buffers the retrieval key of a new decision of environment ``env_index``."""
+        buf = self._check_env(env_index)
+        key = self._check_key(key).reshape(self.key_dim)
+        buf.keys.append(key)
+        buf.decision_steps.append(len(buf.actions))
+
+    def record_action(self, action: Tensor, env_index: int = 0) -> None:
+        """Buffers one executed control action of environment ``env_index``."""
+        buf = self._check_env(env_index)
+        action = torch.as_tensor(action)
+        if action.shape[-1:] != (self.action_dim,) or action.numel() != self.action_dim:
+            raise ValueError(
+                f"SuccessMemory: an action must have shape ({self.action_dim},), got "
+                f"{tuple(action.shape)}."
+            )
+        self._check_finite("action", action)
+        if not buf.keys:
+            raise RuntimeError(
+                "SuccessMemory: record_decision must be called before the first action of an "
+                "episode (an action window starts at a decision)."
+            )
+        buf.actions.append(action.detach().float().cpu().reshape(self.action_dim))
+
+    def discard(self, env_index: int = 0) -> None:
+        """Drops the running episode of ``env_index`` without writing anything."""
+        buf = self._check_env(env_index)
+        if buf.num_decisions:
+            self._counters["discarded"] += 1
+            self._counters["next_episode"] += 1
+        buf.clear()
+
+    def commit(
+        self,
+        env_index: int,
+        progress_signal: Any,
+        *,
+        task: str | int = 0,
+    ) -> ProgressCalibration:
+        """Ends the running episode of ``env_index``: calibrates progress and writes the prefix.
+
+        Args:
+            env_index (int): which environment's episode ends.
+            progress_signal: signal for the estimator, one value per decision plus one for
+                the final observation (length ``num_decisions + 1``).
+
+        Keyword Args:
+            task (str or int, optional): task of the episode. Defaults to ``0``.
+
+        Returns:
+            the :class:`~rts_torchrl.memory.ProgressCalibration` of the episode.
+        """
+        buf = self._check_env(env_index)
+        num = buf.num_decisions
+        if num == 0:
+            raise RuntimeError(f"SuccessMemory: env {env_index} has no recorded decision to commit.")
+        if not buf.actions:
+            raise RuntimeError(f"SuccessMemory: env {env_index} recorded no executed action.")
+        cal = calibrate_episode(
+            progress_signal, num, estimator=self.estimator, interval=self.interval, eta=self.eta
+        )
+        episode = self._counters["next_episode"]
+        accepted = cal.accepted or not self.verify
+        if accepted:
+            last = cal.peak_step if (self.truncate and self.verify) else num - 1
+            keep = min(last, num - 1) + 1
+            entries = self._episode_entries(buf, keep, cal, episode, self.task_id(task))
+            self._write(entries)
+            self._counters["committed"] += 1
+        else:
+            self._counters["rejected"] += 1
+        self._counters["next_episode"] += 1
+        buf.clear()
+        self._flush()
+        return cal
+
+    def _episode_entries(
+        self, buf: EpisodeBuffer, keep: int, cal: ProgressCalibration, episode: int, task: int
+    ) -> TensorDict:
+        actions = torch.stack(buf.actions)  # [T, A]
+        total = actions.shape[0]
+        starts = torch.tensor(buf.decision_steps[:keep])
+        offsets = starts.unsqueeze(-1) + torch.arange(self.horizon)  # [n, H]
+        pad = offsets >= total
+        windows = actions[offsets.clamp_max(total - 1)]
+        steps = torch.arange(keep)
+        # progress at a decision: the accumulated value at the last evaluation time <= t
+        eval_idx = torch.searchsorted(cal.steps, steps, right=True) - 1
+        progress = cal.progress[eval_idx] / 100.0
+        now = time.time()
+        return TensorDict(
+            {
+                "key": torch.stack(buf.keys[:keep]),
+                "actions": windows,
+                "pad_mask": pad,
+                "episode": torch.full((keep,), episode, dtype=torch.int64),
+                "step": steps.to(torch.int64),
+                "task": torch.full((keep,), task, dtype=torch.int64),
+                "progress": progress.float(),
+                "score": torch.full((keep,), cal.score, dtype=torch.float32),
+                "time": torch.full((keep,), now, dtype=torch.float64),
+            },
+            batch_size=[keep],
+        )
+
+    # ------------------------------------------------------------- direct I/O
+    def extend(
+        self,
+        key: Tensor,
+        actions: Tensor,
+        *,
+        pad_mask: Tensor | None = None,
+        episode: Tensor | int = -1,
+        step: Tensor | int = 0,
+        task: str | int | Tensor = 0,
+        progress: Tensor | float = 1.0,
+        score: Tensor | float = 1.0,
+    ) -> None:
+        """Writes ``N`` entries directly (already verified), e.g. to seed a memory.
+
+        Args:
+            key (Tensor): ``[N, D]`` retrieval keys (normalised on the way in).
+            actions (Tensor): ``[N, H, A]`` action windows.
+
+        Keyword Args:
+            pad_mask (Tensor, optional): ``[N, H]``, ``True`` for padded steps.
+            episode, step, task, progress, score: per-entry metadata (broadcast).
+        """
+        key = torch.as_tensor(key)
+        actions = torch.as_tensor(actions)
+        if key.ndim != 2:
+            raise ValueError(f"SuccessMemory.extend: key must be [N, D], got {tuple(key.shape)}.")
+        key = self._check_key(key)
+        if actions.ndim != 3 or actions.shape[0] != key.shape[0] or actions.shape[2] != self.action_dim:
+            raise ValueError(
+                f"SuccessMemory.extend: actions must be [N={key.shape[0]}, H={self.horizon}, "
+                f"A={self.action_dim}], got {tuple(actions.shape)}."
+            )
+        if actions.shape[1] != self.horizon:
+            raise ValueError(
+                f"SuccessMemory.extend: actions have horizon {actions.shape[1]}, the memory "
+                f"stores chunks of horizon {self.horizon}."
+            )
+        self._check_finite("actions", actions)
+        n = key.shape[0]
+        if pad_mask is None:
+            pad_mask = torch.zeros(n, self.horizon, dtype=torch.bool)
+        elif tuple(pad_mask.shape) != (n, self.horizon):
+            raise ValueError(
+                f"SuccessMemory.extend: pad_mask must be [{n}, {self.horizon}], got "
+                f"{tuple(pad_mask.shape)}."
+            )
+        if isinstance(task, str):
+            task = self.task_id(task)
+
+        def col(value, dtype):
+            return torch.as_tensor(value, dtype=dtype).expand(n).clone()
+
+        entries = TensorDict(
+            {
+                "key": key,
+                "actions": actions.detach().float().cpu(),
+                "pad_mask": pad_mask.to(torch.bool).cpu(),
+                "episode": col(episode, torch.int64),
+                "step": col(step, torch.int64),
+                "task": col(task, torch.int64),
+                "progress": col(progress, torch.float32),
+                "score": col(score, torch.float32),
+                "time": col(time.time(), torch.float64),
+            },
+            batch_size=[n],
+        )
+        self._write(entries)
+        self._flush()
+
+    def _data(self) -> TensorDict | None:
+        if len(self) == 0:
+            return None
+        return self._rb.storage.get(slice(0, len(self)))
+
+    def keys(self) -> Tensor:
+        """``[N, D]`` unit-norm keys of the stored entries (a view of the storage)."""
+        data = self._data()
+        if data is None:
+            return torch.empty(0, self.key_dim)
+        return data.get("key").as_tensor() if hasattr(data.get("key"), "as_tensor") else data.get("key")
+
+    def get(self, index: int | Tensor | slice) -> TensorDict:
+        """Entries at storage rows ``index``."""
+        data = self._data()
+        if data is None:
+            raise IndexError("SuccessMemory: the memory is empty.")
+        return data[index]
+
+    def task_mask(self, task: str | int | None) -> Tensor | None:
+        """``[N]`` rows belonging to ``task`` (``None`` = all rows, returned as ``None``)."""
+        if task is None:
+            return None
+        data = self._data()
+        if data is None:
+            return torch.zeros(0, dtype=torch.bool)
+        if isinstance(task, str) and task not in self._tasks:
+            return torch.zeros(len(self), dtype=torch.bool)
+        return data.get("task") == self.task_id(task)
+
+    def chronological(self) -> TensorDict:
+        """All stored entries, oldest first (FIFO order)."""
+        data = self._data()
+        if data is None:
+            return TensorDict({}, batch_size=[0])
+        cursor = self._rb._writer._cursor if len(self) == self.max_size else 0
+        order = (torch.arange(len(self)) + cursor) % len(self)
+        return data[order]
+
+    def stats(self) -> dict[str, Any]:
+        """Counters of the memory: size, capacity, episodes and entries seen."""
+        total = self._counters["committed"] + self._counters["rejected"]
+        return {
+            "size": len(self),
+            "capacity": self.capacity,
+            "episodes_committed": self._counters["committed"],
+            "episodes_rejected": self._counters["rejected"],
+            "episodes_discarded": self._counters["discarded"],
+            "entries_written": self._counters["written"],
+            "entries_evicted": self._counters["evicted"],
+            "accept_rate": self._counters["committed"] / total if total else 0.0,
+            "tasks": dict(self._tasks),
+        }
+
+    # ------------------------------------------------------------ persistence
+    def _meta(self) -> dict[str, Any]:
+        return {
+            "format_version": _FORMAT_VERSION,
+            "key_dim": self.key_dim,
+            "horizon": self.horizon,
+            "action_dim": self.action_dim,
+            "capacity": self.capacity,
+            "generation": self._generation,
+            "max_size": self.max_size,
+            "length": len(self._rb),
+            "cursor": int(self._rb._writer._cursor),
+            "counters": dict(self._counters),
+            "tasks": dict(self._tasks),
+        }
+
+    def _flush(self) -> None:
+        """Persists storage metadata then (atomically) the memory's own metadata."""
+        if self.directory is None:
+            return
+        storage = self._rb.storage
+        if len(self._rb):
+            storage.dumps(self._storage_dir(self._generation))
+        tmp = self.directory / (_META + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(self._meta(), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.directory / _META)
+
+    def _read_meta(self) -> dict[str, Any] | None:
+        if self.directory is None:
+            return None
+        path = self.directory / _META
+        if not path.exists():
+            return None
+        with open(path) as f:
+            return json.load(f)
+
+    def _restore(self, meta: dict[str, Any]) -> None:
+        for name in ("key_dim", "horizon", "action_dim"):
+            if meta[name] != getattr(self, name):
+                raise ValueError(
+                    f"SuccessMemory: the memory in {self.directory} has {name}={meta[name]}, "
+                    f"but {name}={getattr(self, name)} was requested. Open it with matching "
+                    "dimensions or choose another directory."
+                )
+        if meta["capacity"] != self.capacity:
+            raise ValueError(
+                f"SuccessMemory: the memory in {self.directory} was created with capacity="
+                f"{meta['capacity']}, got capacity={self.capacity}."
+            )
+        self._generation = meta["generation"]
+        self._counters.update(meta["counters"])
+        self._tasks = dict(meta["tasks"])
+        self._rb = self._make_buffer(meta["max_size"], generation=self._generation)
+        if meta["length"]:
+            self._rb.storage.loads(self._storage_dir(self._generation))
+            self._rb.storage._len = meta["length"]
+        self._rb._writer._cursor = meta["cursor"]
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to rebuild the memory: entries in FIFO order and counters."""
+        return {"meta": self._meta(), "entries": self.chronological().clone()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Replaces the content with that of :meth:`state_dict` (dimensions must match)."""
+        meta, entries = state_dict["meta"], state_dict["entries"]
+        for name in ("key_dim", "horizon", "action_dim"):
+            if meta[name] != getattr(self, name):
+                raise ValueError(
+                    f"SuccessMemory.load_state_dict: {name}={meta[name]} in the state, "
+                    f"{name}={getattr(self, name)} in this memory."
+                )
+        self._generation += 1
+        old_generation = self._generation - 1
+        self._rb = self._make_buffer(max(self._start_size(), entries.shape[0]), self._generation)
+        if entries.shape[0]:
+            self._rb.extend(entries)
+        self._counters.update(meta["counters"])
+        self._tasks = dict(meta["tasks"])
+        for buf in self.buffers:
+            buf.clear()
+        self._flush()
+        if self.directory is not None:
+            shutil.rmtree(self._storage_dir(old_generation), ignore_errors=True)
+
+    def __repr__(self) -> str:
+        where = "RAM" if self.directory is None else str(self.directory)
+        return (
+            f"{type(self).__name__}(size={len(self)}, capacity={self.capacity}, key_dim="
+            f"{self.key_dim}, horizon={self.horizon}, action_dim={self.action_dim}, storage={where})"
+        )

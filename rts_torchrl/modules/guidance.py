@@ -1,0 +1,115 @@
+"""Confidence-adaptive guidance strength (the sampler start time t0)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from rts_torchrl.functional import guidance_t0
+from rts_torchrl.functional._masked import masked_mean, masked_std
+from rts_torchrl.keys import (
+    CAND_MASK_KEY,
+    CONFIDENCE_KEY,
+    DTW_R_KEY,
+    HAS_PRIOR_KEY,
+    SIMS_KEY,
+    T0_KEY,
+)
+from rts_torchrl.modules._keys import KeyedModule
+
+__all__ = ["AdaptiveGuidance"]
+
+
+class AdaptiveGuidance(KeyedModule):
+    r"""Maps retrieval confidence to the sampler start time :math:`t_0`.
+
+    :math:`\bar s` is the mean similarity and :math:`\sigma_{DTW}` the (population) std of
+    the inconsistency scores of the kept candidates; :math:`c = \alpha \tilde s - \beta
+    \sigma_{DTW}`, :math:`t_0 = t_{min} + (1 - t_{min}) \sigma(-\gamma c)`. With
+    ``fixed_t0`` every decision with a prior uses that value instead. Without a prior
+    :math:`t_0 = 1` (the base sampler).
+
+    Keyword Args:
+        s_ref (float): reference similarity (usually :math:`\gamma_{sim}`).
+        s_scale, c_max, alpha, beta, gamma, t_min (float): see
+            :func:`~rts_torchrl.functional.guidance_t0`.
+        fixed_t0 (float, optional): constant start time (the fixed-:math:`t_0` ablation).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> g = AdaptiveGuidance(s_ref=0.9)
+        >>> td = TensorDict({("rts", "sims"): torch.tensor([[0.9, 0.9]]),
+        ...                  ("rts", "cand_mask"): torch.tensor([[True, True]]),
+        ...                  ("rts", "dtw_r"): torch.zeros(1, 2),
+        ...                  ("rts", "has_prior"): torch.tensor([True])}, [1])
+        >>> g(td)["rts", "t0"]
+        tensor([0.6500])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of :class:`AdaptiveGuidance`.
+
+        Attributes:
+            sims, cand_mask, dtw_r, has_prior: read.
+            confidence, t0: written, ``[B]``.
+        """
+
+        sims: NestedKey = SIMS_KEY
+        cand_mask: NestedKey = CAND_MASK_KEY
+        dtw_r: NestedKey = DTW_R_KEY
+        has_prior: NestedKey = HAS_PRIOR_KEY
+        confidence: NestedKey = CONFIDENCE_KEY
+        t0: NestedKey = T0_KEY
+
+    _in = ("sims", "cand_mask", "has_prior")
+    _out = ("confidence", "t0")
+
+    def __init__(
+        self,
+        *,
+        s_ref: float,
+        s_scale: float = 5e-4,
+        c_max: float = 50.0,
+        alpha: float = 1.0,
+        beta: float = 0.05,
+        gamma: float = 2.0,
+        t_min: float = 0.3,
+        fixed_t0: float | None = None,
+    ) -> None:
+        if fixed_t0 is not None and not 0.0 <= fixed_t0 <= 1.0:
+            raise ValueError(f"AdaptiveGuidance: fixed_t0 must be in [0, 1], got {fixed_t0!r}.")
+        if s_scale <= 0:
+            raise ValueError(f"AdaptiveGuidance: s_scale must be > 0, got {s_scale!r}.")
+        if not 0.0 <= t_min <= 1.0:
+            raise ValueError(f"AdaptiveGuidance: t_min must be in [0, 1], got {t_min!r}.")
+        self.params = dict(s_ref=float(s_ref), s_scale=float(s_scale), c_max=float(c_max),
+                           alpha=float(alpha), beta=float(beta), gamma=float(gamma),
+                           t_min=float(t_min))
+        self.fixed_t0 = fixed_t0
+        super().__init__()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sims = tensordict.get(self.tensor_keys.sims)
+        mask = tensordict.get(self.tensor_keys.cand_mask)
+        has = tensordict.get(self.tensor_keys.has_prior)
+        r = tensordict.get(self.tensor_keys.dtw_r, None)
+        if r is None:
+            r = torch.zeros_like(sims)
+        mean_sim = masked_mean(sims, mask)
+        sigma = masked_std(r, mask)
+        p = self.params
+        s_tilde = ((mean_sim - p["s_ref"]) / p["s_scale"]).clamp(-p["c_max"], p["c_max"])
+        confidence = p["alpha"] * s_tilde - p["beta"] * sigma
+        if self.fixed_t0 is not None:
+            t0 = torch.full_like(mean_sim, self.fixed_t0)
+        else:
+            t0 = guidance_t0(mean_sim, sigma, **p)
+        t0 = torch.where(has, t0, torch.ones_like(t0))
+        tensordict.set(self.tensor_keys.confidence, torch.where(has, confidence, torch.zeros_like(confidence)))
+        tensordict.set(self.tensor_keys.t0, t0)
+        return tensordict

@@ -1,0 +1,107 @@
+"""Top-K retrieval from the success memory with a similarity gate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from rts_torchrl.functional import cosine_topk
+from rts_torchrl.keys import CAND_ACTIONS_KEY, CAND_INDEX_KEY, CAND_MASK_KEY, KEY_KEY, SIMS_KEY
+from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules._keys import KeyedModule
+
+__all__ = ["SuccessRetriever"]
+
+
+class SuccessRetriever(KeyedModule):
+    """Retrieves the top-``k`` memory entries by cosine similarity, gated by ``gamma_sim``.
+
+    Writes the candidates' similarities, memory rows, executed action windows and the gate
+    mask; with an empty memory every candidate is masked out.
+
+    Args:
+        memory (SuccessMemory): the success memory.
+
+    Keyword Args:
+        k (int, optional): candidates per query (``K``). Defaults to ``10``.
+        gamma_sim (float, optional): similarity threshold. Defaults to ``-1`` (no gate).
+        task (str or int, optional): restrict retrieval to one task. Defaults to ``None``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from rts_torchrl.memory import SuccessMemory
+        >>> memory = SuccessMemory(key_dim=2, horizon=1, action_dim=1)
+        >>> memory.extend(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[[5.0]], [[7.0]]]))
+        >>> retriever = SuccessRetriever(memory, k=2, gamma_sim=0.5)
+        >>> td = retriever(TensorDict({("rts", "key"): torch.tensor([[1.0, 0.0]])}, batch_size=[1]))
+        >>> td["rts", "cand_mask"], td["rts", "cand_actions"][0, :, 0, 0]
+        (tensor([[ True, False]]), tensor([5., 7.]))
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of :class:`SuccessRetriever`.
+
+        Attributes:
+            key: query keys ``[B, D]``.
+            sims: similarities ``[B, K]``.
+            cand_index: memory rows ``[B, K]``.
+            cand_actions: action windows ``[B, K, H, A]``.
+            cand_mask: gate mask ``[B, K]``.
+        """
+
+        key: NestedKey = KEY_KEY
+        sims: NestedKey = SIMS_KEY
+        cand_index: NestedKey = CAND_INDEX_KEY
+        cand_actions: NestedKey = CAND_ACTIONS_KEY
+        cand_mask: NestedKey = CAND_MASK_KEY
+
+    _in = ("key",)
+    _out = ("sims", "cand_index", "cand_actions", "cand_mask")
+
+    def __init__(
+        self,
+        memory: SuccessMemory,
+        *,
+        k: int = 10,
+        gamma_sim: float = -1.0,
+        task: str | int | None = None,
+    ) -> None:
+        if k < 1:
+            raise ValueError(f"SuccessRetriever: k must be >= 1, got {k}.")
+        self.memory = memory
+        self.k = int(k)
+        self.gamma_sim = float(gamma_sim)
+        self.task = task
+        super().__init__()
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        query = tensordict.get(self.tensor_keys.key)
+        batch = query.shape[0]
+        memory = self.memory
+        horizon, adim = memory.horizon, memory.action_dim
+        if len(memory) == 0:
+            sims = query.new_full((batch, self.k), float("-inf"))
+            index = torch.zeros(batch, self.k, dtype=torch.long, device=query.device)
+            mask = torch.zeros(batch, self.k, dtype=torch.bool, device=query.device)
+            actions = query.new_zeros(batch, self.k, horizon, adim)
+        else:
+            sims, index, mask = cosine_topk(
+                query,
+                memory.keys(),
+                self.k,
+                self.gamma_sim,
+                valid=memory.task_mask(self.task),
+                normalized=True,
+            )
+            actions = memory.get(index.reshape(-1)).get("actions")
+            actions = actions.reshape(batch, self.k, horizon, adim).to(query)
+        tensordict.set(self.tensor_keys.sims, sims)
+        tensordict.set(self.tensor_keys.cand_index, index)
+        tensordict.set(self.tensor_keys.cand_actions, actions)
+        tensordict.set(self.tensor_keys.cand_mask, mask)
+        return tensordict

@@ -1,0 +1,365 @@
+"""Action-chunk samplers: base and prior-guided flow / diffusion, and the replay baselines.
+
+Every sampler is called as ``sampler(policy, cond, noise, prior=..., t0=..., has_prior=...)``
+and returns a chunk in the policy's normalised action space. Elements without a prior
+(``has_prior = False``) follow exactly the base sampler's arithmetic for the same noise.
+Samplers are built by name with :func:`make_sampler`, so a config swaps them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from rts_torchrl.functional import prior_init
+from rts_torchrl.policies.base import GenerativePolicy
+
+__all__ = [
+    "Sampler",
+    "FlowEulerSampler",
+    "PriorGuidedFlowSampler",
+    "DDPMSampler",
+    "PriorGuidedDDPMSampler",
+    "DDIMSampler",
+    "PriorGuidedDDIMSampler",
+    "DirectReplay",
+    "OutputInterpolation",
+    "SAMPLERS",
+    "make_sampler",
+]
+
+
+def _masked_update(x: Tensor, active: Tensor, cond: TensorDictBase, fn) -> Tensor:
+    """Applies ``fn(x_sub, cond_sub, idx) -> x_sub_new`` to the active rows only."""
+    if bool(active.all()):
+        return fn(x, cond, None)
+    idx = active.nonzero().squeeze(-1)
+    if idx.numel() == 0:
+        return x
+    out = x.clone()
+    out[idx] = fn(x[idx], cond[idx], idx)
+    return out
+
+
+class Sampler:
+    """Base class: ``kind`` is the policy kind it drives, ``uses_prior`` whether RtS runs retrieval."""
+
+    kind: str = "flow"
+    uses_prior: bool = False
+
+    def _check(self, policy: GenerativePolicy) -> None:
+        if policy.kind != self.kind:
+            raise ValueError(
+                f"{type(self).__name__} drives {self.kind} policies, but "
+                f"{type(policy).__name__} is a {policy.kind} policy. Pick a {policy.kind} "
+                f"sampler from {sorted(n for n, c in SAMPLERS.items() if c.kind == policy.kind)}."
+            )
+
+    def __call__(
+        self,
+        policy: GenerativePolicy,
+        cond: TensorDictBase,
+        noise: Tensor,
+        *,
+        prior: Tensor | None = None,
+        t0: Tensor | None = None,
+        has_prior: Tensor | None = None,
+    ) -> Tensor:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class FlowEulerSampler(Sampler):
+    r"""The base flow sampler: Euler from :math:`x_1 = \epsilon` to :math:`t = 0` in ``N`` steps.
+
+    :math:`x_{t - \Delta t} = x_t - \Delta t\, v_\theta(x_t, t, z)`, :math:`\Delta t = 1/N`.
+    """
+
+    kind = "flow"
+
+    @staticmethod
+    def integrate(policy: GenerativePolicy, cond: TensorDictBase, x: Tensor, t0: Tensor) -> Tensor:
+        """Euler from per-element ``t0`` to 0 with the base step ``1/N`` (last step shortened).
+
+        ``ceil(t0 N)`` steps; for ``t0 = 1`` this is exactly the base sampler.
+        """
+        n = policy.num_steps
+        t0 = t0.to(x.dtype)
+        start = t0 * n
+        steps = torch.ceil(start - 1e-6).clamp(1, n).to(torch.long)
+        base_dt = 1.0 / n
+        for k in range(int(steps.max())):
+            t = (start - k) / n
+            dt = t.clamp(max=base_dt)
+            active = steps > k
+
+            def step(x_sub, cond_sub, idx, t=t, dt=dt):
+                t_sub = t if idx is None else t[idx]
+                dt_sub = dt if idx is None else dt[idx]
+                v = policy.velocity(x_sub, t_sub, cond_sub)
+                return x_sub - dt_sub.reshape(-1, *([1] * (x_sub.ndim - 1))) * v
+
+            x = _masked_update(x, active, cond, step)
+        return x
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        self._check(policy)
+        ones = noise.new_ones(noise.shape[0])
+        return self.integrate(policy, cond, noise, ones)
+
+
+class PriorGuidedFlowSampler(FlowEulerSampler):
+    r"""Starts the flow at :math:`x_{t_0} = (1 - t_0)\, a_{elite} + t_0 \epsilon` (Sec. 3.3).
+
+    Integrates the same velocity field from the per-element :math:`t_0` to 0 with the base
+    step size, i.e. ``ceil(t0 N)`` velocity evaluations instead of ``N``.
+    """
+
+    uses_prior = True
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        self._check(policy)
+        if prior is None or t0 is None or has_prior is None:
+            return super().__call__(policy, cond, noise)
+        t0 = torch.where(has_prior, t0.to(noise.dtype), torch.ones_like(t0, dtype=noise.dtype))
+        x = torch.where(has_prior.reshape(-1, 1, 1), prior_init(prior, noise, t0), noise)
+        return self.integrate(policy, cond, x, t0)
+
+
+class DDPMSampler(Sampler):
+    r"""Ancestral DDPM reverse chain over all ``T`` timesteps (epsilon prediction).
+
+    :math:`x_{n-1} = \frac{1}{\sqrt{\alpha_n}}\big(x_n - \frac{\beta_n}{\sqrt{1 - \bar\alpha_n}}
+    \epsilon_\theta\big) + \sigma_n z`, :math:`\sigma_n^2 = \beta_n`, no noise at ``n = 0``.
+
+    Keyword Args:
+        stochastic (bool, optional): add :math:`\sigma_n z`. ``False`` gives the
+            deterministic chain TorchRL's :class:`~torchrl.modules.DiffusionActor` runs under
+            ``InteractionType.DETERMINISTIC``. Defaults to ``True``.
+        generator (torch.Generator, optional): source of the per-step noise.
+    """
+
+    kind = "diffusion"
+
+    def __init__(self, *, stochastic: bool = True, generator: torch.Generator | None = None) -> None:
+        self.stochastic = stochastic
+        self.generator = generator
+
+    @staticmethod
+    def start_index(t0: Tensor, num_train: int) -> Tensor:
+        """Scheduler timestep closest to ``t0 * T``: ``n0 = round(t0 T) - 1`` clipped to ``[0, T-1]``."""
+        return (torch.round(t0 * num_train) - 1).clamp(0, num_train - 1).to(torch.long)
+
+    def run(self, policy, cond, x: Tensor, n0: Tensor) -> Tensor:
+        abar = policy.alphas_cumprod.to(device=x.device, dtype=torch.float64)
+        prev = torch.cat([abar.new_ones(1), abar[:-1]])
+        alphas = abar / prev
+        betas = 1.0 - alphas
+        for n in range(int(n0.max()), -1, -1):
+            active = n0 >= n
+            a_n, b_n, ab_n = (float(v[n]) for v in (alphas, betas, abar))
+
+            def step(x_sub, cond_sub, idx, n=n, a_n=a_n, b_n=b_n, ab_n=ab_n):
+                steps = torch.full((x_sub.shape[0],), n, dtype=torch.long, device=x_sub.device)
+                eps = policy.denoise(x_sub, steps, cond_sub)
+                out = (x_sub - (b_n / math.sqrt(1.0 - ab_n)) * eps) / math.sqrt(a_n)
+                if self.stochastic and n > 0:
+                    z = torch.randn(x_sub.shape, generator=self.generator, dtype=x_sub.dtype,
+                                    device=x_sub.device)
+                    out = out + math.sqrt(b_n) * z
+                return out
+
+            x = _masked_update(x, active, cond, step)
+        return x
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        self._check(policy)
+        n_train = policy.alphas_cumprod.shape[0]
+        n0 = torch.full((noise.shape[0],), n_train - 1, dtype=torch.long, device=noise.device)
+        return self.run(policy, cond, noise, n0)
+
+
+class PriorGuidedDDPMSampler(DDPMSampler):
+    r"""Forward-noises the prior to :math:`n_0` and denoises from there (App. B).
+
+    :math:`x_{n_0} = \sqrt{\bar\alpha_{n_0}}\, a_{elite} + \sqrt{1 - \bar\alpha_{n_0}}\,\epsilon`,
+    :math:`n_0` the timestep closest to :math:`t_0 T`.
+    """
+
+    uses_prior = True
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        self._check(policy)
+        if prior is None or t0 is None or has_prior is None:
+            return super().__call__(policy, cond, noise)
+        abar = policy.alphas_cumprod.to(noise)
+        n_train = abar.shape[0]
+        n0 = torch.where(has_prior, self.start_index(t0, n_train),
+                         torch.full_like(has_prior, n_train - 1, dtype=torch.long))
+        ab = abar[n0].reshape(-1, *([1] * (noise.ndim - 1)))
+        noised = ab.sqrt() * prior + (1.0 - ab).sqrt() * noise
+        x = torch.where(has_prior.reshape(-1, *([1] * (noise.ndim - 1))), noised, noise)
+        return self.run(policy, cond, x, n0)
+
+
+class DDIMSampler(Sampler):
+    r"""Deterministic DDIM (:math:`\eta = 0`) over ``S`` evenly spaced timesteps.
+
+    Grid :math:`\tau_i = i \lfloor T / S \rfloor`; each step predicts
+    :math:`\hat x_0 = (x - \sqrt{1 - \bar\alpha_\tau}\,\epsilon) / \sqrt{\bar\alpha_\tau}` and
+    moves to :math:`\sqrt{\bar\alpha_{\tau'}}\hat x_0 + \sqrt{1 - \bar\alpha_{\tau'}}\,\epsilon`
+    (:math:`\bar\alpha = 1` after the last step).
+
+    Keyword Args:
+        num_inference_steps (int, optional): ``S``. Defaults to the policy's ``num_steps``
+            capped at 10.
+    """
+
+    kind = "diffusion"
+
+    def __init__(self, *, num_inference_steps: int | None = None) -> None:
+        if num_inference_steps is not None and num_inference_steps < 1:
+            raise ValueError(f"DDIMSampler: num_inference_steps must be >= 1, got {num_inference_steps}.")
+        self.num_inference_steps = num_inference_steps
+
+    def grid(self, num_train: int, num_steps: int) -> Tensor:
+        s = self.num_inference_steps or min(10, num_steps)
+        s = min(s, num_train)
+        return torch.arange(s) * (num_train // s)
+
+    def run(self, policy, cond, x: Tensor, start: Tensor, grid: Tensor) -> Tensor:
+        abar = policy.alphas_cumprod.to(device=x.device, dtype=torch.float64)
+        for i in range(int(start.max()), -1, -1):
+            active = start >= i
+            ab = float(abar[grid[i]])
+            ab_prev = float(abar[grid[i - 1]]) if i > 0 else 1.0
+            n = int(grid[i])
+
+            def step(x_sub, cond_sub, idx, n=n, ab=ab, ab_prev=ab_prev):
+                steps = torch.full((x_sub.shape[0],), n, dtype=torch.long, device=x_sub.device)
+                eps = policy.denoise(x_sub, steps, cond_sub)
+                x0 = (x_sub - math.sqrt(1.0 - ab) * eps) / math.sqrt(ab)
+                return math.sqrt(ab_prev) * x0 + math.sqrt(1.0 - ab_prev) * eps
+
+            x = _masked_update(x, active, cond, step)
+        return x
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        self._check(policy)
+        grid = self.grid(policy.alphas_cumprod.shape[0], policy.num_steps)
+        start = torch.full((noise.shape[0],), grid.numel() - 1, dtype=torch.long)
+        return self.run(policy, cond, noise, start, grid)
+
+
+class PriorGuidedDDIMSampler(DDIMSampler):
+    """DDIM started from the forward-noised prior at the grid step closest to ``t0 * T``."""
+
+    uses_prior = True
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        self._check(policy)
+        if prior is None or t0 is None or has_prior is None:
+            return super().__call__(policy, cond, noise)
+        abar = policy.alphas_cumprod.to(noise)
+        n_train = abar.shape[0]
+        grid = self.grid(n_train, policy.num_steps)
+        target = DDPMSampler.start_index(t0, n_train)
+        start = (grid.unsqueeze(0) - target.unsqueeze(-1)).abs().argmin(-1)
+        start = torch.where(has_prior, start, torch.full_like(start, grid.numel() - 1))
+        ab = abar[grid[start]].reshape(-1, *([1] * (noise.ndim - 1)))
+        noised = ab.sqrt() * prior + (1.0 - ab).sqrt() * noise
+        x = torch.where(has_prior.reshape(-1, *([1] * (noise.ndim - 1))), noised, noise)
+        return self.run(policy, cond, x, start, grid)
+
+
+class DirectReplay(Sampler):
+    """Baseline: execute the elite prior itself; the base sampler where there is none."""
+
+    uses_prior = True
+
+    def __init__(self, base: Sampler) -> None:
+        self.base = base
+        self.kind = base.kind
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        sample = self.base(policy, cond, noise)
+        if prior is None or has_prior is None:
+            return sample
+        return torch.where(has_prior.reshape(-1, 1, 1), prior, sample)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(base={self.base!r})"
+
+
+class OutputInterpolation(Sampler):
+    r"""Baseline: :math:`\lambda\, a_{elite} + (1 - \lambda)\, \hat a_{base}` where a prior exists."""
+
+    uses_prior = True
+
+    def __init__(self, base: Sampler, *, lam: float = 0.5) -> None:
+        if not 0.0 <= lam <= 1.0:
+            raise ValueError(f"OutputInterpolation: lam must be in [0, 1], got {lam!r}.")
+        self.base = base
+        self.kind = base.kind
+        self.lam = float(lam)
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+        sample = self.base(policy, cond, noise)
+        if prior is None or has_prior is None:
+            return sample
+        mixed = self.lam * prior + (1.0 - self.lam) * sample
+        return torch.where(has_prior.reshape(-1, 1, 1), mixed, sample)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(base={self.base!r}, lam={self.lam})"
+
+
+SAMPLERS: dict[str, type[Sampler]] = {
+    "flow_euler": FlowEulerSampler,
+    "prior_guided_flow": PriorGuidedFlowSampler,
+    "ddpm": DDPMSampler,
+    "prior_guided_ddpm": PriorGuidedDDPMSampler,
+    "ddim": DDIMSampler,
+    "prior_guided_ddim": PriorGuidedDDIMSampler,
+    "direct_replay": DirectReplay,
+    "output_interpolation": OutputInterpolation,
+}
+
+_BASE_OF = {"flow": "flow_euler", "diffusion": "ddim"}
+
+
+def make_sampler(name: str, *, kind: str = "flow", base: str | None = None, **kwargs) -> Sampler:
+    """Builds a sampler from its registry name.
+
+    Args:
+        name (str): one of :data:`SAMPLERS`.
+
+    Keyword Args:
+        kind (str, optional): policy kind for the replay baselines' base sampler
+            (``"flow"`` or ``"diffusion"``). Defaults to ``"flow"``.
+        base (str, optional): base sampler name of a replay baseline. Defaults to the
+            kind's base (``flow_euler`` / ``ddim``).
+        **kwargs: passed to the sampler.
+
+    Raises:
+        ValueError: for an unknown name, listing the valid ones.
+
+    Examples:
+        >>> make_sampler("prior_guided_flow")
+        PriorGuidedFlowSampler()
+        >>> make_sampler("output_interpolation", lam=0.3)
+        OutputInterpolation(base=FlowEulerSampler(), lam=0.3)
+    """
+    if name not in SAMPLERS:
+        raise ValueError(f"Unknown sampler {name!r}; valid samplers are {sorted(SAMPLERS)}.")
+    cls = SAMPLERS[name]
+    if cls in (DirectReplay, OutputInterpolation):
+        if kind not in _BASE_OF:
+            raise ValueError(f"make_sampler: kind must be 'flow' or 'diffusion', got {kind!r}.")
+        return cls(make_sampler(base or _BASE_OF[kind]), **kwargs)
+    return cls(**kwargs)
