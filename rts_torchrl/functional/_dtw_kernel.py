@@ -71,10 +71,13 @@ def kernel_available() -> bool:
 
 
 def _squared_distances(a: Tensor, b: Tensor) -> Tensor:
-    """``||a_i - b_j||^2`` for ``a [..., H, D]`` and ``b [..., W, D]`` -> ``[..., H, W]``."""
-    cross = a @ b.transpose(-1, -2)
-    sq = (a * a).sum(-1).unsqueeze(-1) + (b * b).sum(-1).unsqueeze(-2) - 2.0 * cross
-    return sq.clamp_min_(0.0)
+    """``||a_i - b_j||^2`` for ``a [..., H, D]`` and ``b [..., W, D]`` -> ``[..., H, W]``.
+
+    Computed from the differences (not ``|a|^2 + |b|^2 - 2ab``), which would lose the
+    precision of near-identical chunks, the DTW filter's normal input.
+    """
+    diff = a.unsqueeze(-2) - b.unsqueeze(-3)
+    return (diff * diff).sum(-1)
 
 
 def dtw_pairs_torch(a: Tensor, b: Tensor) -> Tensor:

@@ -43,7 +43,7 @@ def accumulate_progress(deltas: Tensor) -> Tensor:
         )
     remaining = torch.cumprod(1.0 - deltas / 100.0, dim=-1)
     v = 100.0 * (1.0 - remaining)
-    return torch.cat([torch.zeros_like(v[..., :1]), v], dim=-1)
+    return torch.cat([v.new_zeros(*v.shape[:-1], 1), v], dim=-1)
 
 
 def progress_peak(v: Tensor) -> tuple[Tensor, Tensor]:

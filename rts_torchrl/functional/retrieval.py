@@ -61,7 +61,10 @@ def cosine_topk(
     if not normalized:
         query = torch.nn.functional.normalize(query, dim=-1)
         keys = torch.nn.functional.normalize(keys, dim=-1)
-    sims_all = query @ keys.to(query.dtype).T
+    keys = keys.to(query.dtype)
+    # One query is a matrix-vector pass over the memory; several queries run faster as
+    # keys @ query.T (a tall-skinny product) than as query @ keys.T.
+    sims_all = query @ keys.T if batch == 1 else (keys @ query.T).T
     if valid is not None:
         sims_all = sims_all.masked_fill(~valid.to(torch.bool), float("-inf"))
     k_eff = min(k, n)

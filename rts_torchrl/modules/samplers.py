@@ -33,15 +33,17 @@ __all__ = [
 
 
 def _masked_update(x: Tensor, active: Tensor, cond: TensorDictBase, fn) -> Tensor:
-    """Applies ``fn(x_sub, cond_sub, idx) -> x_sub_new`` to the active rows only."""
-    if bool(active.all()):
-        return fn(x, cond, None)
-    idx = active.nonzero().squeeze(-1)
-    if idx.numel() == 0:
+    """``fn(x, cond) -> x_new`` applied where ``active``; other rows keep ``x``.
+
+    The step is evaluated on the whole batch, so every row sees the same arithmetic as in
+    an all-active batch (a row without a prior matches the base sampler bit for bit).
+    """
+    if not bool(active.any()):
         return x
-    out = x.clone()
-    out[idx] = fn(x[idx], cond[idx], idx)
-    return out
+    new = fn(x, cond)
+    if bool(active.all()):
+        return new
+    return torch.where(active.reshape(-1, *([1] * (x.ndim - 1))), new, x)
 
 
 class Sampler:
@@ -98,11 +100,9 @@ class FlowEulerSampler(Sampler):
             dt = t.clamp(max=base_dt)
             active = steps > k
 
-            def step(x_sub, cond_sub, idx, t=t, dt=dt):
-                t_sub = t if idx is None else t[idx]
-                dt_sub = dt if idx is None else dt[idx]
-                v = policy.velocity(x_sub, t_sub, cond_sub)
-                return x_sub - dt_sub.reshape(-1, *([1] * (x_sub.ndim - 1))) * v
+            def step(x_sub, cond_sub, t=t, dt=dt):
+                v = policy.velocity(x_sub, t, cond_sub)
+                return x_sub - dt.reshape(-1, *([1] * (x_sub.ndim - 1))) * v
 
             x = _masked_update(x, active, cond, step)
         return x
@@ -164,7 +164,7 @@ class DDPMSampler(Sampler):
             active = n0 >= n
             a_n, b_n, ab_n = (float(v[n]) for v in (alphas, betas, abar))
 
-            def step(x_sub, cond_sub, idx, n=n, a_n=a_n, b_n=b_n, ab_n=ab_n):
+            def step(x_sub, cond_sub, n=n, a_n=a_n, b_n=b_n, ab_n=ab_n):
                 steps = torch.full((x_sub.shape[0],), n, dtype=torch.long, device=x_sub.device)
                 eps = policy.denoise(x_sub, steps, cond_sub)
                 out = (x_sub - (b_n / math.sqrt(1.0 - ab_n)) * eps) / math.sqrt(a_n)
@@ -240,7 +240,7 @@ class DDIMSampler(Sampler):
             ab_prev = float(abar[grid[i - 1]]) if i > 0 else 1.0
             n = int(grid[i])
 
-            def step(x_sub, cond_sub, idx, n=n, ab=ab, ab_prev=ab_prev):
+            def step(x_sub, cond_sub, n=n, ab=ab, ab_prev=ab_prev):
                 steps = torch.full((x_sub.shape[0],), n, dtype=torch.long, device=x_sub.device)
                 eps = policy.denoise(x_sub, steps, cond_sub)
                 x0 = (x_sub - math.sqrt(1.0 - ab) * eps) / math.sqrt(ab)

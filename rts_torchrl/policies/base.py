@@ -81,7 +81,7 @@ def parameter_hash(module: nn.Module) -> str:
     """
     digest = hashlib.sha256()
     for name, tensor in list(module.named_parameters()) + list(module.named_buffers()):
-        t = tensor.detach().cpu().contiguous()
+        t = tensor.detach().cpu().contiguous().reshape(-1)
         digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
         digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return digest.hexdigest()

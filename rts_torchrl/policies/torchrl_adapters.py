@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
@@ -37,6 +39,10 @@ class FlowMatchingPolicyAdapter(GenerativePolicy):
         chunk_size (int): ``H``.
         action_dim (int): ``A``.
 
+    Keyword Args:
+        token_fn (callable, optional): maps the ``[B, O]`` observation to the ``[B, F]``
+            features used as the retrieval token. Defaults to the observation itself.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -50,8 +56,16 @@ class FlowMatchingPolicyAdapter(GenerativePolicy):
 
     kind = "flow"
 
-    def __init__(self, actor: FlowMatchingPolicy, chunk_size: int, action_dim: int) -> None:
+    def __init__(
+        self,
+        actor: FlowMatchingPolicy,
+        chunk_size: int,
+        action_dim: int,
+        *,
+        token_fn: Callable[[Tensor], Tensor] | None = None,
+    ) -> None:
         super().__init__()
+        self.token_fn = token_fn
         model = actor.module
         _check_flat(type(self).__name__, model.action_dim, chunk_size, action_dim)
         self.actor = freeze(actor)
@@ -62,8 +76,9 @@ class FlowMatchingPolicyAdapter(GenerativePolicy):
 
     def encode(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key)
+        feats = obs if self.token_fn is None else self.token_fn(obs)
         return TensorDict(
-            {"observation": obs, "tokens": obs[:, None, None, None, :]},
+            {"observation": obs, "tokens": feats[:, None, None, None, :]},
             batch_size=obs.shape[:1],
         )
 

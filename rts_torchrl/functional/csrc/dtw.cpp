@@ -4,7 +4,7 @@
 // is sequential along a row, so interleaving independent pairs is what lets the
 // compiler vectorise it. The local cost ||a_i - b_j||^2 is computed on the fly one
 // row at a time; memory stays O(W * LANES) per thread. Groups of pairs are spread
-// over threads with at::parallel_for.
+// over threads with at::parallel_for when there are many of them.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -15,6 +15,10 @@
 namespace {
 
 constexpr int64_t LANES = 8;
+// Groups of LANES pairs per thread task: small problems (one decision's K <= 20 candidates,
+// at most 24 groups) stay on the calling thread, which is faster than waking the pool and
+// does not stall when another process holds the cores.
+constexpr int64_t GRAIN = 32;
 
 template <typename scalar_t>
 void dtw_group(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t first,
@@ -66,7 +70,7 @@ template <typename scalar_t>
 void dtw_pairs_impl(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t pairs,
                     int64_t rows, int64_t cols, int64_t dims) {
   const int64_t groups = (pairs + LANES - 1) / LANES;
-  at::parallel_for(0, groups, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, groups, GRAIN, [&](int64_t begin, int64_t end) {
     std::vector<scalar_t> at_(rows * dims * LANES), bt(cols * dims * LANES), cost(cols * LANES),
         prev(cols * LANES), cur(cols * LANES);
     for (int64_t g = begin; g < end; ++g) {

@@ -1,0 +1,181 @@
+"""Decision overhead of Retrieve-then-Steer against the base sampler of the same policy.
+
+Measured per decision (batch 1), interleaved in one run on the reference policy
+(:class:`rts_torchrl.policies.ReferenceVLA`, 3 cameras at 96x128, chunk 50 x 14, 10 Euler
+steps, random weights: timing does not depend on the weights):
+
+- ``base``: ``policy.encode`` + the base Euler sampler from pure noise (what the frozen
+  policy does alone);
+- ``prior-guided sampler``: ``policy.encode`` + the prior-guided sampler started from a
+  ready prior at the t0 the full pipeline chose ("Ours w/o retrieval" in the paper);
+- ``full RtS``: :class:`RetrieveThenSteerPolicy` (key, retrieval over ``--entries``
+  memory entries, DTW filter, aggregation, adaptive t0, prior-guided sampling).
+
+The memory holds ``--entries`` entries from ``--episodes`` synthetic episodes whose keys are
+noisy copies of the query's key (so retrieval finds similar entries and builds priors) and
+whose chunks are smooth random trajectories; the similarity gate and scale come from
+:func:`rts_torchrl.memory.calibrate_similarity` on that memory, as in the shipped configs.
+
+Run: ``python benchmarks/bench_decision.py`` (targets: full <= 1.05x, sampler alone < 1.0x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
+
+from rts_torchrl.memory import SuccessMemory, calibrate_similarity  # noqa: E402
+from rts_torchrl.modules import (  # noqa: E402
+    ActionLayout,
+    AdaptiveGuidance,
+    FlowEulerSampler,
+    PriorGuidedFlowSampler,
+    RetrieveThenSteerPolicy,
+)
+from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig  # noqa: E402
+
+CAMERAS = ("top", "left_wrist", "right_wrist")
+
+
+def observation(gen: torch.Generator, cfg: ReferenceVLAConfig) -> TensorDict:
+    h, w = cfg.image_size
+    td = TensorDict(
+        {
+            ("observation", "image", c): torch.randint(
+                0, 255, (1, 3, h, w), generator=gen, dtype=torch.uint8
+            )
+            for c in cfg.cameras
+        },
+        batch_size=[1],
+    )
+    td["observation", "state"] = torch.randn(1, cfg.state_dim, generator=gen)
+    return td
+
+
+def fill_memory(
+    memory: SuccessMemory,
+    query_key: torch.Tensor,
+    episodes: int,
+    entries: int,
+    gen: torch.Generator,
+) -> None:
+    per = entries // episodes
+    horizon, adim = memory.horizon, memory.action_dim
+    base_traj = torch.cumsum(torch.randn(horizon, adim, generator=gen) * 0.05, 0)
+    for ep in range(episodes):
+        noise = torch.rand(per, 1, generator=gen) * 0.6
+        keys = (
+            query_key
+            + noise * torch.randn(per, query_key.shape[-1], generator=gen) * query_key.abs().mean()
+        )
+        drift = torch.cumsum(torch.randn(per, horizon, adim, generator=gen) * 0.01, 1)
+        memory.extend(keys, base_traj + drift, episode=ep, step=torch.arange(per))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--entries", type=int, default=5000)
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=60)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
+    args = parser.parse_args()
+
+    torch.manual_seed(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    cfg = ReferenceVLAConfig(cameras=CAMERAS)
+    policy = ReferenceVLA(cfg)
+    obs = observation(gen, cfg)
+    # The key dimension follows from the token grid: views * ceil(h/2) * ceil(w/2) * C.
+    gh, gw = cfg.token_grid
+    key_dim = len(CAMERAS) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
+    memory = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
+    probe = RetrieveThenSteerPolicy(policy, memory, sampler="flow_euler")
+    query_key = probe(obs.clone())["rts", "key"][0]
+    fill_memory(memory, query_key, args.episodes, args.entries, gen)
+    cal = calibrate_similarity(memory, k=10, seed=args.seed)
+    layout = ActionLayout(cfg.action_dim, grippers=[6, 13])
+    rts = RetrieveThenSteerPolicy(
+        policy,
+        memory,
+        layout=layout,
+        k=10,
+        gamma_sim=cal.gamma_sim,
+        guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
+    )
+    noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=gen)
+    ready = rts(obs.clone().set(("rts", "noise"), noise))
+    prior = policy.normalize(ready["rts", "prior"])
+    t0, has = ready["rts", "t0"], ready["rts", "has_prior"]
+    base_sampler, guided = FlowEulerSampler(), PriorGuidedFlowSampler()
+
+    @torch.no_grad()
+    def run_base():
+        cond = policy.encode(obs)
+        return base_sampler(policy, cond, noise)
+
+    @torch.no_grad()
+    def run_guided():
+        cond = policy.encode(obs)
+        return guided(policy, cond, noise, prior=prior, t0=t0, has_prior=has)
+
+    def run_full():
+        return rts(obs.clone().set(("rts", "noise"), noise))
+
+    timings = timeit_interleaved(
+        {"base": run_base, "prior-guided sampler": run_guided, "full RtS": run_full},
+        repeats=args.repeats,
+        warmup=5,
+        rounds=10,
+    )
+    steps = int(torch.ceil(t0 * cfg.num_steps - 1e-6).clamp(1, cfg.num_steps))
+    base_ms = timings["base"].median
+    headers = ["path", "median ms", "IQR ms", "ratio vs base"]
+    rows = [
+        [k, f"{v.median:.2f}", f"{v.iqr:.2f}", f"{v.median / base_ms:.3f}x"]
+        for k, v in timings.items()
+    ]
+    print(format_table(headers, rows))
+    ratio_full = timings["full RtS"].median / base_ms
+    ratio_guided = timings["prior-guided sampler"].median / base_ms
+    detail = (
+        f"memory: {len(memory)} entries, key dim {key_dim}; kept candidates "
+        f"{int(ready['rts', 'cand_mask'].sum())}/10; t0 = {float(t0):.3f} "
+        f"({steps} of {cfg.num_steps} Euler steps); gamma_sim = {cal.gamma_sim:.5f}, "
+        f"s_scale = {cal.s_scale:.2e} (calibrated)"
+    )
+    print(detail)
+    ok = ratio_full <= 1.05 and ratio_guided < 1.0
+    print(f"targets (full <= 1.05x, sampler alone < 1.0x): {'met' if ok else 'NOT met'}")
+    if not args.no_write:
+        md = "\n".join(
+            [
+                f"Command: `{command_line()}` (seed {args.seed}, {args.repeats} timed calls per path, "
+                "interleaved in 10 rounds).",
+                "",
+                f"Machine: {machine_info()}",
+                "",
+                format_table(headers, rows, markdown=True),
+                "",
+                detail + ".",
+                "",
+                "Policy: `ReferenceVLA` (3 cameras 96x128, chunk 50 x 14, 10 Euler steps, 2-layer "
+                "d=128 action expert, random weights), batch 1. Paper (pi0.5 on LIBERO): sampler "
+                "alone 0.95x, full 1.10x. Targets here: full <= 1.05x, sampler alone < 1.0x: "
+                f"**{'met' if ok else 'not met'}**.",
+            ]
+        )
+        write_section("Decision overhead", md)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,2 @@
+# Registry name of the sampler; see rts_torchrl.modules.samplers.SAMPLERS.
+name: prior_guided_ddim

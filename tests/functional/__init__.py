@@ -1,0 +1,1 @@
+"""Unit tests of rts_torchrl.functional: values checked against the paper's equations."""

@@ -1,0 +1,294 @@
+"""so3_exp / so3_log / so3_weighted_mean (App. "Component-Aware Aggregation").
+
+References: rotation matrices about x, y and z written out by hand, torch's matrix
+exponential of the skew matrix, the Karcher first-order condition, and scipy's
+Rotation (a sanity check only, for a small spread).
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from rts_torchrl.functional import so3_exp, so3_log, so3_weighted_mean
+
+F64 = torch.float64
+
+
+def rot_x(t):
+    c, s = math.cos(t), math.sin(t)
+    return torch.tensor([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=F64)
+
+
+def rot_y(t):
+    c, s = math.cos(t), math.sin(t)
+    return torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=F64)
+
+
+def rot_z(t):
+    c, s = math.cos(t), math.sin(t)
+    return torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=F64)
+
+
+AXES = [(0, rot_x), (1, rot_y), (2, rot_z)]
+ANGLES = [0.0, 1e-12, 1e-7, 1e-4, 0.3, -0.7, math.pi / 2, 2.5, math.pi - 1e-4, math.pi - 1e-9]
+
+
+def skew(w):
+    x, y, z = w.tolist()
+    return torch.tensor([[0, -z, y], [z, 0, -x], [-y, x, 0]], dtype=w.dtype)
+
+
+def random_rotvecs(n, max_angle, seed, dtype=F64):
+    gen = torch.Generator().manual_seed(seed)
+    axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=gen, dtype=dtype), dim=-1)
+    return axis * torch.rand(n, 1, generator=gen, dtype=dtype) * max_angle
+
+
+def karcher_residual(mean, rotvecs, weights):
+    """sum_i w_i Log(R^T R_i) / sum_i w_i: zero at a critical point of the objective."""
+    rel = so3_log(so3_exp(mean).unsqueeze(-3).transpose(-1, -2) @ so3_exp(rotvecs))
+    return (weights.unsqueeze(-1) * rel).sum(-2) / weights.sum(-1, keepdim=True)
+
+
+def assert_same_rotation(w1, w2, atol):
+    torch.testing.assert_close(so3_exp(w1), so3_exp(w2), rtol=0, atol=atol)
+
+
+class TestExpLog:
+    @pytest.mark.parametrize("angle", ANGLES + [math.pi, -math.pi / 3])
+    @pytest.mark.parametrize(("axis", "hand"), AXES)
+    def test_exp_matches_hand_matrices(self, axis, hand, angle):
+        w = torch.zeros(3, dtype=F64)
+        w[axis] = angle
+        torch.testing.assert_close(so3_exp(w), hand(angle), rtol=0, atol=1e-15)
+
+    @pytest.mark.parametrize("angle", ANGLES)
+    @pytest.mark.parametrize(("axis", "hand"), AXES)
+    def test_log_of_hand_matrices(self, axis, hand, angle):
+        expected = torch.zeros(3, dtype=F64)
+        expected[axis] = angle
+        torch.testing.assert_close(so3_log(hand(angle)), expected, rtol=0, atol=1e-12)
+
+    @pytest.mark.parametrize(("axis", "hand"), AXES)
+    def test_log_at_pi(self, axis, hand):
+        w = so3_log(hand(math.pi))
+        assert w.norm().item() == pytest.approx(math.pi, abs=1e-12)
+        assert abs(w[axis].item()) == pytest.approx(math.pi, abs=1e-12)  # +pi or -pi: same rotation
+        torch.testing.assert_close(so3_exp(w), hand(math.pi), rtol=0, atol=1e-12)
+
+    def test_exp_matches_matrix_exponential(self):
+        w = random_rotvecs(50, 3.0, seed=0) * 2.0  # angles up to 6 rad
+        expected = torch.stack([torch.linalg.matrix_exp(skew(v)) for v in w])
+        torch.testing.assert_close(so3_exp(w), expected, rtol=0, atol=1e-12)
+
+    def test_compositions_of_hand_rotations(self):
+        r = rot_z(0.4) @ rot_y(-1.1) @ rot_x(2.0)
+        torch.testing.assert_close(so3_exp(so3_log(r)), r, rtol=0, atol=1e-12)
+        w = so3_log(r)
+        assert 0 <= w.norm().item() <= math.pi
+
+    @pytest.mark.parametrize(
+        ("low", "high"), [(0.0, math.pi - 1e-3), (1e-10, 1e-5), (math.pi - 1e-4, math.pi - 1e-10)]
+    )
+    def test_round_trip_float64(self, low, high):
+        gen = torch.Generator().manual_seed(1)
+        axis = torch.nn.functional.normalize(torch.randn(500, 3, generator=gen, dtype=F64), dim=-1)
+        angle = low + (high - low) * torch.rand(500, 1, generator=gen, dtype=F64)
+        w = axis * angle
+        torch.testing.assert_close(so3_log(so3_exp(w)), w, rtol=0, atol=1e-11)
+
+    def test_round_trip_matrices_any_angle(self):
+        mats = torch.from_numpy(Rotation.random(300, random_state=2).as_matrix())
+        logs = so3_log(mats)
+        assert (logs.norm(dim=-1) <= math.pi + 1e-12).all()
+        torch.testing.assert_close(so3_exp(logs), mats, rtol=0, atol=1e-12)
+
+    def test_large_rotvec_wraps(self):
+        # an angle of 2*pi - 0.5 about z is the rotation by -0.5 about z
+        w = torch.tensor([0.0, 0.0, 2 * math.pi - 0.5], dtype=F64)
+        torch.testing.assert_close(so3_log(so3_exp(w)), torch.tensor([0, 0, -0.5], dtype=F64))
+
+    def test_orthogonal_with_unit_determinant(self):
+        r = so3_exp(random_rotvecs(200, 10.0, seed=3))
+        eye = torch.eye(3, dtype=F64).expand_as(r)
+        torch.testing.assert_close(r.transpose(-1, -2) @ r, eye, rtol=0, atol=1e-13)
+        torch.testing.assert_close(
+            torch.linalg.det(r), torch.ones(200, dtype=F64), rtol=0, atol=1e-13
+        )
+
+    def test_batch_dims(self):
+        w = random_rotvecs(24, 3.0, seed=4).reshape(2, 3, 4, 3)
+        r = so3_exp(w)
+        assert r.shape == (2, 3, 4, 3, 3)
+        torch.testing.assert_close(r.reshape(24, 3, 3), so3_exp(w.reshape(24, 3)))
+        assert so3_log(r).shape == (2, 3, 4, 3)
+        torch.testing.assert_close(so3_log(r), w, rtol=0, atol=1e-11)
+
+    def test_float32_round_trip(self):
+        w = random_rotvecs(300, math.pi - 1e-2, seed=5, dtype=torch.float32)
+        r = so3_exp(w)
+        assert r.dtype == torch.float32
+        torch.testing.assert_close(r.double(), so3_exp(w.double()), rtol=0, atol=1e-6)
+        torch.testing.assert_close(so3_log(r), w, rtol=0, atol=1e-4)
+
+    def test_log_rejects_non_3x3(self):
+        with pytest.raises(ValueError):
+            so3_log(torch.zeros(2, 3, 4))
+
+    def test_dtype_and_device(self, dtype, device):
+        w = random_rotvecs(5, 3.0, seed=6).to(device, dtype)
+        r = so3_exp(w)
+        assert r.dtype == dtype and r.device == device
+        out = so3_log(r)
+        assert out.dtype == dtype and out.device == device
+        torch.testing.assert_close(out.cpu().double(), w.cpu().double(), rtol=0, atol=1e-4)
+
+
+class TestWeightedMean:
+    def test_docstring_value(self):
+        z = torch.tensor([[0.0, 0.0, 0.2], [0.0, 0.0, 0.6]], dtype=F64)
+        out = so3_weighted_mean(z, torch.tensor([1.0, 1.0], dtype=F64))
+        torch.testing.assert_close(out, torch.tensor([0.0, 0.0, 0.4], dtype=F64))
+
+    @pytest.mark.parametrize("axis", [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (1.0, 2.0, -2.0)])
+    def test_common_axis_is_weighted_mean_of_angles(self, axis):
+        n = torch.nn.functional.normalize(torch.tensor(axis, dtype=F64), dim=0)
+        angles = torch.tensor([0.1, 0.5, -0.3, 1.2, 0.8], dtype=F64)
+        weights = torch.tensor([1.0, 2.0, 0.5, 3.0, 0.25], dtype=F64)
+        out = so3_weighted_mean(angles[:, None] * n, weights)
+        expected = float((weights * angles).sum() / weights.sum())
+        torch.testing.assert_close(out, expected * n, rtol=0, atol=1e-9)
+
+    def test_common_axis_near_pi(self):
+        # angles straddling +-pi about x: on the circle their mean is pi itself
+        angles = torch.tensor([math.pi - 0.2, -(math.pi - 0.2)], dtype=F64)
+        out = so3_weighted_mean(
+            angles[:, None] * torch.tensor([1.0, 0, 0], dtype=F64), torch.ones(2, dtype=F64)
+        )
+        assert_same_rotation(out, torch.tensor([math.pi, 0, 0], dtype=F64), atol=1e-9)
+
+    @pytest.mark.parametrize("seed", range(4))
+    def test_karcher_first_order_condition(self, seed):
+        gen = torch.Generator().manual_seed(seed)
+        center = random_rotvecs(6, 2.5, seed=seed + 10)  # 6 batch elements
+        spread = 0.4 * torch.randn(6, 9, 3, generator=gen, dtype=F64)
+        rotvecs = so3_log(so3_exp(center).unsqueeze(-3) @ so3_exp(spread))  # clustered around each
+        weights = torch.rand(6, 9, generator=gen, dtype=F64) + 0.05
+        out = so3_weighted_mean(rotvecs, weights)
+        assert out.shape == (6, 3)
+        residual = karcher_residual(out, rotvecs, weights)
+        assert residual.norm(dim=-1).max().item() < 1e-6
+        # and it is a minimum: the objective does not drop at nearby rotations
+        rel = so3_log(so3_exp(out).unsqueeze(-3).transpose(-1, -2) @ so3_exp(rotvecs))
+        best = (weights * rel.pow(2).sum(-1)).sum(-1)
+        for probe in 1e-3 * torch.randn(5, 6, 3, generator=gen, dtype=F64):
+            moved = so3_exp(out) @ so3_exp(probe)
+            rel = so3_log(moved.unsqueeze(-3).transpose(-1, -2) @ so3_exp(rotvecs))
+            assert ((weights * rel.pow(2).sum(-1)).sum(-1) >= best - 1e-12).all()
+
+    def test_batched_equals_per_element(self):
+        rotvecs = random_rotvecs(40, 0.8, seed=20).reshape(2, 4, 5, 3)
+        weights = torch.rand(2, 4, 5, generator=torch.Generator().manual_seed(0), dtype=F64)
+        out = so3_weighted_mean(rotvecs, weights)
+        assert out.shape == (2, 4, 3)
+        for i in range(2):
+            for j in range(4):
+                # iterations stop on the batch's slowest element: agree to the tolerance
+                torch.testing.assert_close(
+                    out[i, j], so3_weighted_mean(rotvecs[i, j], weights[i, j]), rtol=0, atol=1e-6
+                )
+
+    def test_small_spread_agrees_with_scipy(self):
+        center = torch.tensor([0.4, -1.0, 0.7], dtype=F64)
+        spread = 0.05 * torch.randn(8, 3, generator=torch.Generator().manual_seed(3), dtype=F64)
+        rotvecs = so3_log(so3_exp(center) @ so3_exp(spread))
+        weights = torch.rand(8, generator=torch.Generator().manual_seed(4), dtype=F64)
+        out = so3_weighted_mean(rotvecs, weights)
+        # scipy's mean is the chordal (quaternion) mean: close to the geodesic one here
+        ref = Rotation.from_rotvec(rotvecs.numpy()).mean(weights=weights.numpy()).as_rotvec()
+        np.testing.assert_allclose(out.numpy(), ref, atol=1e-4)
+
+    def test_all_zero_weights_give_identity(self):
+        out = so3_weighted_mean(random_rotvecs(4, 2.0, seed=7), torch.zeros(4, dtype=F64))
+        assert torch.equal(out, torch.zeros(3, dtype=F64))
+
+    def test_single_candidate(self):
+        w = torch.tensor([[0.3, -2.0, 1.0]], dtype=F64)
+        torch.testing.assert_close(so3_weighted_mean(w, torch.tensor([0.2], dtype=F64)), w[0])
+
+    def test_shape_mismatch_raises(self):
+        with pytest.raises(ValueError):
+            so3_weighted_mean(torch.zeros(4, 3), torch.ones(3))
+        with pytest.raises(ValueError):
+            so3_weighted_mean(torch.zeros(4, 4), torch.ones(4))
+
+    def test_dtype_and_device(self, dtype, device):
+        rotvecs = random_rotvecs(6, 0.5, seed=8)
+        weights = torch.rand(6, generator=torch.Generator().manual_seed(1), dtype=F64)
+        out = so3_weighted_mean(rotvecs.to(device, dtype), weights.to(device, dtype))
+        assert out.dtype == dtype and out.device == device
+        torch.testing.assert_close(
+            out.cpu().double(), so3_weighted_mean(rotvecs, weights), rtol=0, atol=1e-5
+        )
+
+
+rotvec = st.tuples(*[st.floats(-1.0, 1.0) for _ in range(3)]).filter(
+    lambda v: sum(x * x for x in v) > 1e-6
+)
+angle = st.floats(0.0, 3.0)
+
+
+def to_rotvec(direction, theta):
+    v = torch.tensor(direction, dtype=F64)
+    return v / v.norm() * theta
+
+
+class TestWeightedMeanProperties:
+    @settings(max_examples=50, deadline=None)
+    @given(rotvec, angle, st.lists(st.floats(0.01, 10.0), min_size=1, max_size=8))
+    def test_identical_rotations(self, direction, theta, weights):
+        w = to_rotvec(direction, theta)
+        out = so3_weighted_mean(w.expand(len(weights), 3), torch.tensor(weights, dtype=F64))
+        assert_same_rotation(out, w, atol=1e-9)
+
+    @settings(max_examples=50, deadline=None)
+    @given(
+        rotvec,
+        angle,
+        st.lists(
+            st.tuples(rotvec, st.floats(0.0, 0.6), st.floats(0.01, 10.0)), min_size=1, max_size=6
+        ),
+    )
+    def test_weight_scaling_invariance(self, direction, theta, cands):
+        center = so3_exp(to_rotvec(direction, theta))
+        offsets = torch.stack([to_rotvec(d, t) for d, t, _ in cands])
+        rotvecs = so3_log(center @ so3_exp(offsets))
+        weights = torch.tensor([w for _, _, w in cands], dtype=F64)
+        a = so3_weighted_mean(rotvecs, weights)
+        b = so3_weighted_mean(rotvecs, 3.7 * weights)
+        assert_same_rotation(a, b, atol=1e-6)
+
+    @settings(max_examples=50, deadline=None)
+    @given(
+        st.lists(
+            st.tuples(rotvec, st.floats(0.0, 0.6), st.floats(0.01, 10.0)), min_size=1, max_size=5
+        ),
+        st.lists(st.tuples(rotvec, angle), min_size=1, max_size=4),
+    )
+    def test_zero_weight_candidates_ignored(self, kept, ignored):
+        center = so3_exp(torch.tensor([0.3, -0.8, 1.1], dtype=F64))
+        rotvecs = so3_log(center @ so3_exp(torch.stack([to_rotvec(d, t) for d, t, _ in kept])))
+        weights = torch.tensor([w for _, _, w in kept], dtype=F64)
+        extra = torch.stack([to_rotvec(d, t) for d, t in ignored])  # anywhere on SO(3)
+        ref = so3_weighted_mean(rotvecs, weights)
+        # zero-weight rows first and last: neither their place nor their value matters
+        both = torch.cat([extra, rotvecs, extra])
+        both_w = torch.cat(
+            [torch.zeros(len(extra), dtype=F64), weights, torch.zeros(len(extra), dtype=F64)]
+        )
+        assert_same_rotation(so3_weighted_mean(both, both_w), ref, atol=1e-9)
