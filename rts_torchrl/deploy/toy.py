@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict
 from torchrl.collectors import paired_comparison
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import FlowMatchingPolicy
