@@ -1,0 +1,363 @@
+"""Bimanual ALOHA tasks as TorchRL environments, on gym-aloha's MJCF models and task logic.
+
+The stock gym-aloha env renders three 480x640 frames on every step. This one drives the
+same dm_control physics and gym-aloha task classes directly: it renders only the requested
+cameras, at a low resolution, with shadows and reflections off, and only when an
+observation is returned. With ``actions_per_step = n`` one TorchRL step executes ``n``
+control steps (a chunk slice, like TorchRL's ``MultiAction``) and renders once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from rts_torchrl.envs._mujoco import require_aloha
+from rts_torchrl.envs.shifts import DeploymentShift, parse_shifts
+
+__all__ = ["AlohaBimanualEnv", "TASKS", "CAMERAS", "INSTRUCTIONS"]
+
+TASKS = ("transfer_cube", "insertion")
+CAMERAS = ("top", "left_wrist", "right_wrist", "angle", "front_close")
+INSTRUCTIONS = {
+    "transfer_cube": "pick up the red cube with the right arm and hand it over to the left arm",
+    "insertion": "pick up the peg and the socket and insert the peg into the socket",
+}
+# Object sampling ranges of gym-aloha's tasks (x, y, z boxes).
+_LAYOUT = {
+    "transfer_cube": {"red_box_joint": ([0.0, 0.4, 0.05], [0.2, 0.6, 0.05])},
+    "insertion": {
+        "red_peg_joint": ([0.1, 0.4, 0.05], [0.2, 0.6, 0.05]),
+        "blue_socket_joint": ([-0.2, 0.4, 0.05], [-0.1, 0.6, 0.05]),
+    },
+}
+_EE_LOW = np.array([-0.6, 0.0, 0.0, -np.pi, -np.pi, -np.pi, 0.0], dtype=np.float32)
+_EE_HIGH = np.array([0.6, 1.0, 0.7, np.pi, np.pi, np.pi, 1.0], dtype=np.float32)
+_MAX_STAGE = 4
+
+
+def rotvec_to_quat(rotvec: np.ndarray) -> np.ndarray:
+    """Axis-angle ``[3]`` to a unit quaternion ``(w, x, y, z)``."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    axis = rotvec / angle
+    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+
+
+def quat_to_rotvec(quat: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(w, x, y, z)`` to axis-angle ``[3]`` with angle in ``[0, pi]``."""
+    q = np.asarray(quat, float) / np.linalg.norm(quat)
+    if q[0] < 0:
+        q = -q
+    s = np.linalg.norm(q[1:])
+    if s < 1e-12:
+        return 2.0 * q[1:]
+    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+class AlohaBimanualEnv(EnvBase):
+    """ALOHA bimanual transfer-cube / peg-insertion task as a TorchRL env.
+
+    Observations follow TorchRL's VLA schema: ``("observation", "image", <camera>)``
+    uint8 ``[3, H, W]`` per requested camera, ``("observation", "state")`` the 14 joint
+    positions (6 joints + normalised gripper per arm), ``"language_instruction"``, plus
+    ``success`` (bool), ``stage`` (the task's 0..4 reward) and, for scripted
+    demonstrators, ``("observation", "env_state")`` (object poses). The reward is the stage.
+
+    Actions (14-D): ``joint`` mode, 6 joint targets + gripper (0 closed .. 1 open) per arm
+    (left first); ``ee`` mode, per arm the mocap position (3), an axis-angle orientation
+    (3) and the gripper. Actions outside the bounds of the action spec are **clipped** to
+    them; a NaN/Inf or wrongly shaped action raises a ``ValueError`` and leaves the env
+    usable.
+
+    Args:
+        task (str): ``"transfer_cube"`` or ``"insertion"``.
+
+    Keyword Args:
+        action_mode (str, optional): ``"joint"`` or ``"ee"``. Defaults to ``"joint"``.
+        cameras (sequence of str, optional): cameras to render (any of :data:`CAMERAS`,
+            possibly none). Defaults to ``("top",)``.
+        image_size (tuple, optional): ``(H, W)``. Defaults to ``(96, 128)``.
+        max_steps (int, optional): control steps before truncation. Defaults to ``400``.
+        actions_per_step (int, optional): control steps per TorchRL step; the action then
+            has shape ``[n, 14]`` and frames are rendered once per step. Defaults to ``1``.
+        terminate_on_success (bool, optional): end the episode at stage 4. Defaults to ``True``.
+        shift: deployment shifts (see :func:`~rts_torchrl.envs.shifts.parse_shifts`).
+        seed (int, optional): seed of the object layouts.
+
+    Examples:
+        >>> env = AlohaBimanualEnv("transfer_cube", cameras=("top",), seed=0)
+        >>> td = env.reset()
+        >>> td["observation", "image", "top"].shape, td["observation", "state"].shape
+        (torch.Size([3, 96, 128]), torch.Size([14]))
+        >>> td["action"] = env.action_spec.zero()
+        >>> env.step(td)["next", "stage"]
+        tensor([0])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        task: str = "transfer_cube",
+        *,
+        action_mode: Literal["joint", "ee"] = "joint",
+        cameras: Sequence[str] = ("top",),
+        image_size: tuple[int, int] = (96, 128),
+        max_steps: int = 400,
+        actions_per_step: int = 1,
+        terminate_on_success: bool = True,
+        shift=None,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if task not in TASKS:
+            raise ValueError(f"AlohaBimanualEnv: unknown task {task!r}; valid tasks are {list(TASKS)}.")
+        if action_mode not in ("joint", "ee"):
+            raise ValueError(f"AlohaBimanualEnv: action_mode must be 'joint' or 'ee', got {action_mode!r}.")
+        bad = [c for c in cameras if c not in CAMERAS]
+        if bad:
+            raise ValueError(f"AlohaBimanualEnv: unknown cameras {bad}; valid cameras are {list(CAMERAS)}.")
+        if max_steps < 1 or actions_per_step < 1:
+            raise ValueError("AlohaBimanualEnv: max_steps and actions_per_step must be >= 1.")
+        if len(image_size) != 2 or min(image_size) < 8:
+            raise ValueError(f"AlohaBimanualEnv: image_size must be (H, W) >= 8, got {image_size!r}.")
+        super().__init__(device=device, batch_size=torch.Size([]))
+        require_aloha()
+        self.task_name = task
+        self.action_mode = action_mode
+        self.cameras = tuple(cameras)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.max_steps = int(max_steps)
+        self.actions_per_step = int(actions_per_step)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.shifts: tuple[DeploymentShift, ...] = parse_shifts(shift)
+        self.instruction = INSTRUCTIONS[task]
+        self._build_physics()
+        self._make_specs()
+        self._rng = np.random.RandomState(seed)
+        self._step_count = 0
+
+    # ----------------------------------------------------------------- set-up
+    def _build_physics(self) -> None:
+        from dm_control import mujoco
+        from gym_aloha.constants import ASSETS_DIR, DT
+        from gym_aloha.tasks import sim, sim_end_effector
+
+        prefix = "bimanual_viperx_end_effector_" if self.action_mode == "ee" else "bimanual_viperx_"
+        physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / f"{prefix}{self.task_name}.xml"))
+        if self.action_mode == "ee":
+            cls = {"transfer_cube": sim_end_effector.TransferCubeEndEffectorTask,
+                   "insertion": sim_end_effector.InsertionEndEffectorTask}[self.task_name]
+        else:
+            cls = {"transfer_cube": sim.TransferCubeTask, "insertion": sim.InsertionTask}[self.task_name]
+        self._sim_module = sim
+        self._task = cls(random=np.random.RandomState(0))
+        self._physics = physics
+        self._n_sub_steps = int(round(DT / physics.timestep()))
+        model = physics.model
+        # Shadows and reflections off: about 4x cheaper frames on software EGL.
+        model.light_castshadow[:] = 0
+        model.mat_reflectance[:] = 0
+        self._apply_model_shifts()
+        self._cams = {}
+        self._bias = np.zeros(14)
+        for s in self.shifts:
+            if s.name == "actuation_bias":
+                if self.action_mode == "joint":
+                    arm = s.bias(12)
+                    self._bias = np.concatenate([arm[:6], [0.0], arm[6:], [0.0]])
+                else:
+                    pos = s.bias(6)
+                    self._bias = np.concatenate([pos[:3], np.zeros(4), pos[3:], np.zeros(4)])
+        self._layout = {}
+        for joint, (low, high) in _LAYOUT[self.task_name].items():
+            low, high = np.array(low), np.array(high)
+            for s in self.shifts:
+                if s.name == "layout":
+                    low, high = s.region(low, high)
+            self._layout[joint] = (low, high)
+
+    def _apply_model_shifts(self) -> None:
+        model = self._physics.model
+        for s in self.shifts:
+            if s.name == "camera":
+                cam = model.name2id("top", "camera")
+                translation, quat = s.camera_offset()
+                model.cam_pos[cam] += translation
+                model.cam_quat[cam] = _quat_mul(quat, model.cam_quat[cam])
+            elif s.name == "lighting":
+                model.light_diffuse[:] = np.clip(model.light_diffuse * s.light_scale(), 0, 1)
+                names = [model.id2name(i, "geom") for i in range(model.ngeom)]
+                ids = [i for i, n in enumerate(names) if n and (n == "table" or n.startswith(("red_", "blue_", "socket")))]
+                if ids:
+                    model.geom_rgba[ids] = s.colour_blend(model.geom_rgba[ids])
+
+    def _action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.action_mode == "ee":
+            return np.tile(_EE_LOW, 2), np.tile(_EE_HIGH, 2)
+        model = self._physics.model
+        lows, highs = [], []
+        for arm in ("left", "right"):
+            for joint in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate"):
+                lo, hi = model.jnt_range[model.name2id(f"vx300s_{arm}/{joint}", "joint")]
+                lows.append(lo)
+                highs.append(hi)
+            lows.append(0.0)
+            highs.append(1.0)
+        return np.array(lows, dtype=np.float32), np.array(highs, dtype=np.float32)
+
+    def _make_specs(self) -> None:
+        low, high = self._action_bounds()
+        self._low, self._high = low, high
+        n = self.actions_per_step
+        shape = (14,) if n == 1 else (n, 14)
+        low_t = torch.as_tensor(low).expand(shape).clone()
+        high_t = torch.as_tensor(high).expand(shape).clone()
+        self.action_spec = Bounded(low_t, high_t, shape=shape, device=self.device)
+        h, w = self.image_size
+        images = Composite(
+            {c: Bounded(0, 255, shape=(3, h, w), dtype=torch.uint8, device=self.device)
+             for c in self.cameras},
+            shape=(),
+        )
+        n_objects = len(_LAYOUT[self.task_name])
+        self.observation_spec = Composite(
+            observation=Composite(
+                image=images,
+                state=Unbounded(shape=(14,), device=self.device),
+                env_state=Unbounded(shape=(7 * n_objects,), device=self.device),
+                shape=(),
+            ),
+            language_instruction=NonTensor(shape=(), example_data=self.instruction, device=self.device),
+            success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            stage=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            shape=(),
+        )
+        self.reward_spec = Unbounded(shape=(1,), device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+        )
+
+    # ---------------------------------------------------------------- helpers
+    def _render(self) -> dict[str, torch.Tensor]:
+        from dm_control import mujoco
+
+        h, w = self.image_size
+        frames = {}
+        for cam in self.cameras:
+            if cam not in self._cams:
+                self._cams[cam] = mujoco.Camera(self._physics, height=h, width=w, camera_id=cam)
+            img = self._cams[cam].render()
+            frames[cam] = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+        return frames
+
+    def _object_state(self) -> np.ndarray:
+        qpos = self._physics.named.data.qpos
+        return np.concatenate([qpos[j] for j in _LAYOUT[self.task_name]])
+
+    def _observation(self, stage: int) -> TensorDict:
+        qpos = self._task.get_qpos(self._physics)
+        return TensorDict(
+            {
+                "observation": {
+                    "image": TensorDict(self._render(), batch_size=[]),
+                    "state": torch.as_tensor(qpos, dtype=torch.float32),
+                    "env_state": torch.as_tensor(self._object_state(), dtype=torch.float32),
+                },
+                "language_instruction": self.instruction,
+                "success": torch.tensor([stage >= _MAX_STAGE]),
+                "stage": torch.tensor([stage], dtype=torch.int64),
+            },
+            batch_size=[],
+            device=self.device,
+        )
+
+    def sample_layout(self) -> dict[str, np.ndarray]:
+        """Object poses for the next episode from the env's seeded stream (and layout shift)."""
+        poses = {}
+        for joint, (low, high) in self._layout.items():
+            pos = self._rng.uniform(low, high)
+            poses[joint] = np.concatenate([pos, [1.0, 0.0, 0.0, 0.0]])
+        return poses
+
+    def _to_task_action(self, action: np.ndarray) -> np.ndarray:
+        action = action + self._bias
+        if self.action_mode == "joint":
+            return action
+        out = []
+        for arm in (action[:7], action[7:]):
+            out.append(np.concatenate([arm[:3], rotvec_to_quat(arm[3:6]), arm[6:7]]))
+        return np.concatenate(out)
+
+    # ------------------------------------------------------------ EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        poses = self.sample_layout()
+        physics = self._physics
+        if self.action_mode == "joint":
+            self._sim_module.BOX_POSE[0] = np.concatenate(list(poses.values()))
+        physics.reset()
+        with physics.reset_context():
+            self._task.initialize_episode(physics)
+            for joint, pose in poses.items():
+                physics.named.data.qpos[joint] = pose
+        self._step_count = 0
+        out = self._observation(int(self._task.get_reward(physics)))
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _check_action(self, action: torch.Tensor) -> np.ndarray:
+        expected = tuple(self.action_spec.shape)
+        if tuple(action.shape) != expected:
+            raise ValueError(
+                f"AlohaBimanualEnv: action must have shape {expected}, got {tuple(action.shape)}."
+            )
+        arr = action.detach().cpu().double().numpy()
+        if not np.isfinite(arr).all():
+            raise ValueError("AlohaBimanualEnv: action contains NaN or Inf; the step was not taken.")
+        # Out-of-bounds actions are clipped to the action spec (documented behaviour).
+        return np.clip(arr, self._low, self._high).reshape(-1, 14)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = self._check_action(tensordict.get("action"))
+        physics = self._physics
+        best = 0
+        for action in actions:
+            self._task.before_step(self._to_task_action(action), physics)
+            physics.step(self._n_sub_steps)
+            self._step_count += 1
+            best = max(best, int(self._task.get_reward(physics)))
+            if (best >= _MAX_STAGE and self.terminate_on_success) or self._step_count >= self.max_steps:
+                break
+        terminated = best >= _MAX_STAGE and self.terminate_on_success
+        truncated = self._step_count >= self.max_steps and not terminated
+        out = self._observation(best)
+        out.set("reward", torch.tensor([float(best)]))
+        out.set("terminated", torch.tensor([terminated]))
+        out.set("truncated", torch.tensor([truncated]))
+        out.set("done", torch.tensor([terminated or truncated]))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.RandomState(seed)
