@@ -5,6 +5,8 @@ from rts_torchrl.envs._mujoco import ensure_headless_gl
 ensure_headless_gl()
 
 from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, TASKS, AlohaBimanualEnv  # noqa: E402
+from rts_torchrl.envs.demos import DemoDataset, record_demos  # noqa: E402
+from rts_torchrl.envs.fetch import ScriptedFetchPickAndPlace, make_fetch_env  # noqa: E402
 from rts_torchrl.envs.shifts import SHIFT_RANGES, DeploymentShift, parse_shifts  # noqa: E402
 
 __all__ = [
@@ -15,4 +17,8 @@ __all__ = [
     "DeploymentShift",
     "SHIFT_RANGES",
     "parse_shifts",
+    "record_demos",
+    "DemoDataset",
+    "make_fetch_env",
+    "ScriptedFetchPickAndPlace",
 ]

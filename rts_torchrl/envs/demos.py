@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, RoundRobinWriter
 
-__all__ = ["Demonstrator", "record_demos", "DemoDataset"]
+__all__ = ["Demonstrator", "record_demos", "DemoDataset", "as_policy"]
 
 _MANIFEST = "manifest.json"
 
@@ -36,6 +36,28 @@ class Demonstrator(Protocol):
     def reset(self, tensordict: TensorDictBase) -> None: ...
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase: ...
+
+
+class _ActionPolicy:
+    """Adapts a demonstrator returning an action tensor to a TorchRL policy (td -> td)."""
+
+    def __init__(self, demonstrator) -> None:
+        self.demonstrator = demonstrator
+
+    def reset(self, tensordict: TensorDictBase) -> None:
+        self.demonstrator.reset(tensordict)
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.demonstrator(tensordict)
+        if isinstance(out, TensorDictBase):
+            return out
+        tensordict.set("action", out)
+        return tensordict
+
+
+def as_policy(demonstrator) -> _ActionPolicy:
+    """Wraps a demonstrator so that ``env.rollout(policy=...)`` can run it."""
+    return demonstrator if isinstance(demonstrator, _ActionPolicy) else _ActionPolicy(demonstrator)
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -112,6 +134,7 @@ def record_demos(
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     env = make_env()
+    demonstrator = as_policy(demonstrator)
     max_attempts = max_attempts or 2 * episodes
     cameras = list(getattr(env, "cameras", ()))
     max_rows = episodes * int(getattr(env, "max_steps", 1000))
