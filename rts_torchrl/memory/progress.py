@@ -43,8 +43,10 @@ class EnvStageProgress:
     """Oracle progress from the environment's stage (or success) signal.
 
     The stage :math:`s \\in [0, S]` maps to progress :math:`p = 100 s / S`; the interval
-    changes are chosen so that the paper's accumulation reproduces :math:`p` exactly:
-    :math:`c_m = 100 (p_m - p_{m-1}) / (100 - p_{m-1})` (``0`` once :math:`p_{m-1} = 100`).
+    changes are chosen so that the paper's accumulation reproduces :math:`p`:
+    :math:`c_m = 100 (p_m - v_{m-1}) / (100 - v_{m-1})`, clamped to ``[-100, 100]`` (so a
+    drop larger than the remaining room is only partly followed, e.g. stages 0, 3, 0 of 4
+    give 0, 75, 50) and ``0`` once :math:`v_{m-1} = 100`. Score and peak are exact.
     A boolean success signal is a stage signal with ``num_stages=1``.
 
     Args:

@@ -188,19 +188,26 @@ class SuccessMemory:
             shutil.rmtree(self._storage_dir(self._generation - 1), ignore_errors=True)
 
     def _write(self, entries: TensorDict) -> None:
+        """Writes ``entries`` through the FIFO writer; counts what is written and evicted.
+
+        ``entries_written - entries_evicted == len(self)`` always holds.
+        """
         n = entries.shape[0]
-        if n == 0 or self.capacity == 0:
+        if n == 0:
+            return
+        self._counters["written"] += n
+        if self.capacity == 0:
+            self._counters["evicted"] += n
             return
         if self.capacity is not None and n > self.capacity:
-            entries = entries[-self.capacity:]
+            # only the newest `capacity` entries can survive this write
             self._counters["evicted"] += n - self.capacity
+            entries = entries[-self.capacity :]
             n = self.capacity
         if self.capacity is None and len(self._rb) + n > self.max_size:
             self._grow(len(self._rb) + n)
-        overflow = max(0, len(self._rb) + n - self.max_size)
+        self._counters["evicted"] += max(0, len(self._rb) + n - self.max_size)
         self._rb.extend(entries)
-        self._counters["written"] += n
-        self._counters["evicted"] += overflow
 
     # -------------------------------------------------------------- validation
     def _check_finite(self, name: str, value: Tensor) -> None:
@@ -227,7 +234,10 @@ class SuccessMemory:
         return self.buffers[int(env_index)]
 
     def task_id(self, task: str | int) -> int:
-        """Integer id of a task name (assigned on first use)."""
+        """Integer id of a task name (``0, 1, ...`` assigned on first use); ints pass through.
+
+        ``-1`` is the "unspecified task" id used when no task is given.
+        """
         if isinstance(task, int):
             return task
         if task not in self._tasks:
@@ -238,6 +248,12 @@ class SuccessMemory:
     def record_decision(self, key: Tensor, env_index: int = 0) -> None:
         """Buffers the retrieval key of a new decision of environment ``env_index``."""
         buf = self._check_env(env_index)
+        key = torch.as_tensor(key)
+        if key.numel() != self.key_dim:
+            raise ValueError(
+                f"SuccessMemory: record_decision takes one key of size {self.key_dim}, got shape "
+                f"{tuple(key.shape)}; record a batch of environments one env_index at a time."
+            )
         key = self._check_key(key).reshape(self.key_dim)
         buf.keys.append(key)
         buf.decision_steps.append(len(buf.actions))
@@ -272,7 +288,7 @@ class SuccessMemory:
         env_index: int,
         progress_signal: Any,
         *,
-        task: str | int = 0,
+        task: str | int = -1,
     ) -> ProgressCalibration:
         """Ends the running episode of ``env_index``: calibrates progress and writes the prefix.
 
@@ -282,7 +298,8 @@ class SuccessMemory:
                 the final observation (length ``num_decisions + 1``).
 
         Keyword Args:
-            task (str or int, optional): task of the episode. Defaults to ``0``.
+            task (str or int, optional): task name (or id) of the episode. Defaults to ``-1``
+                ("unspecified"), which never collides with a named task.
 
         Returns:
             the :class:`~rts_torchrl.memory.ProgressCalibration` of the episode.
@@ -349,7 +366,7 @@ class SuccessMemory:
         pad_mask: Tensor | None = None,
         episode: Tensor | int = -1,
         step: Tensor | int = 0,
-        task: str | int | Tensor = 0,
+        task: str | int | Tensor = -1,
         progress: Tensor | float = 1.0,
         score: Tensor | float = 1.0,
     ) -> None:
@@ -530,7 +547,10 @@ class SuccessMemory:
         return {"meta": self._meta(), "entries": self.chronological().clone()}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        """Replaces the content with that of :meth:`state_dict` (dimensions must match)."""
+        """Replaces the content with that of :meth:`state_dict` (dimensions must match).
+
+        A state with more entries than this memory's ``capacity`` keeps the newest ones.
+        """
         meta, entries = state_dict["meta"], state_dict["entries"]
         for name in ("key_dim", "horizon", "action_dim"):
             if meta[name] != getattr(self, name):
@@ -540,10 +560,14 @@ class SuccessMemory:
                 )
         self._generation += 1
         old_generation = self._generation - 1
+        self._counters.update(meta["counters"])
+        if self.capacity is not None and entries.shape[0] > self.capacity:
+            # a smaller memory keeps the newest entries, FIFO
+            self._counters["evicted"] += entries.shape[0] - self.capacity
+            entries = entries[entries.shape[0] - self.capacity :]
         self._rb = self._make_buffer(max(self._start_size(), entries.shape[0]), self._generation)
         if entries.shape[0]:
             self._rb.extend(entries)
-        self._counters.update(meta["counters"])
         self._tasks = dict(meta["tasks"])
         for buf in self.buffers:
             buf.clear()

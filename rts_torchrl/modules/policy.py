@@ -58,7 +58,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
         use_dtw (bool, optional): run the DTW consistency filter. Defaults to ``True``.
         kappa (float, optional): DTW outlier multiplier. Defaults to ``2.0``.
         guidance (AdaptiveGuidance, optional): confidence schedule. Defaults to
-            ``AdaptiveGuidance(s_ref=gamma_sim)``.
+            ``AdaptiveGuidance(s_ref=gamma_sim)``; with the open default gate
+            (``gamma_sim=-1``) every retrieval then saturates the confidence (t0 = t_min), so
+            set ``gamma_sim`` / ``s_ref`` / ``s_scale`` from
+            :func:`~rts_torchrl.memory.calibrate_similarity` for real use.
         task (str or int, optional): retrieve only this task's entries.
         generator (torch.Generator, optional): source of the initial noise when the input
             carries none at ``("rts", "noise")``.
@@ -148,6 +151,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
         self.aggregator = EliteAggregator(layout or ActionLayout(policy.action_dim), tau=tau)
         self.guidance = guidance if guidance is not None else AdaptiveGuidance(s_ref=gamma_sim)
         self.generator = generator
+        self._observation_keys = list(getattr(policy, "observation_keys", ()))
+        self._refresh_keys()
+
+    def _refresh_keys(self) -> None:
+        super()._refresh_keys()
+        # what this module reads: the frozen policy's observation keys
+        self.in_keys = list(getattr(self, "_observation_keys", []))
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

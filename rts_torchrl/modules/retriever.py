@@ -80,7 +80,7 @@ class SuccessRetriever(KeyedModule):
         super().__init__()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        query = tensordict.get(self.tensor_keys.key)
+        query = torch.nn.functional.normalize(tensordict.get(self.tensor_keys.key), dim=-1)
         batch = query.shape[0]
         memory = self.memory
         horizon, adim = memory.horizon, memory.action_dim

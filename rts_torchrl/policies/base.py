@@ -31,6 +31,8 @@ class GenerativePolicy(nn.Module):
     """
 
     kind: Literal["flow", "diffusion"] = "flow"
+    #: tensordict keys :meth:`encode` reads (declared as the RtS policy's ``in_keys``)
+    observation_keys: tuple = ()
     chunk_size: int
     action_dim: int
     num_steps: int
@@ -81,7 +83,8 @@ def parameter_hash(module: nn.Module) -> str:
     """
     digest = hashlib.sha256()
     for name, tensor in list(module.named_parameters()) + list(module.named_buffers()):
-        t = tensor.detach().cpu().contiguous().reshape(-1)
+        t = tensor.detach().cpu().contiguous()
         digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        flat = t.reshape(-1)  # a 0-d tensor cannot be viewed as bytes
+        digest.update(flat.view(torch.uint8).numpy().tobytes() if flat.numel() else b"")
     return digest.hexdigest()

@@ -122,6 +122,7 @@ class ReferenceVLA(GenerativePolicy):
         self.kind = config.kind
         self.chunk_size, self.action_dim = config.chunk_size, config.action_dim
         self.num_steps = config.num_steps
+        self.observation_keys = tuple((*IMAGE_KEY, c) for c in config.cameras) + (STATE_KEY,)
         d = config.d_model
         gh, gw = config.token_grid
         self.encoder = _PatchEncoder(config.channels)

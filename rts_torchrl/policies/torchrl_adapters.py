@@ -73,6 +73,7 @@ class FlowMatchingPolicyAdapter(GenerativePolicy):
         self.chunk_size, self.action_dim = int(chunk_size), int(action_dim)
         self.num_steps = int(model.num_steps)
         self.observation_key = actor.in_keys[0]
+        self.observation_keys = (self.observation_key,)
 
     def encode(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.observation_key)
@@ -126,6 +127,7 @@ class DiffusionActorAdapter(GenerativePolicy):
         self.chunk_size, self.action_dim = int(chunk_size), int(action_dim)
         self.num_steps = int(module.num_steps)
         self.observation_key = actor.in_keys[0]
+        self.observation_keys = (self.observation_key,)
 
     @property
     def alphas_cumprod(self) -> Tensor:

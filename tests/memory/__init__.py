@@ -1,0 +1,1 @@
+"""Tests of rts_torchrl.memory: the success memory, progress calibration and similarity calibration."""

@@ -1,0 +1,1 @@
+"""Tests of rts_torchrl.modules: the RtS TensorDict modules, samplers and the RtS policy."""
