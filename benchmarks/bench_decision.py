@@ -111,6 +111,12 @@ def main() -> int:
         gamma_sim=cal.gamma_sim,
         guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
     )
+    # The same pipeline with t0 forced to 1: every Euler step runs, so this row is the pure
+    # cost of retrieval, DTW and aggregation on top of the base sampler.
+    rts_t1 = RetrieveThenSteerPolicy(
+        policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
+        guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=1.0),
+    )
     noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=gen)
     ready = rts(obs.clone().set(("rts", "noise"), noise))
     prior = policy.normalize(ready["rts", "prior"])
@@ -130,8 +136,12 @@ def main() -> int:
     def run_full():
         return rts(obs.clone().set(("rts", "noise"), noise))
 
+    def run_full_t1():
+        return rts_t1(obs.clone().set(("rts", "noise"), noise))
+
     timings = timeit_interleaved(
-        {"base": run_base, "prior-guided sampler": run_guided, "full RtS": run_full},
+        {"base": run_base, "prior-guided sampler": run_guided, "full RtS": run_full,
+         "full RtS, t0 forced to 1": run_full_t1},
         repeats=args.repeats,
         warmup=5,
         rounds=10,

@@ -1,8 +1,9 @@
 """The ``rts`` command.
 
 ``rts toy [overrides]`` runs the toy end-to-end deployment (base vs RtS, same seeds) and
-writes ``results.json`` and ``episodes.csv``; ``rts memory inspect DIR`` prints the stats
-of a persisted success memory. Overrides use Hydra syntax (``key=value``,
+writes ``results.json`` and ``episodes.csv``; ``rts demos`` records scripted ALOHA
+demonstrations; ``rts train [overrides]`` trains the reference policy on them;
+``rts memory inspect DIR`` prints the stats of a persisted success memory. Overrides use Hydra syntax (``key=value``,
 ``sampler=direct_replay``).
 """
 
@@ -67,6 +68,60 @@ def _toy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_shift(items: list[str] | None):
+    shifts = {}
+    for item in items or []:
+        name, _, value = item.partition("=")
+        if not value:
+            raise SystemExit(f"rts: --shift takes NAME=MAGNITUDE, got {item!r}.")
+        shifts[name] = float(value)
+    return shifts or None
+
+
+def _demos(args: argparse.Namespace) -> int:
+    from rts_torchrl.envs import TASKS, AlohaBimanualEnv, parse_shifts
+    from rts_torchrl.envs.demos import make_demonstrator, record_demos
+
+    if args.task not in TASKS:
+        raise SystemExit(f"rts demos: unknown task {args.task!r}; valid tasks: {list(TASKS)}")
+    try:
+        shift = parse_shifts(_parse_shift(args.shift))
+    except ValueError as err:
+        raise SystemExit(f"rts demos: {err}") from None
+    h, _, w = args.image_size.partition("x")
+    cameras = tuple(c for c in args.cameras.split(",") if c)
+
+    def make_env():
+        return AlohaBimanualEnv(args.task, action_mode=args.action_mode, cameras=cameras,
+                                image_size=(int(h), int(w)), max_steps=args.max_steps, shift=shift)
+
+    try:
+        manifest = record_demos(
+            make_env, make_demonstrator(args.task, args.action_mode), args.episodes, args.out,
+            seed=args.seed, keep_failures=args.keep_failures, overwrite=args.overwrite,
+        )
+    except FileExistsError as err:
+        raise SystemExit(str(err)) from None
+    print(
+        f"stored {manifest['num_episodes']} episodes ({manifest['num_steps']} steps) in {args.out}; "
+        f"demonstrator success {manifest['successes']}/{manifest['attempts']}"
+    )
+    return 0 if manifest["num_episodes"] == args.episodes else 1
+
+
+def _train(args: argparse.Namespace) -> int:
+    from rts_torchrl.policies.training import TrainConfig, train_reference_policy
+
+    raw = load_config("train", args.overrides)
+    unknown = sorted(set(raw) - set(TrainConfig.__dataclass_fields__))
+    if unknown:
+        raise SystemExit(f"rts train: unknown settings {unknown}; valid: {sorted(TrainConfig.__dataclass_fields__)}")
+    summary = train_reference_policy(TrainConfig(**raw))
+    print(f"trained {summary['steps']} steps in {summary['minutes']:.1f} min; "
+          f"final loss (EMA) {summary['final_loss_ema']:.4f}; checkpoint {summary['checkpoint']}")
+    return 0
+
+
 def _memory_inspect(args: argparse.Namespace) -> int:
     path = Path(args.directory)
     meta_path = path / "memory.json"
@@ -87,6 +142,22 @@ def main(argv: list[str] | None = None) -> int:
     toy = sub.add_parser("toy", help="toy end-to-end deployment on ToyVLAEnv (base vs RtS)")
     toy.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. episodes=100")
     toy.set_defaults(func=_toy)
+    demos = sub.add_parser("demos", help="record scripted ALOHA demonstrations to disk")
+    demos.add_argument("--task", required=True)
+    demos.add_argument("--episodes", type=int, default=50)
+    demos.add_argument("--out", required=True)
+    demos.add_argument("--action-mode", default="joint", choices=["joint", "ee"])
+    demos.add_argument("--cameras", default="top,left_wrist,right_wrist")
+    demos.add_argument("--image-size", default="96x128", help="HxW")
+    demos.add_argument("--max-steps", type=int, default=400)
+    demos.add_argument("--shift", action="append", help="NAME=MAGNITUDE (repeatable)")
+    demos.add_argument("--seed", type=int, default=0)
+    demos.add_argument("--keep-failures", action="store_true")
+    demos.add_argument("--overwrite", action="store_true")
+    demos.set_defaults(func=_demos)
+    train = sub.add_parser("train", help="train the reference policy on a demo dataset")
+    train.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. steps=500")
+    train.set_defaults(func=_train)
     mem = sub.add_parser("memory", help="success-memory utilities")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
     inspect = mem_sub.add_parser("inspect", help="print the stats of a persisted memory")

@@ -226,16 +226,87 @@ class ReferenceVLA(GenerativePolicy):
         return self._expert(x, n.to(x.dtype) / self.config.num_train_timesteps, cond)
 
     # -------------------------------------------------------------- training
-    def loss(self, tensordict: TensorDictBase, actions: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Flow-matching (or epsilon-prediction) loss on environment-space chunks ``[B, H, A]``."""
+    def loss(
+        self,
+        tensordict: TensorDictBase,
+        actions: Tensor,
+        pad_mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Flow-matching (or epsilon-prediction) loss on environment-space chunks ``[B, H, A]``.
+
+        Flow: :math:`x_t = (1 - t) x_0 + t \\epsilon`, target velocity :math:`\\epsilon - x_0`
+        (``t = 1`` noise). Padded chunk steps (``pad_mask`` ``[B, H]`` True) are left out.
+        """
         cond = self.encode(tensordict)
         x0 = self.normalize(actions)
         noise = torch.randn(x0.shape, generator=generator)
         if self.kind == "flow":
             t = torch.rand(x0.shape[0], generator=generator)
             xt = (1 - t)[:, None, None] * x0 + t[:, None, None] * noise
-            return (self.velocity(xt, t, cond) - (noise - x0)).pow(2).mean()
-        n = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), generator=generator)
-        ab = self.alphas_cumprod[n][:, None, None]
-        xn = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-        return (self.denoise(xn, n, cond) - noise).pow(2).mean()
+            err = (self.velocity(xt, t, cond) - (noise - x0)).pow(2)
+        else:
+            n = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), generator=generator)
+            ab = self.alphas_cumprod[n][:, None, None]
+            xn = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+            err = (self.denoise(xn, n, cond) - noise).pow(2)
+        if pad_mask is None:
+            return err.mean()
+        keep = (~pad_mask).unsqueeze(-1).to(err.dtype)
+        return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp_min(1.0)
+
+    # ------------------------------------------------------------ checkpoints
+    CHECKPOINT_FORMAT = "rts_torchrl.ReferenceVLA/1"
+
+    def checkpoint(self, extra: dict | None = None) -> dict:
+        """A plain dict (tensors, numbers, strings) that ``torch.load(weights_only=True)`` reads."""
+        cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(self.config).items()}
+        return {"format": self.CHECKPOINT_FORMAT, "config": cfg,
+                "state_dict": self.state_dict(), "extra": extra or {}}
+
+    def save(self, path, extra: dict | None = None) -> None:
+        """Writes the checkpoint atomically (temporary file, then rename)."""
+        import os
+
+        path = str(path)
+        tmp = path + ".tmp"
+        torch.save(self.checkpoint(extra), tmp)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path) -> ReferenceVLA:
+        """Loads a checkpoint with ``torch.load(weights_only=True)``; malformed files fail clearly.
+
+        Raises:
+            ValueError: not a ReferenceVLA checkpoint, missing entries, or tensors whose shapes
+                do not match the stored configuration. Nothing is loaded in that case.
+        """
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:
+            raise ValueError(
+                f"ReferenceVLA.load: {path} is not a loadable weights-only checkpoint ({type(err).__name__}: {err})."
+            ) from None
+        if not isinstance(ckpt, dict) or ckpt.get("format") != cls.CHECKPOINT_FORMAT:
+            raise ValueError(f"ReferenceVLA.load: {path} is not a {cls.CHECKPOINT_FORMAT} checkpoint.")
+        for key in ("config", "state_dict"):
+            if key not in ckpt:
+                raise ValueError(f"ReferenceVLA.load: {path} lacks the {key!r} entry.")
+        try:
+            config = ReferenceVLAConfig(**ckpt["config"])
+        except TypeError as err:
+            raise ValueError(f"ReferenceVLA.load: bad configuration in {path}: {err}") from None
+        policy = cls(config)
+        expected = policy.state_dict()
+        state = ckpt["state_dict"]
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        wrong = sorted(k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
+        if missing or unexpected or wrong:
+            raise ValueError(
+                f"ReferenceVLA.load: {path} does not match its configuration: missing={missing[:5]}, "
+                f"unexpected={unexpected[:5]}, wrong shapes={wrong[:5]}."
+            )
+        policy.load_state_dict(state)
+        policy.extra = ckpt.get("extra", {})
+        return policy

@@ -1,0 +1,142 @@
+"""Behaviour cloning of the reference policy on a demonstration dataset (``rts train``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs.transforms import ActionChunkTransform
+
+from rts_torchrl.policies.reference import ReferenceVLA, ReferenceVLAConfig
+
+__all__ = ["TrainConfig", "build_training_buffer", "train_reference_policy"]
+
+
+@dataclass
+class TrainConfig:
+    """Settings of ``rts train`` (see ``configs/train.yaml``)."""
+
+    data: str = "demos/transfer_cube"
+    out: str = "checkpoints/transfer_cube_flow.pt"
+    cameras: list[str] = field(default_factory=lambda: ["top"])
+    kind: str = "flow"
+    chunk_size: int = 50
+    num_steps: int = 10
+    d_model: int = 128
+    num_layers: int = 2
+    channels: int = 32
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    max_episodes: int | None = None
+    max_minutes: float = 60.0
+    log_every: int = 50
+    save_every: int = 250
+    seed: int = 0
+
+
+def build_training_buffer(dataset, cfg: TrainConfig) -> tuple[TensorDictReplayBuffer, dict]:
+    """Chunk targets per episode (TorchRL ``ActionChunkTransform``) in a replay buffer.
+
+    Returns the buffer and the normalisation statistics of actions and states.
+    """
+    chunker = ActionChunkTransform(chunk_size=cfg.chunk_size)
+    episodes = range(dataset.num_episodes if cfg.max_episodes is None
+                     else min(cfg.max_episodes, dataset.num_episodes))
+    rows = []
+    for i in episodes:
+        ep = dataset.episode(i)
+        window = TensorDict({"action": ep["action"].unsqueeze(0)}, batch_size=[1, ep.shape[0]])
+        window = chunker(window)
+        rows.append(TensorDict(
+            {
+                "observation": {
+                    "image": TensorDict({c: ep["observation", "image", c].as_tensor()
+                                         if hasattr(ep["observation", "image", c], "as_tensor")
+                                         else ep["observation", "image", c] for c in cfg.cameras},
+                                        batch_size=ep.shape),
+                    "state": ep["observation", "state"],
+                },
+                "chunk": window["vla_action", "chunk"][0],
+                "pad": window["action_is_pad"][0],
+            },
+            batch_size=ep.shape,
+        ).clone())
+    data = torch.cat(rows, 0)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(data.shape[0]), sampler=RandomSampler(), batch_size=cfg.batch_size
+    )
+    buffer.extend(data)
+    actions = torch.cat([dataset.episode(i)["action"] for i in episodes]).float()
+    states = data["observation", "state"].float()
+    stats = {"action_mean": actions.mean(0), "action_std": actions.std(0),
+             "state_mean": states.mean(0), "state_std": states.std(0)}
+    return buffer, stats
+
+
+def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
+    """Trains a :class:`ReferenceVLA` on ``cfg.data`` and saves it to ``cfg.out``."""
+    from tqdm import tqdm
+
+    from rts_torchrl.envs.demos import DemoDataset
+
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    dataset = DemoDataset(cfg.data)
+    missing = [c for c in cfg.cameras if c not in dataset.manifest["cameras"]]
+    if missing:
+        raise ValueError(
+            f"rts train: cameras {missing} are not in the dataset (it has {dataset.manifest['cameras']})."
+        )
+    buffer, stats = build_training_buffer(dataset, cfg)
+    h, w = dataset.manifest["image_size"]
+    config = ReferenceVLAConfig(
+        cameras=tuple(cfg.cameras), image_size=(h, w), state_dim=14, action_dim=14,
+        chunk_size=cfg.chunk_size, kind=cfg.kind, num_steps=cfg.num_steps, channels=cfg.channels,
+        d_model=cfg.d_model, num_layers=cfg.num_layers,
+        instructions=(dataset.manifest["instruction"],),
+    )
+    policy = ReferenceVLA(config)
+    policy.set_normalization(**stats)
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps))
+    )
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log = []
+    start = time.time()
+    bar = tqdm(range(cfg.steps), disable=not progress, desc="train")
+    ema = None
+    step = 0
+    for step in bar:
+        batch = buffer.sample()
+        loss = policy.loss(batch, batch["chunk"], batch["pad"], generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        ema = float(loss) if ema is None else 0.98 * ema + 0.02 * float(loss)
+        if step % cfg.log_every == 0:
+            log.append({"step": step, "loss": float(loss), "loss_ema": ema, "minutes": (time.time() - start) / 60})
+            bar.set_postfix(loss=f"{ema:.4f}")
+        elapsed = (time.time() - start) / 60
+        if step % cfg.save_every == 0 or elapsed > cfg.max_minutes:
+            policy.save(out, extra={"train": asdict(cfg), "step": step, "minutes": elapsed, "log": log})
+        if elapsed > cfg.max_minutes:
+            break
+    minutes = (time.time() - start) / 60
+    policy.save(out, extra={"train": asdict(cfg), "step": step + 1, "minutes": minutes, "log": log})
+    summary = {"checkpoint": str(out), "steps": step + 1, "minutes": minutes,
+               "final_loss_ema": ema, "samples": len(buffer), "log": log}
+    (out.with_suffix(".json")).write_text(json.dumps(summary, indent=2))
+    return summary
