@@ -97,7 +97,8 @@ def _demos(args: argparse.Namespace) -> int:
 
     try:
         manifest = record_demos(
-            make_env, make_demonstrator(args.task, args.action_mode), args.episodes, args.out,
+            make_env, make_demonstrator(args.task, args.action_mode, shift=shift, max_steps=args.max_steps),
+            args.episodes, args.out,
             seed=args.seed, keep_failures=args.keep_failures, overwrite=args.overwrite,
         )
     except FileExistsError as err:

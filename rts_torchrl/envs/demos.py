@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, RoundRobinWriter
 
-__all__ = ["Demonstrator", "record_demos", "DemoDataset", "as_policy"]
+__all__ = ["Demonstrator", "record_demos", "DemoDataset", "as_policy", "make_demonstrator"]
 
 _MANIFEST = "manifest.json"
 
@@ -44,6 +44,10 @@ class _ActionPolicy:
     def __init__(self, demonstrator) -> None:
         self.demonstrator = demonstrator
 
+    def begin(self, seed: int) -> None:
+        if hasattr(self.demonstrator, "begin"):
+            self.demonstrator.begin(seed)
+
     def reset(self, tensordict: TensorDictBase) -> None:
         self.demonstrator.reset(tensordict)
 
@@ -53,6 +57,43 @@ class _ActionPolicy:
             return out
         tensordict.set("action", out)
         return tensordict
+
+
+class _JointReplayOfEE:
+    """Joint-space demonstrator: runs the EE script for the episode's seed, replays its joints."""
+
+    def __init__(self, task: str, env_kwargs: dict | None = None) -> None:
+        self.task = task
+        self.env_kwargs = env_kwargs or {}
+        self._seed = 0
+
+    def begin(self, seed: int) -> None:
+        self._seed = int(seed)
+
+    def reset(self, tensordict: TensorDictBase) -> None:
+        from rts_torchrl.envs.scripted import JointReplay, record_joint_trajectory
+
+        trajectory = record_joint_trajectory(self.task, self._seed, **self.env_kwargs)
+        self.replay = JointReplay(trajectory)
+        self.replay.reset(tensordict)
+
+    def __call__(self, tensordict: TensorDictBase):
+        return self.replay(tensordict)
+
+
+def make_demonstrator(task: str, action_mode: str, **env_kwargs):
+    """The scripted demonstrator of ``task``: the EE waypoint script (``"ee"``) or the replay
+    of its recorded joint trajectory (``"joint"``). ``env_kwargs`` (e.g. a layout ``shift``)
+    reach the EE env used to record joint trajectories."""
+    from rts_torchrl.envs.scripted import SCRIPTED_POLICIES
+
+    if task not in SCRIPTED_POLICIES:
+        raise ValueError(f"make_demonstrator: no demonstrator for {task!r}; valid: {sorted(SCRIPTED_POLICIES)}.")
+    if action_mode == "ee":
+        return SCRIPTED_POLICIES[task]()
+    if action_mode == "joint":
+        return _JointReplayOfEE(task, env_kwargs)
+    raise ValueError(f"make_demonstrator: action_mode must be 'ee' or 'joint', got {action_mode!r}.")
 
 
 def as_policy(demonstrator) -> _ActionPolicy:
@@ -79,7 +120,7 @@ def _episode_rows(rollout: TensorDictBase, episode: int, cameras) -> TensorDict:
                 "state": obs.get("state"),
             },
             "action": rollout.get("action").float(),
-            "stage": rollout.get(("next", "stage")),
+            "stage": rollout.get(("next", "stage"), torch.zeros(steps, 1, dtype=torch.int64)),
             "success": rollout.get(("next", "success")),
             "done": rollout.get(("next", "done")),
             "episode": torch.full((steps,), episode, dtype=torch.int64),
@@ -162,6 +203,7 @@ def record_demos(
     attempt = 0
     while manifest["num_episodes"] < episodes and attempt < max_attempts:
         env.set_seed(seed + attempt)
+        demonstrator.begin(seed + attempt)
         td = env.reset()
         demonstrator.reset(td)
         rollout = env.rollout(int(getattr(env, "max_steps", 1000)), policy=demonstrator,

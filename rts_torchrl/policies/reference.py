@@ -186,7 +186,10 @@ class ReferenceVLA(GenerativePolicy):
         if not self.config.instructions or INSTRUCTION_KEY not in tensordict.keys():
             return torch.zeros(batch, dtype=torch.long)
         text = tensordict.get(INSTRUCTION_KEY)
-        text = [text] * batch if isinstance(text, str) else list(text)
+        if not isinstance(text, (str, list)):
+            text = text.tolist() if hasattr(text, "tolist") else getattr(text, "data", text)
+        if isinstance(text, str):
+            text = [text] * batch
         ids = []
         for t in text:
             if t not in self.config.instructions:

@@ -107,8 +107,9 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
     policy = ReferenceVLA(config)
     policy.set_normalization(**stats)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps))
+    warmup = max(1, min(100, cfg.steps // 10))
+    sched = torch.optim.lr_scheduler.LambdaLR(  # linear warm-up, then cosine decay
+        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / max(1, cfg.steps)))
     )
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -116,7 +117,7 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
     start = time.time()
     bar = tqdm(range(cfg.steps), disable=not progress, desc="train")
     ema = None
-    step = 0
+    done = 0
     for step in bar:
         batch = buffer.sample()
         loss = policy.loss(batch, batch["chunk"], batch["pad"], generator=gen)
@@ -125,9 +126,11 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         opt.step()
         sched.step()
-        ema = float(loss) if ema is None else 0.98 * ema + 0.02 * float(loss)
+        done = step + 1
+        value = loss.item()
+        ema = value if ema is None else 0.98 * ema + 0.02 * value
         if step % cfg.log_every == 0:
-            log.append({"step": step, "loss": float(loss), "loss_ema": ema, "minutes": (time.time() - start) / 60})
+            log.append({"step": step, "loss": value, "loss_ema": ema, "minutes": (time.time() - start) / 60})
             bar.set_postfix(loss=f"{ema:.4f}")
         elapsed = (time.time() - start) / 60
         if step % cfg.save_every == 0 or elapsed > cfg.max_minutes:
@@ -135,8 +138,8 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
         if elapsed > cfg.max_minutes:
             break
     minutes = (time.time() - start) / 60
-    policy.save(out, extra={"train": asdict(cfg), "step": step + 1, "minutes": minutes, "log": log})
-    summary = {"checkpoint": str(out), "steps": step + 1, "minutes": minutes,
+    policy.save(out, extra={"train": asdict(cfg), "step": done, "minutes": minutes, "log": log})
+    summary = {"checkpoint": str(out), "steps": done, "minutes": minutes,
                "final_loss_ema": ema, "samples": len(buffer), "log": log}
     (out.with_suffix(".json")).write_text(json.dumps(summary, indent=2))
     return summary

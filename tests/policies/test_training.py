@@ -1,0 +1,133 @@
+"""Reference-policy training and checkpoints: loss goes down, round trip, malformed files."""
+
+import pickle
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rts_torchrl.envs import AlohaBimanualEnv, record_demos
+from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules import RetrieveThenSteerPolicy
+from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig, parameter_hash
+from rts_torchrl.policies.training import TrainConfig, build_training_buffer, train_reference_policy
+
+
+class Wiggle:
+    def reset(self, td):
+        self.pose, self.t = td["observation", "state"].clone(), 0
+
+    def __call__(self, td):
+        a = self.pose.clone()
+        a[0] += 0.2 * torch.sin(torch.tensor(self.t / 3.0))
+        self.t += 1
+        return a
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "tiny"
+
+    def make_env():
+        return AlohaBimanualEnv("transfer_cube", cameras=("top",), image_size=(32, 32), max_steps=16)
+
+    record_demos(make_env, Wiggle(), 2, out, keep_failures=True, progress=False)
+    return out
+
+
+def tiny_config(data, out, **kw):
+    return TrainConfig(data=str(data), out=str(out), cameras=["top"], chunk_size=4, d_model=32,
+                       num_layers=1, channels=8, batch_size=16, lr=3e-3, log_every=1, save_every=1000,
+                       **kw)
+
+
+def test_chunk_targets_follow_the_demo_actions(tiny_dataset, tmp_path):
+    from rts_torchrl.envs import DemoDataset
+
+    data = DemoDataset(tiny_dataset)
+    buffer, stats = build_training_buffer(data, tiny_config(tiny_dataset, tmp_path / "p.pt"))
+    rows = buffer.storage.get(slice(0, len(buffer)))
+    actions = data.episode(0)["action"]
+    # row t of episode 0 holds a[t:t+4], the last action repeated past the end (and flagged)
+    assert torch.equal(rows["chunk"][3], actions[3:7])
+    assert torch.equal(rows["chunk"][14], torch.stack([actions[14], actions[15], actions[15], actions[15]]))
+    assert rows["pad"][14].tolist() == [False, False, True, True]
+    assert torch.allclose(stats["action_mean"], torch.cat([data.episode(i)["action"] for i in range(2)]).mean(0))
+
+
+def _fixed_loss(policy, rows):
+    """The loss on every sample with one fixed draw of noise and times."""
+    with torch.no_grad():
+        return float(policy.loss(rows, rows["chunk"], rows["pad"], generator=torch.Generator().manual_seed(0)))
+
+
+def test_training_reduces_the_loss(tiny_dataset, tmp_path):
+    from rts_torchrl.envs import DemoDataset
+
+    cfg = tiny_config(tiny_dataset, tmp_path / "p.pt", steps=0)
+    train_reference_policy(cfg, progress=False)  # saves the untrained, normalised policy
+    before = ReferenceVLA.load(tmp_path / "p.pt")
+    buffer, _ = build_training_buffer(DemoDataset(tiny_dataset), cfg)
+    rows = buffer.storage.get(slice(0, len(buffer)))
+    summary = train_reference_policy(tiny_config(tiny_dataset, tmp_path / "p.pt", steps=80), progress=False)
+    after = ReferenceVLA.load(tmp_path / "p.pt")
+    assert summary["steps"] == 80
+    assert _fixed_loss(after, rows) < 0.5 * _fixed_loss(before, rows)
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tiny_dataset, tmp_path):
+    train_reference_policy(tiny_config(tiny_dataset, tmp_path / "p.pt", steps=3), progress=False)
+    a, b = ReferenceVLA.load(tmp_path / "p.pt"), ReferenceVLA.load(tmp_path / "p.pt")
+    assert parameter_hash(a) == parameter_hash(b)
+    env = AlohaBimanualEnv("transfer_cube", cameras=("top",), image_size=(32, 32), seed=0)
+    td = env.reset().unsqueeze(0)
+    noise = torch.randn(1, 4, 14)
+    outs = []
+    for policy in (a, b):
+        rts = RetrieveThenSteerPolicy(policy, SuccessMemory(8, 4, 14), sampler="flow_euler")
+        outs.append(rts(td.clone().set(("rts", "noise"), noise))["vla_action", "chunk"])
+    assert torch.equal(outs[0], outs[1])
+
+
+def test_malformed_checkpoints_fail_clearly_and_load_nothing(tmp_path):
+    good = ReferenceVLA(ReferenceVLAConfig(image_size=(32, 32), chunk_size=4, d_model=32, num_heads=2))
+    ckpt = good.checkpoint()
+    missing = dict(ckpt)
+    del missing["state_dict"]
+    torch.save(missing, tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="lacks the 'state_dict'"):
+        ReferenceVLA.load(tmp_path / "missing.pt")
+    wrong = good.checkpoint()
+    wrong["state_dict"] = dict(wrong["state_dict"])
+    wrong["state_dict"]["action_out.weight"] = torch.zeros(3, 3)
+    torch.save(wrong, tmp_path / "wrong.pt")
+    with pytest.raises(ValueError, match="wrong shapes"):
+        ReferenceVLA.load(tmp_path / "wrong.pt")
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("this must never run",))
+
+    with open(tmp_path / "pickled.pt", "wb") as f:
+        pickle.dump({"format": ReferenceVLA.CHECKPOINT_FORMAT, "payload": Evil()}, f)
+    with pytest.raises(ValueError, match="weights-only"):
+        ReferenceVLA.load(tmp_path / "pickled.pt")
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="is not a"):
+        ReferenceVLA.load(tmp_path / "other.pt")
+
+
+def test_policy_parameters_unchanged_by_rts_decisions():
+    policy = ReferenceVLA(ReferenceVLAConfig(image_size=(32, 32), chunk_size=4, d_model=32, num_heads=2))
+    before = parameter_hash(policy)
+    memory = SuccessMemory(32, 4, 14)  # 2x2 token grid -> 1x1 after pooling, C=32
+    rts = RetrieveThenSteerPolicy(policy, memory)
+    gen = torch.Generator().manual_seed(0)
+    for i in range(30):
+        td = TensorDict({("observation", "image", "top"): torch.randint(0, 255, (1, 3, 32, 32), generator=gen,
+                                                                          dtype=torch.uint8),
+                         ("observation", "state"): torch.randn(1, 14, generator=gen)}, batch_size=[1])
+        out = rts(td)
+        memory.extend(out["rts", "key"], out["vla_action", "chunk"], episode=i // 5)
+    assert len(memory) == 30
+    assert parameter_hash(policy) == before
