@@ -123,6 +123,27 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    from rts_torchrl.deploy.evaluate import DEFAULT_SHIFTS, evaluate_checkpoint
+
+    if args.shift == ["default"]:
+        shift = DEFAULT_SHIFTS[args.task]
+    elif args.shift == ["none"]:
+        shift = None
+    else:
+        shift = _parse_shift(args.shift)
+    result = evaluate_checkpoint(args.checkpoint, task=args.task, action_mode=args.action_mode,
+                                 episodes=args.episodes, seed=args.seed, execute=args.execute,
+                                 shift=shift)
+    print(f"success {result['success_rate']:.3f} over {result['episodes']} episodes "
+          f"(seeds {result['seeds'][0]}..{result['seeds'][1]}, shift {shift}); "
+          f"max stage counts {result['stage_counts']}")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
 def _memory_inspect(args: argparse.Namespace) -> int:
     path = Path(args.directory)
     meta_path = path / "memory.json"
@@ -159,6 +180,17 @@ def main(argv: list[str] | None = None) -> int:
     train = sub.add_parser("train", help="train the reference policy on a demo dataset")
     train.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. steps=500")
     train.set_defaults(func=_train)
+    ev = sub.add_parser("evaluate", help="success rate of a checkpoint with its base sampler")
+    ev.add_argument("--checkpoint", required=True)
+    ev.add_argument("--task", default="transfer_cube")
+    ev.add_argument("--action-mode", default="ee", choices=["joint", "ee"])
+    ev.add_argument("--episodes", type=int, default=50)
+    ev.add_argument("--seed", type=int, default=10_000)
+    ev.add_argument("--execute", type=int, default=10, help="actions executed per chunk")
+    ev.add_argument("--shift", action="append", default=None,
+                    help="'default', 'none', or NAME=MAGNITUDE (repeatable)")
+    ev.add_argument("--out", default=None, help="write the per-episode results as JSON")
+    ev.set_defaults(func=_evaluate)
     mem = sub.add_parser("memory", help="success-memory utilities")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
     inspect = mem_sub.add_parser("inspect", help="print the stats of a persisted memory")

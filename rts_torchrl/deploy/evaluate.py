@@ -1,0 +1,62 @@
+"""Success rate of a frozen policy (base sampler) in nominal and shifted settings."""
+
+from __future__ import annotations
+
+import statistics
+from dataclasses import asdict
+
+import torch
+
+from rts_torchrl.deploy.episodes import run_episode, success_rate
+from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules import RetrieveThenSteerPolicy
+
+__all__ = ["evaluate_checkpoint", "DEFAULT_SHIFTS"]
+
+#: the default deployment shift of each task (fixed for a whole deployment)
+DEFAULT_SHIFTS = {
+    "transfer_cube": {"camera": 0.5, "layout": 0.3},
+    "insertion": {"camera": 0.5, "layout": 0.3},
+}
+
+
+def evaluate_checkpoint(
+    checkpoint: str,
+    *,
+    task: str = "transfer_cube",
+    action_mode: str = "ee",
+    episodes: int = 50,
+    seed: int = 10_000,
+    execute: int = 10,
+    shift=None,
+    progress: bool = True,
+) -> dict:
+    """Runs the frozen policy with its base sampler for ``episodes`` seeded episodes."""
+    from tqdm import tqdm
+
+    from rts_torchrl.envs import AlohaBimanualEnv
+    from rts_torchrl.policies import ReferenceVLA
+
+    policy = ReferenceVLA.load(checkpoint)
+    cfg = policy.config
+    env = AlohaBimanualEnv(task, action_mode=action_mode, cameras=cfg.cameras,
+                           image_size=cfg.image_size, actions_per_step=execute, shift=shift)
+    gh, gw = cfg.token_grid
+    key_dim = len(cfg.cameras) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
+    base = RetrieveThenSteerPolicy(policy, SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim),
+                                   sampler="flow_euler" if cfg.kind == "flow" else "ddim")
+    results = []
+    with torch.no_grad():
+        for i in tqdm(range(episodes), disable=not progress, desc=f"eval {shift or 'nominal'}"):
+            results.append(run_episode(env, base, seed + i, execute=execute))
+    return {
+        "checkpoint": str(checkpoint),
+        "task": task,
+        "shift": shift,
+        "episodes": episodes,
+        "seeds": [seed, seed + episodes - 1],
+        "success_rate": success_rate(results),
+        "mean_max_stage": statistics.mean(r.max_stage for r in results),
+        "stage_counts": {s: sum(r.max_stage == s for r in results) for s in range(5)},
+        "results": [asdict(r) for r in results],
+    }
