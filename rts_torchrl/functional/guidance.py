@@ -5,7 +5,31 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["guidance_t0", "prior_init"]
+__all__ = ["retrieval_confidence", "guidance_t0", "prior_init"]
+
+
+def retrieval_confidence(
+    mean_sim: Tensor,
+    sigma_dtw: Tensor,
+    *,
+    s_ref: float,
+    s_scale: float = 5e-4,
+    c_max: float = 50.0,
+    alpha: float = 1.0,
+    beta: float = 0.05,
+) -> Tensor:
+    r"""Retrieval confidence :math:`c = \alpha\,\mathrm{clip}((\bar s - s_{ref}) / s_{scale},
+    \pm c_{max}) - \beta\,\sigma_{DTW}`.
+
+    Examples:
+        >>> import torch
+        >>> retrieval_confidence(torch.tensor(0.9997), torch.tensor(2.0), s_ref=0.9992)
+        tensor(0.9000)
+    """
+    if s_scale <= 0:
+        raise ValueError(f"retrieval_confidence: s_scale must be > 0, got {s_scale!r}.")
+    s_tilde = ((mean_sim - s_ref) / s_scale).clamp(-c_max, c_max)
+    return alpha * s_tilde - beta * sigma_dtw
 
 
 def guidance_t0(
@@ -53,8 +77,9 @@ def guidance_t0(
         raise ValueError(f"guidance_t0: s_scale must be > 0, got {s_scale!r}.")
     if not 0.0 <= t_min <= 1.0:
         raise ValueError(f"guidance_t0: t_min must be in [0, 1], got {t_min!r}.")
-    s_tilde = ((mean_sim - s_ref) / s_scale).clamp(-c_max, c_max)
-    confidence = alpha * s_tilde - beta * sigma_dtw
+    confidence = retrieval_confidence(
+        mean_sim, sigma_dtw, s_ref=s_ref, s_scale=s_scale, c_max=c_max, alpha=alpha, beta=beta
+    )
     return t_min + (1.0 - t_min) * torch.sigmoid(-gamma * confidence)
 
 

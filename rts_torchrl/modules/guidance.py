@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from rts_torchrl.functional import guidance_t0
+from rts_torchrl.functional import guidance_t0, retrieval_confidence
 from rts_torchrl.functional._masked import masked_mean, masked_std
 from rts_torchrl.keys import (
     CAND_MASK_KEY,
@@ -103,8 +103,9 @@ class AdaptiveGuidance(KeyedModule):
         mean_sim = masked_mean(sims, mask)
         sigma = masked_std(r, mask)
         p = self.params
-        s_tilde = ((mean_sim - p["s_ref"]) / p["s_scale"]).clamp(-p["c_max"], p["c_max"])
-        confidence = p["alpha"] * s_tilde - p["beta"] * sigma
+        confidence = retrieval_confidence(
+            mean_sim, sigma, **{k: v for k, v in p.items() if k not in ("gamma", "t_min")}
+        )
         if self.fixed_t0 is not None:
             t0 = torch.full_like(mean_sim, self.fixed_t0)
         else:

@@ -46,6 +46,15 @@ def _masked_update(x: Tensor, active: Tensor, cond: TensorDictBase, fn) -> Tenso
     return torch.where(active.reshape(-1, *([1] * (x.ndim - 1))), new, x)
 
 
+def _forward_noised(prior: Tensor, noise: Tensor, abar: Tensor, has_prior: Tensor) -> Tensor:
+    r""":math:`\sqrt{\bar\alpha} a_{elite} + \sqrt{1 - \bar\alpha}\,\epsilon` per element (``abar [B]``);
+    pure noise where there is no prior."""
+    shape = (-1, *([1] * (noise.ndim - 1)))
+    ab = abar.reshape(shape)
+    noised = ab.sqrt() * prior + (1.0 - ab).sqrt() * noise
+    return torch.where(has_prior.reshape(shape), noised, noise)
+
+
 class Sampler:
     """Base class: ``kind`` is the policy kind it drives, ``uses_prior`` whether RtS runs retrieval."""
 
@@ -201,9 +210,7 @@ class PriorGuidedDDPMSampler(DDPMSampler):
         n_train = abar.shape[0]
         n0 = torch.where(has_prior, self.start_index(t0, n_train),
                          torch.full_like(has_prior, n_train - 1, dtype=torch.long))
-        ab = abar[n0].reshape(-1, *([1] * (noise.ndim - 1)))
-        noised = ab.sqrt() * prior + (1.0 - ab).sqrt() * noise
-        x = torch.where(has_prior.reshape(-1, *([1] * (noise.ndim - 1))), noised, noise)
+        x = _forward_noised(prior, noise, abar[n0], has_prior)
         return self.run(policy, cond, x, n0)
 
 
@@ -271,9 +278,7 @@ class PriorGuidedDDIMSampler(DDIMSampler):
         target = DDPMSampler.start_index(t0, n_train)
         start = (grid.unsqueeze(0) - target.unsqueeze(-1)).abs().argmin(-1)
         start = torch.where(has_prior, start, torch.full_like(start, grid.numel() - 1))
-        ab = abar[grid[start]].reshape(-1, *([1] * (noise.ndim - 1)))
-        noised = ab.sqrt() * prior + (1.0 - ab).sqrt() * noise
-        x = torch.where(has_prior.reshape(-1, *([1] * (noise.ndim - 1))), noised, noise)
+        x = _forward_noised(prior, noise, abar[grid[start]], has_prior)
         return self.run(policy, cond, x, start, grid)
 
 
