@@ -1,0 +1,1 @@
+"""Deployment runner tests."""
