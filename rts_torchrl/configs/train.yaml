@@ -18,3 +18,4 @@ max_minutes: 60.0
 log_every: 50
 save_every: 250
 seed: 0
+init_from: null      # continue from a checkpoint with the same architecture

@@ -41,6 +41,7 @@ class TrainConfig:
     log_every: int = 50
     save_every: int = 250
     seed: int = 0
+    init_from: str | None = None  #: continue from this checkpoint's weights (same architecture)
 
 
 def build_training_buffer(dataset, cfg: TrainConfig) -> tuple[TensorDictReplayBuffer, dict]:
@@ -106,6 +107,14 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
     )
     policy = ReferenceVLA(config)
     policy.set_normalization(**stats)
+    if cfg.init_from is not None:
+        start_from = ReferenceVLA.load(cfg.init_from)
+        if start_from.config != config:
+            raise ValueError(
+                f"rts train: init_from={cfg.init_from} has configuration {start_from.config}, "
+                f"which differs from the requested {config}."
+            )
+        policy.load_state_dict(start_from.state_dict())
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warmup = max(1, min(100, cfg.steps // 10))
     sched = torch.optim.lr_scheduler.LambdaLR(  # linear warm-up, then cosine decay
