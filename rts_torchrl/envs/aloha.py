@@ -62,7 +62,8 @@ def quat_to_rotvec(quat: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions ``(w, x, y, z)``."""
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
     return np.array([
@@ -203,7 +204,7 @@ class AlohaBimanualEnv(EnvBase):
                 cam = model.name2id("top", "camera")
                 translation, quat = s.camera_offset()
                 model.cam_pos[cam] += translation
-                model.cam_quat[cam] = _quat_mul(quat, model.cam_quat[cam])
+                model.cam_quat[cam] = quat_mul(quat, model.cam_quat[cam])
             elif s.name == "lighting":
                 model.light_diffuse[:] = np.clip(model.light_diffuse * s.light_scale(), 0, 1)
                 names = [model.id2name(i, "geom") for i in range(model.ngeom)]

@@ -71,6 +71,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from rts_torchrl.envs.aloha import quat_mul as _quat_mul
 from rts_torchrl.envs.aloha import quat_to_rotvec, rotvec_to_quat
 
 __all__ = [
@@ -204,17 +205,6 @@ def _heading(arm: str, xy) -> float:
     if arm == "right":
         d = -d
     return float(np.degrees(np.arctan2(d[1], d[0])))
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
 
 
 # ------------------------------------------------------------------------ policies
