@@ -9,6 +9,7 @@ control steps (a chunk slice, like TorchRL's ``MultiAction``) and renders once.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Literal
 
@@ -87,7 +88,8 @@ class AlohaBimanualEnv(EnvBase):
     (left first); ``ee`` mode, per arm the mocap position (3), an axis-angle orientation
     (3) and the gripper. Actions outside the bounds of the action spec are **clipped** to
     them; a NaN/Inf or wrongly shaped action raises a ``ValueError`` and leaves the env
-    usable.
+    usable. If the simulation becomes unstable (dm_control's ``PhysicsError``) the episode
+    ends as truncated, with a warning.
 
     Args:
         task (str): ``"transfer_cube"`` or ``"insertion"``.
@@ -341,18 +343,29 @@ class AlohaBimanualEnv(EnvBase):
         return np.clip(arr, self._low, self._high).reshape(-1, 14)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from dm_control.rl.control import PhysicsError
+
         actions = self._check_action(tensordict.get("action"))
         physics = self._physics
         best = 0
+        unstable = False
         for action in actions:
             self._task.before_step(self._to_task_action(action), physics)
-            physics.step(self._n_sub_steps)
+            try:
+                physics.step(self._n_sub_steps)
+            except PhysicsError as err:
+                # An unstable simulation ends the episode (truncated) instead of the
+                # deployment; the next reset restores a valid state.
+                warnings.warn(f"AlohaBimanualEnv: {err}; the episode is truncated.", RuntimeWarning,
+                              stacklevel=2)
+                unstable = True
+                break
             self._step_count += 1
             best = max(best, int(self._task.get_reward(physics)))
             if (best >= _MAX_STAGE and self.terminate_on_success) or self._step_count >= self.max_steps:
                 break
         terminated = best >= _MAX_STAGE and self.terminate_on_success
-        truncated = self._step_count >= self.max_steps and not terminated
+        truncated = (unstable or self._step_count >= self.max_steps) and not terminated
         out = self._observation(best)
         out.set("reward", torch.tensor([float(best)]))
         out.set("terminated", torch.tensor([terminated]))

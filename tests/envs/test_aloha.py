@@ -76,6 +76,20 @@ class TestBattery:
         assert torch.isfinite(out["next", "observation", "state"]).all()
 
 
+def test_unstable_physics_truncates_the_episode_and_reset_recovers():
+    env = make(seed=0, cameras=())
+    td = env.reset()
+    env._physics.data.qvel[:] = np.nan  # force dm_control's PhysicsError on the next step
+    td["action"] = hold_action(env, td)
+    with pytest.warns(RuntimeWarning, match="truncated"):
+        out = env.step(td)["next"]
+    assert bool(out["truncated"]) and bool(out["done"]) and not bool(out["terminated"])
+    td = env.reset()
+    assert torch.isfinite(td["observation", "state"]).all()
+    td["action"] = hold_action(env, td)
+    assert not bool(env.step(td)["next", "done"])
+
+
 def test_out_of_bounds_actions_are_clipped_to_the_spec():
     env = make(seed=0)
     td = env.reset()
