@@ -3,7 +3,8 @@
 ``rts toy [overrides]`` runs the toy end-to-end deployment (base vs RtS, same seeds) and
 writes ``results.json`` and ``episodes.csv``; ``rts demos`` records scripted ALOHA
 demonstrations; ``rts train [overrides]`` trains the reference policy on them;
-``rts memory inspect DIR`` prints the stats of a persisted success memory. Overrides use Hydra syntax (``key=value``,
+``rts deploy [--memory DIR] [overrides]`` runs the continuous deployment (frozen base vs
+RtS on the same seeds) and ``rts memory inspect DIR`` prints the stats of a persisted success memory. Overrides use Hydra syntax (``key=value``,
 ``sampler=direct_replay``).
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -30,8 +32,10 @@ def load_config(name: str, overrides: list[str]):
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
             cfg = compose(config_name=name, overrides=overrides)
     except HydraException as err:
-        samplers = sorted(p.stem for p in (CONFIG_DIR / "sampler").glob("*.yaml"))
-        raise SystemExit(f"rts: bad override: {err}\nvalid samplers: {samplers}") from None
+        groups = {g: sorted(p.stem for p in (CONFIG_DIR / g).glob("*.yaml"))
+                  for g in ("sampler", "memory")}
+        valid = "\n".join(f"valid {g}: {names}" for g, names in groups.items())
+        raise SystemExit(f"rts: bad override: {err}\n{valid}") from None
     return OmegaConf.to_container(cfg, resolve=True)
 
 
@@ -144,6 +148,67 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _deploy(args: argparse.Namespace) -> int:
+    from rts_torchrl.deploy.deployment import (
+        DeployConfig,
+        run_deployment,
+        summary_table,
+        validate_config,
+    )
+
+    overrides = list(args.overrides)
+    if args.memory:
+        overrides.append(f"memory.dir={args.memory}")
+    raw = load_config("deploy", overrides)
+    try:
+        cfg = DeployConfig.from_dict(raw)
+        validate_config(cfg)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(str(err)) from None
+    try:
+        result = run_deployment(cfg)
+    except KeyboardInterrupt:
+        where = f" in {cfg.memory.dir}" if cfg.memory.dir else ""
+        print(f"\nrts deploy: interrupted; every episode committed before the interruption is "
+              f"kept{where}, rerun with the same --memory to continue.", file=sys.stderr)
+        return 130
+    print(summary_table(result["summary"]))
+    print(f"wrote {Path(cfg.out_dir) / 'results.json'}, episodes.csv and cumulative_success.png")
+    return 0
+
+
+def _ablate(args: argparse.Namespace) -> int:
+    import platform
+    import time
+
+    from rts_torchrl.deploy.ablation import STUDIES, ablation_table, run_ablation
+
+    studies = args.study or list(STUDIES)
+    bad = sorted(set(studies) - set(STUDIES))
+    if bad:
+        raise SystemExit(f"rts ablate: unknown studies {bad}; valid studies: {sorted(STUDIES)}.")
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    if not seeds:
+        raise SystemExit("rts ablate: --seeds needs at least one seed.")
+    raw = load_config("deploy", list(args.overrides) + [f"episodes={args.episodes}"])
+    start = time.time()
+    try:
+        result = run_ablation(raw, studies, seeds, out_dir=args.out, variants=args.variant)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
+    out = Path(args.out)
+    (out / "ablation.json").write_text(json.dumps(result, indent=2))
+    command = "rts ablate " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["ablate"] else "rts ablate"
+    lines = [f"Command: `{command}`", f"Seeds: {seeds}; {result['episodes']} episodes per run; "
+             f"machine: {platform.machine()}, {os.cpu_count()} cores; wall time "
+             f"{(time.time() - start) / 60:.1f} min (cached runs are not re-run).", ""]
+    for study, summary in result["summary"].items():
+        lines += [f"### {study}", "", ablation_table(study, summary), ""]
+    (out / "tables.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
 def _memory_inspect(args: argparse.Namespace) -> int:
     path = Path(args.directory)
     meta_path = path / "memory.json"
@@ -191,6 +256,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="'default', 'none', or NAME=MAGNITUDE (repeatable)")
     ev.add_argument("--out", default=None, help="write the per-episode results as JSON")
     ev.set_defaults(func=_evaluate)
+    dep = sub.add_parser("deploy", help="continuous deployment: frozen base vs RtS, same seeds")
+    dep.add_argument("--memory", default=None,
+                     help="persist the success memory in this directory (a rerun continues it)")
+    dep.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. episodes=20 sampler=direct_replay")
+    dep.set_defaults(func=_deploy)
+    abl = sub.add_parser("ablate", help="the paper's ablation studies over several seeds")
+    abl.add_argument("--study", action="append", default=None,
+                     help="component, memory, t0, capacity, sensitivity (repeatable; default all)")
+    abl.add_argument("--variant", action="append", default=None,
+                     help="run only these variants of the studies (repeatable)")
+    abl.add_argument("--seeds", default="10000,20000,30000", help="comma-separated deployment seeds")
+    abl.add_argument("--episodes", type=int, default=40, help="episodes per run")
+    abl.add_argument("--out", default="outputs/ablate")
+    abl.add_argument("overrides", nargs="*", help="Hydra overrides of the deploy config")
+    abl.set_defaults(func=_ablate)
     mem = sub.add_parser("memory", help="success-memory utilities")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
     inspect = mem_sub.add_parser("inspect", help="print the stats of a persisted memory")

@@ -81,7 +81,7 @@ def run_episode(
         td["action"] = actions if execute > 1 else actions[0]
         out = env.step(td)
         nxt = out["next"]
-        done_steps = env._step_count - steps if hasattr(env, "_step_count") else execute
+        done_steps = int(nxt.get("executed_actions", torch.tensor([execute])).reshape(-1)[0])
         if memory is not None:
             for a in actions[:done_steps]:
                 memory.record_action(a, env_index)

@@ -8,6 +8,7 @@ from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, TASKS, AlohaBimanualEn
 from rts_torchrl.envs.demos import DemoDataset, record_demos  # noqa: E402
 from rts_torchrl.envs.fetch import ScriptedFetchPickAndPlace, make_fetch_env  # noqa: E402
 from rts_torchrl.envs.shifts import SHIFT_RANGES, DeploymentShift, parse_shifts  # noqa: E402
+from rts_torchrl.envs.transforms import SuccessMemoryWriter  # noqa: E402
 
 __all__ = [
     "AlohaBimanualEnv",
@@ -21,4 +22,5 @@ __all__ = [
     "DemoDataset",
     "make_fetch_env",
     "ScriptedFetchPickAndPlace",
+    "SuccessMemoryWriter",
 ]

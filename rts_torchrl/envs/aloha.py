@@ -81,7 +81,9 @@ class AlohaBimanualEnv(EnvBase):
     Observations follow TorchRL's VLA schema: ``("observation", "image", <camera>)``
     uint8 ``[3, H, W]`` per requested camera, ``("observation", "state")`` the 14 joint
     positions (6 joints + normalised gripper per arm), ``"language_instruction"``, plus
-    ``success`` (bool), ``stage`` (the task's 0..4 reward) and, for scripted
+    ``success`` (bool), ``stage`` (the task's 0..4 reward), ``executed_actions`` (control
+    actions applied by the last step: fewer than ``actions_per_step`` when the episode ended
+    inside the step, ``0`` after a reset) and, for scripted
     demonstrators, ``("observation", "env_state")`` (object poses). The reward is the stage.
 
     Actions (14-D): ``joint`` mode, 6 joint targets + gripper (0 closed .. 1 open) per arm
@@ -253,6 +255,7 @@ class AlohaBimanualEnv(EnvBase):
             language_instruction=NonTensor(shape=(), example_data=self.instruction, device=self.device),
             success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
             stage=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            executed_actions=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
             shape=(),
         )
         self.reward_spec = Unbounded(shape=(1,), device=self.device)
@@ -280,7 +283,7 @@ class AlohaBimanualEnv(EnvBase):
         qpos = self._physics.named.data.qpos
         return np.concatenate([qpos[j] for j in _LAYOUT[self.task_name]])
 
-    def _observation(self, stage: int) -> TensorDict:
+    def _observation(self, stage: int, executed: int = 0) -> TensorDict:
         qpos = self._task.get_qpos(self._physics)
         return TensorDict(
             {
@@ -292,6 +295,7 @@ class AlohaBimanualEnv(EnvBase):
                 "language_instruction": self.instruction,
                 "success": torch.tensor([stage >= _MAX_STAGE]),
                 "stage": torch.tensor([stage], dtype=torch.int64),
+                "executed_actions": torch.tensor([executed], dtype=torch.int64),
             },
             batch_size=[],
             device=self.device,
@@ -349,6 +353,7 @@ class AlohaBimanualEnv(EnvBase):
         physics = self._physics
         best = 0
         unstable = False
+        start = self._step_count
         for action in actions:
             self._task.before_step(self._to_task_action(action), physics)
             try:
@@ -366,7 +371,7 @@ class AlohaBimanualEnv(EnvBase):
                 break
         terminated = best >= _MAX_STAGE and self.terminate_on_success
         truncated = (unstable or self._step_count >= self.max_steps) and not terminated
-        out = self._observation(best)
+        out = self._observation(best, self._step_count - start)
         out.set("reward", torch.tensor([float(best)]))
         out.set("terminated", torch.tensor([terminated]))
         out.set("truncated", torch.tensor([truncated]))

@@ -160,6 +160,21 @@ class RetrieveThenSteerPolicy(KeyedModule):
         self.in_keys = list(getattr(self, "_observation_keys", []))
 
     @torch.no_grad()
+    def retrieval_key(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The retrieval key ``[*B, D]`` of an observation, without sampling anything.
+
+        For :class:`~rts_torchrl.envs.SuccessMemoryWriter` under
+        :class:`~torchrl.modules.MultiStepActorWrapper`, which does not pass the key on.
+        """
+        td = tensordict.copy()
+        unbatched = td.batch_dims == 0
+        if unbatched:
+            td = td.unsqueeze(0)
+        td.set(self.tensor_keys.tokens, self.policy.encode(td).get("tokens"))
+        key = self.key_encoder(td).get(self.key_encoder.tensor_keys.key)
+        return key.squeeze(0) if unbatched else key
+
+    @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         unbatched = tensordict.batch_dims == 0
         td = tensordict.unsqueeze(0) if unbatched else tensordict

@@ -1,0 +1,229 @@
+"""``rts ablate``: the paper's ablation tables on our tasks, over several deployment seeds.
+
+Every study is a list of *variants*, each a set of overrides of the deployment config run as
+the RtS arm; the frozen base runs once per seed and every variant is compared with it
+pairwise (same seed, same episode index, same initial state). Results are cached per
+``(variant, seed)`` under ``out_dir``, so an interrupted ablation resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import statistics
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.collectors import paired_comparison
+
+from rts_torchrl.deploy.deployment import DeployConfig, run_arm, validate_config
+from rts_torchrl.deploy.runner import EpisodeRecord
+
+__all__ = ["STUDIES", "study_variants", "run_ablation", "ablation_table"]
+
+_UNVERIFIED = {"verify": False, "truncate": False}
+_CRITIC = "checkpoints/transfer_cube_critic.pt"
+
+#: study name -> [(variant name, config overrides)]; ``None`` is the frozen base itself
+STUDIES: dict[str, list[tuple[str, dict | None]]] = {
+    "component": [
+        ("base", None),
+        ("top-1 retrieval", {"rts": {"k": 1, "use_dtw": False}}),
+        ("top-K soft, no DTW", {"rts": {"use_dtw": False}}),
+        ("direct replay", {"sampler": {"name": "direct_replay"}}),
+        ("output interpolation", {"sampler": {"name": "output_interpolation", "lam": 0.5}}),
+        ("full RtS", {}),
+    ],
+    "memory": [
+        ("no memory", None),
+        ("unverified memory", {"memory": _UNVERIFIED}),
+        ("oracle full trajectory", {"memory": {"estimator": "success", "truncate": False}}),
+        ("predicted full trajectory",
+         {"memory": {"estimator": "critic", "critic": _CRITIC, "truncate": False}}),
+        ("predicted prefix (critic)", {"memory": {"estimator": "critic", "critic": _CRITIC}}),
+        ("oracle prefix (stage)", {}),
+    ],
+    "t0": [
+        *[(f"fixed t0={t}", {"rts": {"fixed_t0": t}}) for t in (0.2, 0.4, 0.6, 0.8, 1.0)],
+        ("adaptive t0", {}),
+    ],
+    "capacity": [
+        *[(f"C={c}", {"memory": {"capacity": c}}) for c in (0, 100, 300, 1000)],
+        ("C=unlimited", {}),
+    ],
+    "sensitivity": [
+        ("K=5", {"rts": {"k": 5}}),
+        ("K=20", {"rts": {"k": 20}}),
+        ("gate quantile 0.10", {"rts": {"gate_quantile": 0.10}}),
+        ("gate quantile 0.50", {"rts": {"gate_quantile": 0.50}}),
+        ("gate quantile 0.75", {"rts": {"gate_quantile": 0.75}}),
+        ("t_min=0.6", {"rts": {"t_min": 0.6}}),
+        ("tau=0.01", {"rts": {"tau": 0.01}}),
+        ("tau=0.2", {"rts": {"tau": 0.2}}),
+        ("eta=0.75", {"memory": {"eta": 0.75}}),
+        ("default", {}),
+    ],
+}
+
+
+def study_variants(study: str) -> list[tuple[str, dict | None]]:
+    if study not in STUDIES:
+        raise ValueError(f"rts ablate: unknown study {study!r}; valid studies: {sorted(STUDIES)}.")
+    return STUDIES[study]
+
+
+def _merge(base: dict, override: Mapping) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping) and key != "sampler":
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _run_id(cfg: DeployConfig, arm: str) -> str:
+    """Identical settings share one cached run, whichever study asks for them."""
+    import hashlib
+
+    settings = asdict(cfg)
+    for name in ("seed", "progress", "out_dir", "logger", "arms"):
+        settings.pop(name)
+    text = json.dumps(settings, sort_keys=True, default=str)
+    return f"{arm}-{hashlib.sha1(text.encode()).hexdigest()[:12]}"
+
+
+def _records_from(path: Path) -> list[EpisodeRecord]:
+    return [EpisodeRecord(**r) for r in json.loads(path.read_text())["records"]]
+
+
+def _run_cached(path: Path, cfg: DeployConfig, frozen, arm: str, bar) -> tuple[list, dict]:
+    if path.exists():
+        data = json.loads(path.read_text())
+        bar.update(len(data["records"]))
+        return [EpisodeRecord(**r) for r in data["records"]], data["info"]
+    records, info = run_arm(cfg, frozen, arm, bar=bar)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"config": json.loads(json.dumps(asdict(cfg), default=str)),
+                               "info": json.loads(json.dumps(info, default=str)),
+                               "records": [asdict(r) for r in records]}))
+    tmp.replace(path)
+    return records, info
+
+
+def run_ablation(
+    deploy: Mapping[str, Any],
+    studies: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    out_dir: str | Path,
+    variants: Sequence[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Runs ``studies`` for every seed; returns ``{study: {variant: summary}}``.
+
+    Args:
+        deploy (mapping): the deployment config every variant starts from.
+        studies (sequence of str): names in :data:`STUDIES`.
+        seeds (sequence of int): deployment seeds (each a different sequence of layouts).
+
+    Keyword Args:
+        out_dir: where per-run results are cached and the tables written.
+        variants (sequence of str, optional): run only these variant names.
+        progress (bool, optional): show a progress bar.
+    """
+    from tqdm import tqdm
+
+    from rts_torchrl.deploy.deployment import _resolve_checkpoint
+    from rts_torchrl.policies import ReferenceVLA
+
+    out = Path(out_dir)
+    plan = []
+    for study in studies:
+        for name, override in study_variants(study):
+            if variants and name not in variants and override is not None:
+                continue
+            for seed in seeds:
+                raw = _merge(dict(deploy), {"seed": int(seed), "progress": False})
+                arm = "base" if override is None else "rts"
+                cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
+                plan.append((study, name, seed, cfg, arm, out / "runs" / _run_id(cfg, arm)
+                             / f"seed{seed}.json"))
+    for *_, cfg, _, _ in plan:
+        validate_config(cfg)  # every variant is checked before anything runs
+    frozen = ReferenceVLA.load(str(_resolve_checkpoint(plan[0][3].checkpoint)))
+    episodes = plan[0][3].episodes
+    unique = {p[5] for p in plan} | {None}
+    bar = tqdm(total=(len(unique) - 1 + len(seeds)) * episodes, disable=not progress,
+               desc="rts ablate")
+    results: dict[str, dict[str, dict[int, list]]] = {}
+    base: dict[int, list] = {}
+    done: dict[Path, list] = {}
+    start = time.perf_counter()
+    # the base runs first for every seed (a study without a base row still needs it)
+    for seed in seeds:
+        cfg = DeployConfig.from_dict(_merge(_merge(dict(deploy), {"seed": int(seed), "progress": False}),
+                                            {"arms": ["base"]}))
+        path = out / "runs" / _run_id(cfg, "base") / f"seed{seed}.json"
+        bar.set_description(f"base (seed {seed})")
+        base[seed] = done[path] = _run_cached(path, cfg, frozen, "base", bar)[0]
+    for study, name, seed, cfg, arm, path in plan:
+        bar.set_description(f"{study}: {name} (seed {seed})")
+        if path not in done:
+            done[path] = _run_cached(path, cfg, frozen, arm, bar)[0]
+        results.setdefault(study, {}).setdefault(name, {})[seed] = done[path]
+    bar.close()
+    summary = {study: {name: _summarize_variant(runs, base) for name, runs in variants_.items()}
+               for study, variants_ in results.items()}
+    return {"summary": summary, "seeds": list(seeds), "episodes": episodes,
+            "wall_s": time.perf_counter() - start}
+
+
+def _summarize_variant(runs: Mapping[int, list], base: Mapping[int, list]) -> dict[str, Any]:
+    per_seed = {seed: sum(r.success for r in recs) / len(recs) for seed, recs in runs.items()}
+    rates = list(per_seed.values())
+    pairs_v, pairs_b, lat_v, lat_b = [], [], [], []
+    for seed, recs in runs.items():
+        by_key = {(r.env, r.env_episode): r for r in base[seed]}
+        for r in recs:
+            b = by_key.get((r.env, r.env_episode))
+            if b is not None:
+                pairs_v.append(float(r.success))
+                pairs_b.append(float(b.success))
+        lat_v.append(statistics.mean(r.latency_s for r in recs))
+        lat_b.append(statistics.mean(r.latency_s for r in base[seed]))
+    cmp = paired_comparison(torch.tensor(pairs_v), torch.tensor(pairs_b),
+                            generator=torch.Generator().manual_seed(0))
+    allrecs = [r for recs in runs.values() for r in recs]
+    return {
+        "success_per_seed": per_seed,
+        "success_mean": statistics.mean(rates),
+        "success_std": statistics.stdev(rates) if len(rates) > 1 else 0.0,
+        "paired_difference": float(cmp["estimate"]),
+        "paired_ci": [float(cmp["ci_low"]), float(cmp["ci_high"])],
+        "pairs": len(pairs_v),
+        "prior_fraction": statistics.mean(r.prior_fraction for r in allrecs),
+        "mean_t0": statistics.mean(r.mean_t0 for r in allrecs),
+        "latency_ratio": statistics.mean(lat_v) / statistics.mean(lat_b),
+        "final_memory_size": statistics.mean(recs[-1].memory_size for recs in runs.values()),
+    }
+
+
+def ablation_table(study: str, summary: Mapping[str, Mapping[str, Any]]) -> str:
+    """A markdown table of one study."""
+    head = ("| variant | success (mean ± std over seeds) | paired diff vs base [95% CI] | "
+            "decisions with prior | mean t0 | memory at end |")
+    lines = [head, "|---|---|---|---|---|---|"]
+    for name, s in summary.items():
+        lo, hi = s["paired_ci"]
+        lines.append(
+            f"| {name} | {s['success_mean']:.3f} ± {s['success_std']:.3f} | "
+            f"{s['paired_difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] (n={s['pairs']}) | "
+            f"{s['prior_fraction']:.2f} | {s['mean_t0']:.2f} | {s['final_memory_size']:.0f} |"
+        )
+    return "\n".join(lines)

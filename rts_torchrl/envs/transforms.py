@@ -1,0 +1,256 @@
+"""Env transforms of Retrieve-then-Steer: the success-memory writer."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+
+from rts_torchrl.keys import KEY_KEY
+from rts_torchrl.memory import ProgressCalibration, SuccessMemory
+
+__all__ = ["SuccessMemoryWriter"]
+
+
+class SuccessMemoryWriter(Transform):
+    """Writes the successful prefixes of finished episodes into a :class:`SuccessMemory`.
+
+    At every decision step the transform buffers, per environment of the batch, the
+    retrieval key the policy used and the control actions the environment executed; it keeps
+    the progress signal only at the evaluation times of the memory's interval
+    :math:`\\Delta` (every step for a cheap stage signal, every :math:`\\Delta`-th frame for
+    a learned critic). When an environment reports ``done``, the episode is calibrated by the
+    memory's progress estimator and the accepted prefix (decisions up to the progress peak of
+    an episode with :math:`P \\ge \\eta`) is committed. An episode cut by a reset before
+    ``done`` is discarded.
+
+    Two ways of executing chunks are supported:
+
+    * the environment steps a slice of the chunk per TorchRL step (``action`` of shape
+      ``[*B, n, A]``, e.g. :class:`~rts_torchrl.envs.AlohaBimanualEnv` with
+      ``actions_per_step=n`` or TorchRL's :class:`~torchrl.envs.MultiAction`): every step is
+      a decision and the key is read from the input tensordict at ``("rts", "key")``. The
+      env's ``executed_actions`` entry, when present, says how many of the ``n`` actions ran
+      before the episode ended;
+    * :class:`~torchrl.modules.MultiStepActorWrapper` executing one action per step: the
+      wrapper does not pass the RtS entries on, so decision steps are read from its
+      ``counter`` (``1`` right after a re-plan) and the key is recomputed with ``key_fn``
+      (e.g. :meth:`RetrieveThenSteerPolicy.retrieval_key`).
+
+    Place the transform on the batched environment (``TransformedEnv(SerialEnv(...),
+    writer)`` or around a :class:`~torchrl.envs.ParallelEnv`) so that the memory lives in
+    the process that runs the policy.
+
+    Args:
+        memory (SuccessMemory): the memory to write to; it needs at least as many episode
+            buffers (``num_envs``) as the batch has environments.
+
+    Keyword Args:
+        signal_key (NestedKey, optional): the progress signal the memory's estimator reads:
+            the stage for :class:`~rts_torchrl.memory.EnvStageProgress`, a camera frame for a
+            learned critic. Defaults to ``"stage"``.
+        task (str or int, optional): task of the committed entries. Defaults to ``-1``.
+        key_fn (callable, optional): ``td -> key [*B, D]``, used when the input carries no key
+            (chunks executed by ``MultiStepActorWrapper``). Defaults to ``None``.
+        on_commit (callable, optional): called as ``on_commit(env_index, calibration)`` after
+            each finished episode. Defaults to ``None``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> from rts_torchrl.memory import EnvStageProgress, SuccessMemory
+        >>> memory = SuccessMemory(key_dim=4, horizon=2, action_dim=7,
+        ...                        estimator=EnvStageProgress(1))
+        >>> writer = SuccessMemoryWriter(memory, signal_key="done")
+        >>> env = TransformedEnv(ContinuousActionVecMockEnv(), writer)
+        >>> td = env.reset()
+        >>> for _ in range(3):
+        ...     td["rts", "key"] = torch.randn(4)
+        ...     td["action"] = torch.randn(7)
+        ...     td = env.step(td)["next"]
+        >>> writer.num_decisions(0)
+        3
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by :class:`SuccessMemoryWriter`.
+
+        Attributes:
+            key: retrieval key of a decision. Defaults to ``("rts", "key")``.
+            action: executed action(s). Defaults to ``"action"``.
+            done: end of episode. Defaults to ``"done"``.
+            executed: number of control actions executed by a step. Defaults to
+                ``"executed_actions"`` (optional entry).
+            counter: ``MultiStepActorWrapper``'s action counter. Defaults to ``"counter"``.
+            reset: partial-reset mask. Defaults to ``"_reset"``.
+        """
+
+        key: NestedKey = KEY_KEY
+        action: NestedKey = "action"
+        done: NestedKey = "done"
+        executed: NestedKey = "executed_actions"
+        counter: NestedKey = "counter"
+        reset: NestedKey = "_reset"
+
+    def __init__(
+        self,
+        memory: SuccessMemory,
+        *,
+        signal_key: NestedKey = "stage",
+        task: str | int = -1,
+        key_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        on_commit: Callable[[int, ProgressCalibration], None] | None = None,
+    ) -> None:
+        if not isinstance(memory, SuccessMemory):
+            raise TypeError(
+                f"SuccessMemoryWriter: memory must be a SuccessMemory, got {type(memory).__name__}."
+            )
+        super().__init__(in_keys=[], out_keys=[])
+        self.memory = memory
+        self.signal_key = signal_key
+        self.task = task
+        self.key_fn = key_fn
+        self.on_commit = on_commit
+        self._tensor_keys = self._AcceptedKeys()
+        self._signals: list[list[Any]] = [[] for _ in memory.buffers]
+
+    @property
+    def tensor_keys(self):
+        return self._tensor_keys
+
+    def set_keys(self, **kwargs) -> SuccessMemoryWriter:
+        """Renames the keys the writer reads, e.g. ``set_keys(key=("my", "key"))``."""
+        valid = set(self._AcceptedKeys.__dataclass_fields__)
+        for name, value in kwargs.items():
+            if name not in valid:
+                raise ValueError(
+                    f"SuccessMemoryWriter.set_keys: {name!r} is not a key of this transform; "
+                    f"valid keys are {sorted(valid)}."
+                )
+            setattr(self._tensor_keys, name, value)
+        return self
+
+    def num_decisions(self, env_index: int) -> int:
+        """Decisions buffered for the running episode of ``env_index``."""
+        return self.memory.buffers[env_index].num_decisions
+
+    # ----------------------------------------------------------------- helpers
+    @staticmethod
+    def _flat(td: TensorDictBase) -> TensorDictBase:
+        if td.batch_dims == 0:
+            return td.unsqueeze(0)
+        return td.reshape(-1) if td.batch_dims > 1 else td
+
+    def _check_batch(self, n: int) -> None:
+        if n > len(self.memory.buffers):
+            raise ValueError(
+                f"SuccessMemoryWriter: the environment batch has {n} environments but the "
+                f"memory holds {len(self.memory.buffers)} episode buffers; build the memory "
+                f"with SuccessMemory(..., num_envs={n})."
+            )
+
+    def _keep_signal(self, env_index: int, value: Any) -> None:
+        """Keeps the signal of decision ``len(signals)``: scalars always, frames only at the
+        evaluation times (the others are never read by the calibration)."""
+        signals = self._signals[env_index]
+        if value.numel() == 1 or len(signals) % self.memory.interval == 0:
+            signals.append(value.detach().clone())
+        else:
+            signals.append(None)
+
+    def _decision_keys(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(mask [N] of decision envs, keys [n_decisions, D])``, or ``None``."""
+        keys = td.get(self.tensor_keys.key, None)
+        counter = td.get(self.tensor_keys.counter, None)
+        if counter is None:
+            if keys is None:
+                raise KeyError(
+                    f"SuccessMemoryWriter: the step input holds no retrieval key at "
+                    f"{self.tensor_keys.key} and no MultiStepActorWrapper counter at "
+                    f"{self.tensor_keys.counter}; run a RetrieveThenSteerPolicy (or pass key_fn)."
+                )
+            return torch.ones(td.shape[0], dtype=torch.bool), keys
+        mask = counter.reshape(td.shape[0]) == 1
+        if not mask.any():
+            return mask, None
+        if self.key_fn is not None:
+            return mask, self.key_fn(td[mask])
+        if keys is None:
+            raise ValueError(
+                "SuccessMemoryWriter: chunks are executed by MultiStepActorWrapper, which does "
+                "not pass the retrieval key on; pass key_fn=rts_policy.retrieval_key."
+            )
+        return mask, keys[mask]
+
+    # ------------------------------------------------------------ transform API
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        td, nxt = self._flat(tensordict), self._flat(next_tensordict)
+        n = td.shape[0]
+        self._check_batch(n)
+        decisions = self._decision_keys(td)
+        actions = td.get(self.tensor_keys.action)
+        done = nxt.get(self.tensor_keys.done).reshape(n)
+        executed = nxt.get(self.tensor_keys.executed, None)
+        signal = td.get(self.signal_key)
+        mask, keys = decisions
+        rows = iter(keys) if keys is not None else iter(())
+        for b in range(n):
+            if mask[b]:
+                self.memory.record_decision(next(rows), b)
+                self._keep_signal(b, signal[b])
+            if not self.memory.buffers[b].num_decisions:
+                continue  # the writer joined mid-episode: wait for the next episode
+            act = actions[b]
+            if act.ndim == 1:
+                act = act.unsqueeze(0)
+            count = act.shape[0] if executed is None else int(executed[b].reshape(-1)[0])
+            for a in act[:count]:
+                self.memory.record_action(a, b)
+            if done[b]:
+                self._finish(b, nxt.get(self.signal_key)[b])
+        return next_tensordict
+
+    def _finish(self, env_index: int, final_signal: Any) -> None:
+        signals = self._signals[env_index]
+        signals.append(final_signal.detach().clone())
+        if isinstance(final_signal, torch.Tensor) and all(s is not None for s in signals):
+            signal = torch.stack(signals).reshape(len(signals), -1).squeeze(-1) \
+                if final_signal.numel() == 1 else torch.stack(signals)
+        else:
+            signal = signals
+        buf = self.memory.buffers[env_index]
+        if buf.actions:
+            cal = self.memory.commit(env_index, signal, task=self.task)
+            if self.on_commit is not None:
+                self.on_commit(env_index, cal)
+        else:
+            self.memory.discard(env_index)
+        self._signals[env_index] = []
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        n = len(self.memory.buffers)
+        mask = None if tensordict is None else tensordict.get(self.tensor_keys.reset, None)
+        if mask is None:
+            envs = range(n)
+        else:
+            envs = mask.reshape(-1).nonzero().reshape(-1).tolist()
+        for b in envs:
+            if b < n and self.memory.buffers[b].num_decisions:
+                self.memory.discard(b)
+            if b < n:
+                self._signals[b] = []
+        return tensordict_reset
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(memory={self.memory!r}, signal_key={self.signal_key!r}, "
+            f"task={self.task!r})"
+        )
