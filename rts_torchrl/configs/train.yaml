@@ -19,3 +19,7 @@ log_every: 50
 save_every: 250
 seed: 0
 init_from: null      # continue from a checkpoint with the same architecture
+eval_every: 0        # run the policy in the env every N steps (0 = never); seeds 10000..
+eval_episodes: 10
+eval_shift: none     # none | default (the task's default deployment shift)
+eval_execute: 10     # chunk actions executed per decision

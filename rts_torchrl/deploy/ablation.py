@@ -158,8 +158,8 @@ def run_ablation(
         validate_config(cfg)  # every variant is checked before anything runs
     frozen = ReferenceVLA.load(str(_resolve_checkpoint(plan[0][3].checkpoint)))
     episodes = plan[0][3].episodes
-    unique = {p[5] for p in plan} | {None}
-    bar = tqdm(total=(len(unique) - 1 + len(seeds)) * episodes, disable=not progress,
+    unique = {p[5] for p in plan if p[4] != "base"}
+    bar = tqdm(total=(len(unique) + len(seeds)) * episodes, disable=not progress,
                desc="rts ablate")
     results: dict[str, dict[str, dict[int, list]]] = {}
     base: dict[int, list] = {}

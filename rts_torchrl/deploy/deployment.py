@@ -187,6 +187,8 @@ def validate_config(cfg: DeployConfig) -> None:
         raise ValueError(f"rts deploy: episodes must be >= 1, got {cfg.episodes}.")
     if cfg.env.num_envs < 1:
         raise ValueError(f"rts deploy: env.num_envs must be >= 1, got {cfg.env.num_envs}.")
+    if cfg.video and not cfg.logger:
+        raise ValueError("rts deploy: video=true writes through a logger; set logger=csv (or another).")
     if cfg.logger not in ("csv", "tensorboard", "wandb", ""):
         raise ValueError(f"rts deploy: logger must be csv, tensorboard, wandb or '', got {cfg.logger!r}.")
     ckpt = _resolve_checkpoint(cfg.checkpoint)
@@ -228,9 +230,13 @@ def make_memory(cfg: DeployConfig, policy, num_envs: int):
     return memory, signal_key
 
 
-def make_env(cfg: DeployConfig, policy, writer=None):
-    """The (batched) deployment env; ``writer`` goes on the batch, in this process."""
-    from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+def make_env(cfg: DeployConfig, policy, writer=None, video_logger=None, video_tag: str = "episode"):
+    """The (batched) deployment env; ``writer`` goes on the batch, in this process.
+
+    With ``video_logger``, TorchRL's :class:`~torchrl.record.VideoRecorder` writes one video
+    of the policy's first camera per finished episode through that logger.
+    """
+    from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 
     from rts_torchrl.envs import AlohaBimanualEnv
 
@@ -249,7 +255,13 @@ def make_env(cfg: DeployConfig, policy, writer=None):
         env = ParallelEnv(cfg.env.num_envs, make_one, mp_start_method="fork")
     else:
         env = SerialEnv(cfg.env.num_envs, make_one)
-    return TransformedEnv(env, writer) if writer is not None else env
+    transforms = [] if writer is None else [writer]
+    if video_logger is not None:
+        from torchrl.record import VideoRecorder
+
+        transforms.append(VideoRecorder(video_logger, tag=video_tag, skip=1, dump_on_done=True,
+                                        in_keys=[("observation", "image", pcfg.cameras[0])]))
+    return TransformedEnv(env, Compose(*transforms)) if transforms else env
 
 
 def layout_of(cfg: DeployConfig, policy):
@@ -298,7 +310,8 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
         memory = SuccessMemory(reference_key_dim(frozen.config), frozen.chunk_size,
                                frozen.action_dim, num_envs=num_envs)
         policy = make_policy(cfg, frozen, memory, arm, cfg.seed)
-        env = make_env(cfg, frozen)
+        env = make_env(cfg, frozen, video_logger=logger if cfg.video else None,
+                       video_tag=f"{arm}_episode")
     else:
         if memory is None:
             memory, signal_key = make_memory(cfg, frozen, num_envs)
@@ -324,7 +337,8 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
 
         writer = SuccessMemoryWriter(memory, signal_key=signal_key, task=cfg.env.task,
                                      on_commit=on_commit)
-        env = make_env(cfg, frozen, writer)
+        env = make_env(cfg, frozen, writer, video_logger=logger if cfg.video else None,
+                       video_tag=f"{arm}_episode")
     actor = ChunkExecutionActor(policy, cfg.execute)
     successes: list[bool] = []
 
@@ -455,7 +469,12 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     frozen = ReferenceVLA.load(str(_resolve_checkpoint(cfg.checkpoint)))
     frozen_hash = parameter_hash(frozen)
     logger = None
-    if cfg.logger:
+    if cfg.logger == "csv":
+        from torchrl.record.loggers import CSVLogger
+
+        # videos as tensors (.pt): MP4 would need torchcodec, which is not installed here
+        logger = CSVLogger("deploy", log_dir=str(out / "logs"), video_format="pt")
+    elif cfg.logger:
         from torchrl.record.loggers import get_logger
 
         logger = get_logger(cfg.logger, logger_name=str(out / "logs"), experiment_name="deploy")

@@ -11,7 +11,7 @@ from rts_torchrl.deploy.episodes import run_episode, success_rate
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules import RetrieveThenSteerPolicy
 
-__all__ = ["evaluate_checkpoint", "DEFAULT_SHIFTS"]
+__all__ = ["evaluate_checkpoint", "evaluate_policy", "DEFAULT_SHIFTS"]
 
 #: the default deployment shift of each task (fixed for a whole deployment): the object
 #: layout narrowed to a local region covering 30% of the training range per axis. Camera
@@ -23,8 +23,16 @@ DEFAULT_SHIFTS = {
 }
 
 
-def evaluate_checkpoint(
-    checkpoint: str,
+def evaluate_checkpoint(checkpoint: str, **kwargs) -> dict:
+    """Loads ``checkpoint`` and runs :func:`evaluate_policy` on it."""
+    from rts_torchrl.policies import ReferenceVLA
+
+    result = evaluate_policy(ReferenceVLA.load(checkpoint), **kwargs)
+    return {"checkpoint": str(checkpoint), **result}
+
+
+def evaluate_policy(
+    policy,
     *,
     task: str = "transfer_cube",
     action_mode: str = "ee",
@@ -34,26 +42,28 @@ def evaluate_checkpoint(
     shift=None,
     progress: bool = True,
 ) -> dict:
-    """Runs the frozen policy with its base sampler for ``episodes`` seeded episodes."""
+    """Runs a frozen :class:`ReferenceVLA` with its base sampler for ``episodes`` seeded episodes.
+
+    Episode ``i`` uses layout seed ``seed + i``. Returns the success rate, the distribution of
+    the highest stage reached and the per-episode results.
+    """
     from tqdm import tqdm
 
+    from rts_torchrl.deploy.deployment import reference_key_dim
     from rts_torchrl.envs import AlohaBimanualEnv
-    from rts_torchrl.policies import ReferenceVLA
 
-    policy = ReferenceVLA.load(checkpoint)
     cfg = policy.config
     env = AlohaBimanualEnv(task, action_mode=action_mode, cameras=cfg.cameras,
                            image_size=cfg.image_size, actions_per_step=execute, shift=shift)
-    gh, gw = cfg.token_grid
-    key_dim = len(cfg.cameras) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
-    base = RetrieveThenSteerPolicy(policy, SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim),
+    base = RetrieveThenSteerPolicy(policy, SuccessMemory(reference_key_dim(cfg), cfg.chunk_size,
+                                                         cfg.action_dim),
                                    sampler="flow_euler" if cfg.kind == "flow" else "ddim")
     results = []
     with torch.no_grad():
         for i in tqdm(range(episodes), disable=not progress, desc=f"eval {shift or 'nominal'}"):
             results.append(run_episode(env, base, seed + i, execute=execute))
+    env.close()
     return {
-        "checkpoint": str(checkpoint),
         "task": task,
         "shift": shift,
         "episodes": episodes,

@@ -1,4 +1,10 @@
-"""Frozen generative policies and adapters."""
+"""Frozen generative policies and adapters.
+
+The LeRobot adapters (the optional ``lerobot`` extra) are exported lazily: importing this
+package never imports LeRobot.
+"""
+
+from importlib import import_module
 
 from rts_torchrl.policies.base import GenerativePolicy, freeze, parameter_hash
 from rts_torchrl.policies.reference import ReferenceVLA, ReferenceVLAConfig
@@ -12,4 +18,23 @@ __all__ = [
     "DiffusionActorAdapter",
     "ReferenceVLA",
     "ReferenceVLAConfig",
+    "LeRobotFlowAdapter",
+    "LeRobotDiffusionAdapter",
+    "import_lerobot",
+    "torchvision_placeholder",
 ]
+
+_LAZY = {
+    "LeRobotFlowAdapter": "rts_torchrl.policies.lerobot_adapters",
+    "LeRobotDiffusionAdapter": "rts_torchrl.policies.lerobot_adapters",
+    "import_lerobot": "rts_torchrl.policies._lerobot_import",
+    "torchvision_placeholder": "rts_torchrl.policies._lerobot_import",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -42,6 +43,10 @@ class TrainConfig:
     save_every: int = 250
     seed: int = 0
     init_from: str | None = None  #: continue from this checkpoint's weights (same architecture)
+    eval_every: int = 0  #: run the policy in the env every this many steps (0 = never)
+    eval_episodes: int = 10  #: episodes per periodic evaluation (seeds 10000.., not demo seeds)
+    eval_shift: str = "none"  #: "none" or "default" (the task's default deployment shift)
+    eval_execute: int = 10  #: chunk actions executed per decision during evaluation
 
 
 def build_training_buffer(dataset, cfg: TrainConfig) -> tuple[TensorDictReplayBuffer, dict]:
@@ -122,6 +127,26 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
     )
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if cfg.eval_shift not in ("none", "default"):
+        raise ValueError(f"rts train: eval_shift must be 'none' or 'default', got {cfg.eval_shift!r}.")
+    evals = []
+
+    def evaluate(step: int) -> None:
+        from rts_torchrl.deploy.evaluate import DEFAULT_SHIFTS, evaluate_policy
+
+        task = dataset.manifest["task"]
+        # a frozen copy: RtS freezes the policy it runs, the trained one must stay trainable
+        result = evaluate_policy(
+            copy.deepcopy(policy), task=task, action_mode=dataset.manifest["action_mode"],
+            episodes=cfg.eval_episodes, execute=cfg.eval_execute, progress=False,
+            shift=DEFAULT_SHIFTS[task] if cfg.eval_shift == "default" else None,
+        )
+        evals.append({"step": step, "success_rate": result["success_rate"],
+                      "mean_max_stage": result["mean_max_stage"],
+                      "minutes": (time.time() - start) / 60})
+        bar.write(f"step {step}: success {result['success_rate']:.2f} over {cfg.eval_episodes} "
+                  f"episodes (mean max stage {result['mean_max_stage']:.2f})")
+
     log = []
     start = time.time()
     bar = tqdm(range(cfg.steps), disable=not progress, desc="train")
@@ -144,11 +169,16 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
         elapsed = (time.time() - start) / 60
         if step % cfg.save_every == 0 or elapsed > cfg.max_minutes:
             policy.save(out, extra={"train": asdict(cfg), "step": step, "minutes": elapsed, "log": log})
+        if cfg.eval_every and done % cfg.eval_every == 0:
+            evaluate(done)
         if elapsed > cfg.max_minutes:
             break
+    if cfg.eval_every and (not evals or evals[-1]["step"] != done):
+        evaluate(done)
     minutes = (time.time() - start) / 60
-    policy.save(out, extra={"train": asdict(cfg), "step": done, "minutes": minutes, "log": log})
+    policy.save(out, extra={"train": asdict(cfg), "step": done, "minutes": minutes, "log": log,
+                            "evaluations": evals})
     summary = {"checkpoint": str(out), "steps": done, "minutes": minutes,
-               "final_loss_ema": ema, "samples": len(buffer), "log": log}
+               "final_loss_ema": ema, "samples": len(buffer), "log": log, "evaluations": evals}
     (out.with_suffix(".json")).write_text(json.dumps(summary, indent=2))
     return summary

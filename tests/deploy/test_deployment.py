@@ -26,7 +26,8 @@ def config(tmp_path, **kwargs):
 
 
 def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
-    result = run_deployment(config(tmp_path, memory={"verify": False, "truncate": False}))
+    result = run_deployment(config(tmp_path, memory={"verify": False, "truncate": False},
+                                   video=True))
     out = tmp_path / "out"
     records = result["records"]
     assert [len(records[a]) for a in ("base", "rts")] == [2, 2]
@@ -48,7 +49,12 @@ def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
     assert (out / "cumulative_success.png").stat().st_size > 1000
     # TorchRL's CSV logger wrote the per-episode scalars
     scalars = out / "logs" / "deploy" / "scalars"
-    assert (scalars / "rts" / "memory_size.csv").exists() or any(scalars.rglob("memory_size*"))
+    assert any(scalars.rglob("memory_size*")) and any(scalars.rglob("cumulative_success*"))
+    # ... and TorchRL's VideoRecorder one video per episode and arm (CSV logger: .pt tensors)
+    videos = sorted(p.name for p in (out / "logs" / "deploy" / "videos").rglob("*.pt"))
+    assert len(videos) == 4, videos
+    frames = torch.load(next((out / "logs" / "deploy" / "videos").rglob("rts_episode*.pt")))
+    assert frames.shape[-3:] == (3, 96, 128) and frames.dtype == torch.uint8
 
 
 @pytest.mark.parametrize(

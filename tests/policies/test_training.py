@@ -131,3 +131,20 @@ def test_policy_parameters_unchanged_by_rts_decisions():
         memory.extend(out["rts", "key"], out["vla_action", "chunk"], episode=i // 5)
     assert len(memory) == 30
     assert parameter_hash(policy) == before
+
+
+def test_periodic_evaluation_runs_the_policy_in_the_env_and_keeps_training(tiny_dataset, tmp_path):
+    cfg = tiny_config(tiny_dataset, tmp_path / "p.pt", steps=4, eval_every=2, eval_episodes=1,
+                      eval_execute=4)
+    summary = train_reference_policy(cfg, progress=False)
+    assert [e["step"] for e in summary["evaluations"]] == [2, 4]
+    assert all(0.0 <= e["success_rate"] <= 1.0 for e in summary["evaluations"])
+    # the evaluation runs a frozen copy: training goes on exactly as without evaluation
+    plain = train_reference_policy(tiny_config(tiny_dataset, tmp_path / "q.pt", steps=4),
+                                   progress=False)
+    assert [e["loss"] for e in summary["log"]] == [e["loss"] for e in plain["log"]]
+    assert parameter_hash(ReferenceVLA.load(tmp_path / "p.pt")) == parameter_hash(
+        ReferenceVLA.load(tmp_path / "q.pt"))
+    with pytest.raises(ValueError, match="eval_shift"):
+        train_reference_policy(tiny_config(tiny_dataset, tmp_path / "q.pt", steps=1,
+                                           eval_shift="fog"), progress=False)
