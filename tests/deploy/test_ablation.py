@@ -1,0 +1,52 @@
+"""`rts ablate`: variants share cached runs, every one is paired with the base of its seed."""
+
+import json
+
+import pytest
+
+from rts_torchrl.cli import load_config, main
+from rts_torchrl.deploy.ablation import STUDIES, ablation_table, run_ablation, study_variants
+
+
+def deploy_config():
+    return load_config("deploy", ["env.max_steps=20", "episodes=2", "logger=", "memory=unverified"])
+
+
+def test_ablation_runs_pairs_and_caches(tmp_path):
+    out = tmp_path / "abl"
+    variants = ["top-1 retrieval", "full RtS"]
+    result = run_ablation(deploy_config(), ["component"], [5, 6], out_dir=out, variants=variants,
+                          progress=False)
+    summary = result["summary"]["component"]
+    assert list(summary) == ["base", "top-1 retrieval", "full RtS"]
+    for name, s in summary.items():
+        assert s["pairs"] == 4 and set(s["success_per_seed"]) == {5, 6}
+        # the paired difference of success indicators is the difference of the means
+        base_mean = sum(summary["base"]["success_per_seed"].values()) / 2
+        assert s["paired_difference"] == pytest.approx(s["success_mean"] - base_mean, abs=1e-6)
+    # the unverified memory keeps every decision: 2 episodes x 2 decisions
+    assert summary["full RtS"]["final_memory_size"] == 4
+    runs = sorted(p.parent.name for p in out.glob("runs/*/seed5.json"))
+    assert len(runs) == 3 and sum(r.startswith("base-") for r in runs) == 1
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/*.json")}
+    # the same settings in another study (t0: "adaptive t0" == component "full RtS") reuse
+    # the cached run: nothing is re-run
+    again = run_ablation(deploy_config(), ["t0"], [5, 6], out_dir=out, variants=["adaptive t0"],
+                         progress=False)
+    assert {p: p.stat().st_mtime_ns for p in out.glob("runs/*/*.json")} == stamps
+    assert again["summary"]["t0"]["adaptive t0"] == summary["full RtS"]
+    table = ablation_table("component", summary)
+    assert table.count("\n") == 4 and "| full RtS |" in table
+
+
+def test_cli_writes_tables_and_rejects_unknown_names(tmp_path, capsys):
+    out = tmp_path / "abl"
+    main(["ablate", "--study", "component", "--variant", "full RtS", "--seeds", "5",
+          "--episodes", "1", "--out", str(out), "env.max_steps=10", "logger="])
+    assert "### component" in (out / "tables.md").read_text()
+    assert json.loads((out / "ablation.json").read_text())["seeds"] == [5]
+    with pytest.raises(SystemExit, match="valid studies"):
+        main(["ablate", "--study", "everything", "--out", str(out)])
+    with pytest.raises(ValueError, match="valid studies"):
+        study_variants("nope")
+    assert set(STUDIES) == {"component", "memory", "t0", "capacity", "sensitivity"}
