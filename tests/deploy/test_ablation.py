@@ -19,7 +19,7 @@ def test_ablation_runs_pairs_and_caches(tmp_path):
                           progress=False)
     summary = result["summary"]["component"]
     assert list(summary) == ["base", "top-1 retrieval", "full RtS"]
-    for name, s in summary.items():
+    for s in summary.values():
         assert s["pairs"] == 4 and set(s["success_per_seed"]) == {5, 6}
         # the paired difference of success indicators is the difference of the means
         base_mean = sum(summary["base"]["success_per_seed"].values()) / 2
