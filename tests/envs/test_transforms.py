@@ -5,6 +5,8 @@ episode, so the accepted prefix of every episode is known in advance: P = max st
 (accepted iff the script reaches 4) and tau* = the first decision at the peak.
 """
 
+import functools
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -212,3 +214,20 @@ def test_bad_inputs_fail_clearly():
         single.step(td)
     with pytest.raises(ValueError, match="valid keys"):
         SuccessMemoryWriter(SuccessMemory(D, H, A)).set_keys(bogus="x")
+
+
+def test_parallel_env_batch_commits_in_the_main_process():
+    from torchrl.envs import ParallelEnv
+
+    memory = SuccessMemory(D, H, A, num_envs=2)
+    env = TransformedEnv(
+        ParallelEnv(2, functools.partial(StageScriptEnv, SCRIPTS, n=3), mp_start_method="fork"),
+        SuccessMemoryWriter(memory))
+    try:
+        run(env, CountingActor(3), frames=2 * 13)
+    finally:
+        if not env.is_closed:
+            env.close()
+    data = memory.chronological()
+    assert len(data) == 16 and memory.stats()["episodes_committed"] == 4
+    assert data["actions"][3, :, 0].tolist() == [9, 10, 11, 12, 13, 14]
