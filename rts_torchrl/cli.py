@@ -181,7 +181,7 @@ def _ablate(args: argparse.Namespace) -> int:
     import platform
     import time
 
-    from rts_torchrl.deploy.ablation import STUDIES, ablation_table, run_ablation
+    from rts_torchrl.deploy.ablation import STUDIES, ablation_table, plot_study, run_ablation
 
     studies = args.study or list(STUDIES)
     bad = sorted(set(studies) - set(STUDIES))
@@ -193,18 +193,22 @@ def _ablate(args: argparse.Namespace) -> int:
     raw = load_config("deploy", list(args.overrides) + [f"episodes={args.episodes}"])
     start = time.time()
     try:
-        result = run_ablation(raw, studies, seeds, out_dir=args.out, variants=args.variant)
+        result = run_ablation(raw, studies, seeds, out_dir=args.out, variants=args.variant,
+                              cached_only=args.cached_only)
     except ValueError as err:
         raise SystemExit(str(err)) from None
     out = Path(args.out)
-    (out / "ablation.json").write_text(json.dumps(result, indent=2))
+    name = args.name or "_".join(studies)
+    (out / f"ablation_{name}.json").write_text(json.dumps(result, indent=2))
     command = "rts ablate " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["ablate"] else "rts ablate"
     lines = [f"Command: `{command}`", f"Seeds: {seeds}; {result['episodes']} episodes per run; "
              f"machine: {platform.machine()}, {os.cpu_count()} cores; wall time "
              f"{(time.time() - start) / 60:.1f} min (cached runs are not re-run).", ""]
     for study, summary in result["summary"].items():
-        lines += [f"### {study}", "", ablation_table(study, summary), ""]
-    (out / "tables.md").write_text("\n".join(lines))
+        plot = out / f"plot_{name}_{study}.png"
+        plot_study(study, summary, plot)
+        lines += [f"### {study}", "", ablation_table(study, summary), "", f"Plot: `{plot}`", ""]
+    (out / f"tables_{name}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0
 
@@ -268,7 +272,11 @@ def main(argv: list[str] | None = None) -> int:
                      help="run only these variants of the studies (repeatable)")
     abl.add_argument("--seeds", default="10000,20000,30000", help="comma-separated deployment seeds")
     abl.add_argument("--episodes", type=int, default=40, help="episodes per run")
-    abl.add_argument("--out", default="outputs/ablate")
+    abl.add_argument("--out", default="outputs/ablate",
+                     help="run cache and tables (ablation_NAME.json, tables_NAME.md)")
+    abl.add_argument("--name", default=None, help="name of the tables (default: the studies)")
+    abl.add_argument("--cached-only", action="store_true",
+                     help="run nothing: tables from the runs already cached under --out")
     abl.add_argument("overrides", nargs="*", help="Hydra overrides of the deploy config")
     abl.set_defaults(func=_ablate)
     mem = sub.add_parser("memory", help="success-memory utilities")

@@ -23,7 +23,7 @@ from torchrl.collectors import paired_comparison
 from rts_torchrl.deploy.deployment import DeployConfig, run_arm, validate_config
 from rts_torchrl.deploy.runner import EpisodeRecord
 
-__all__ = ["STUDIES", "study_variants", "run_ablation", "ablation_table"]
+__all__ = ["STUDIES", "study_variants", "run_ablation", "ablation_table", "plot_study"]
 
 _UNVERIFIED = {"verify": False, "truncate": False}
 _CRITIC = "checkpoints/transfer_cube_critic.pt"
@@ -58,14 +58,12 @@ STUDIES: dict[str, list[tuple[str, dict | None]]] = {
     "sensitivity": [
         ("K=5", {"rts": {"k": 5}}),
         ("K=20", {"rts": {"k": 20}}),
-        ("gate quantile 0.10", {"rts": {"gate_quantile": 0.10}}),
         ("gate quantile 0.50", {"rts": {"gate_quantile": 0.50}}),
-        ("gate quantile 0.75", {"rts": {"gate_quantile": 0.75}}),
-        ("t_min=0.6", {"rts": {"t_min": 0.6}}),
+        ("gate quantile 0.90", {"rts": {"gate_quantile": 0.90}}),
         ("tau=0.01", {"rts": {"tau": 0.01}}),
         ("tau=0.2", {"rts": {"tau": 0.2}}),
         ("eta=0.75", {"memory": {"eta": 0.75}}),
-        ("default", {}),
+        ("default (K=10, quantile 0.25, tau=0.05, eta=0.95)", {}),
     ],
 }
 
@@ -124,6 +122,7 @@ def run_ablation(
     out_dir: str | Path,
     variants: Sequence[str] | None = None,
     progress: bool = True,
+    cached_only: bool = False,
 ) -> dict[str, Any]:
     """Runs ``studies`` for every seed; returns ``{study: {variant: summary}}``.
 
@@ -136,6 +135,8 @@ def run_ablation(
         out_dir: where per-run results are cached and the tables written.
         variants (sequence of str, optional): run only these variant names.
         progress (bool, optional): show a progress bar.
+        cached_only (bool, optional): run nothing; summarise only the runs already cached
+            (a variant then reports the seeds it has).
     """
     from tqdm import tqdm
 
@@ -171,9 +172,13 @@ def run_ablation(
                                             {"arms": ["base"]}))
         path = out / "runs" / _run_id(cfg, "base") / f"seed{seed}.json"
         bar.set_description(f"base (seed {seed})")
+        if cached_only and not path.exists():
+            continue
         base[seed] = done[path] = _run_cached(path, cfg, frozen, "base", bar)[0]
     for study, name, seed, cfg, arm, path in plan:
         bar.set_description(f"{study}: {name} (seed {seed})")
+        if cached_only and (not path.exists() or seed not in base):
+            continue
         if path not in done:
             done[path] = _run_cached(path, cfg, frozen, arm, bar)[0]
         results.setdefault(study, {}).setdefault(name, {})[seed] = done[path]
@@ -222,8 +227,32 @@ def ablation_table(study: str, summary: Mapping[str, Mapping[str, Any]]) -> str:
     for name, s in summary.items():
         lo, hi = s["paired_ci"]
         lines.append(
-            f"| {name} | {s['success_mean']:.3f} ± {s['success_std']:.3f} | "
+            f"| {name} | {s['success_mean']:.3f} ± {s['success_std']:.3f} "
+            f"({len(s['success_per_seed'])} seeds) | "
             f"{s['paired_difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] (n={s['pairs']}) | "
             f"{s['prior_fraction']:.2f} | {s['mean_t0']:.2f} | {s['final_memory_size']:.0f} |"
         )
     return "\n".join(lines)
+
+
+def plot_study(study: str, summary: Mapping[str, Mapping[str, Any]], path: str | Path) -> None:
+    """Bar chart of one study: success per variant, mean and std over seeds, base marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary)
+    means = [summary[n]["success_mean"] for n in names]
+    stds = [summary[n]["success_std"] for n in names]
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.8 * len(names) + 1.5), 3.2), dpi=110)
+    colors = ["#999999" if summary[n]["prior_fraction"] == 0 else "#3b75af" for n in names]
+    ax.bar(range(len(names)), means, yerr=stds, color=colors, capsize=3)
+    ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"{study} (mean ± std over seeds)", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -36,15 +36,21 @@ def test_ablation_runs_pairs_and_caches(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in out.glob("runs/*/*.json")} == stamps
     assert again["summary"]["t0"]["adaptive t0"] == summary["full RtS"]
     table = ablation_table("component", summary)
-    assert table.count("\n") == 4 and "| full RtS |" in table
+    assert table.count("\n") == 4 and "| full RtS | " in table and "(2 seeds)" in table
 
 
 def test_cli_writes_tables_and_rejects_unknown_names(tmp_path, capsys):
     out = tmp_path / "abl"
     main(["ablate", "--study", "component", "--variant", "full RtS", "--seeds", "5",
           "--episodes", "1", "--out", str(out), "env.max_steps=10", "logger="])
-    assert "### component" in (out / "tables.md").read_text()
-    assert json.loads((out / "ablation.json").read_text())["seeds"] == [5]
+    assert "### component" in (out / "tables_component.md").read_text()
+    assert (out / "plot_component_component.png").stat().st_size > 1000
+    # tables from the cache alone: nothing runs, the cached variant is reported
+    main(["ablate", "--study", "component", "--seeds", "5,7", "--episodes", "1", "--out",
+          str(out), "--cached-only", "--name", "cached", "env.max_steps=10", "logger="])
+    cached = json.loads((out / "ablation_cached.json").read_text())["summary"]["component"]
+    assert set(cached) == {"base", "full RtS"} and cached["full RtS"]["pairs"] == 1
+    assert json.loads((out / "ablation_component.json").read_text())["seeds"] == [5]
     with pytest.raises(SystemExit, match="valid studies"):
         main(["ablate", "--study", "everything", "--out", str(out)])
     with pytest.raises(ValueError, match="valid studies"):

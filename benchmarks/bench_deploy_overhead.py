@@ -1,0 +1,119 @@
+"""Decision overhead of RtS in a real deployment: shipped policy, real memory, real frames.
+
+First an RtS deployment of ``--episodes`` episodes (shipped transfer-cube checkpoint, layout
+shift ``--layout``) fills a success memory through the Collector and the memory writer, with
+the online gate calibration of ``rts deploy``. Then the observations of two fresh episodes
+are replayed, and each decision is timed interleaved in one run for
+
+- ``base``: the frozen policy's own sampler (10 Euler steps from noise);
+- ``full RtS``: key, retrieval over that memory, DTW filter, aggregation, adaptive t0 and the
+  prior-guided sampler, on the same observation and noise;
+- ``full RtS, t0 forced to 1``: the same pipeline running every Euler step (its pure cost).
+
+Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_deploy_overhead.py`` (target: full <= 1.05x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
+
+from rts_torchrl.deploy.actor import OnlineSimilarityCalibration  # noqa: E402
+from rts_torchrl.deploy.deployment import (  # noqa: E402
+    DeployConfig,
+    _resolve_checkpoint,
+    make_env,
+    make_memory,
+    make_policy,
+    run_arm,
+)
+from rts_torchrl.modules import AdaptiveGuidance  # noqa: E402
+from rts_torchrl.policies import ReferenceVLA  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=15, help="episodes that fill the memory")
+    parser.add_argument("--layout", type=float, default=0.1)
+    parser.add_argument("--seed", type=int, default=10_000)
+    parser.add_argument("--decisions", type=int, default=30, help="replayed decisions timed")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per decision and path")
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args()
+
+    cfg = DeployConfig.from_dict({"episodes": args.episodes, "seed": args.seed, "progress": False,
+                                  "env": {"shift": {"layout": args.layout}}, "logger": ""})
+    frozen = ReferenceVLA.load(str(_resolve_checkpoint(cfg.checkpoint)))
+    memory, _ = make_memory(cfg, frozen, 1)
+    _, info = run_arm(cfg, frozen, "rts", memory=memory)
+    memory_stats = info["memory"]
+    rts = make_policy(cfg, frozen, memory, "rts", args.seed)
+    OnlineSimilarityCalibration(rts)  # gate from this memory, as at the end of a deployment
+    base = make_policy(cfg, frozen, memory, "base", args.seed)
+    forced = make_policy(cfg, frozen, memory, "rts", args.seed)
+    forced.retriever.gamma_sim = rts.retriever.gamma_sim
+    p = dict(rts.guidance.params)
+    forced.guidance = AdaptiveGuidance(s_ref=p["s_ref"], s_scale=p["s_scale"], fixed_t0=1.0)
+
+    # observations of fresh episodes (new seeds), decided by the base policy
+    env = make_env(cfg, frozen)
+    env.set_seed(args.seed + 99_991)
+    observations = []
+    td = env.reset()
+    while len(observations) < args.decisions:
+        observations.append(td.clone())
+        td = base(td)
+        td["action"] = td["vla_action", "chunk"][: cfg.execute]
+        td = env.step(td)["next"]
+        if bool(td["done"]):
+            td = env.reset()
+    env.close()
+    gen = torch.Generator().manual_seed(0)
+    noises = [torch.randn(frozen.chunk_size, frozen.action_dim, generator=gen) for _ in observations]
+    t0s = [float(rts(o.clone().set(("rts", "noise"), n))["rts", "t0"]) for o, n in zip(observations, noises)]
+
+    def replay(policy):
+        def run():
+            for o, n in zip(observations, noises):
+                policy(o.clone().set(("rts", "noise"), n))
+        return run
+
+    timings = timeit_interleaved(
+        {"base": replay(base), "full RtS": replay(rts), "full RtS, t0 forced to 1": replay(forced)},
+        repeats=args.repeats, warmup=1, rounds=args.repeats, settle=0,
+    )
+    per = len(observations)
+    base_ms = timings["base"].median / per
+    headers = ["path", "median ms / decision", "ratio vs base"]
+    rows = [[k, f"{v.median / per:.2f}", f"{v.median / per / base_ms:.3f}x"] for k, v in timings.items()]
+    print(format_table(headers, rows))
+    ratio = timings["full RtS"].median / timings["base"].median
+    with_prior = sum(t < 1.0 for t in t0s)
+    detail = (f"memory: {memory_stats['size']} entries from {memory_stats['episodes_committed']} "
+              f"successful of {args.episodes} episodes (layout {args.layout}, seed {args.seed}); "
+              f"{per} replayed decisions, {with_prior} with a prior, mean t0 "
+              f"{statistics.mean(t0s):.3f}; gate {rts.retriever.gamma_sim:.4f} (calibrated)")
+    print(detail)
+    ok = ratio <= 1.05
+    print(f"target (full <= 1.05x): {'met' if ok else 'NOT met'}")
+    if not args.no_write:
+        md = "\n".join([
+            f"Command: `{command_line()}`; each path replays the same {per} decisions "
+            f"{args.repeats} times, interleaved.", "", f"Machine: {machine_info()}", "",
+            format_table(headers, rows, markdown=True), "", detail + ".", "",
+            f"Target full RtS <= 1.05x the base sampler: **{'met' if ok else 'not met'}**.",
+        ])
+        write_section("Decision overhead in a real deployment", md)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
