@@ -267,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     dep.set_defaults(func=_deploy)
     abl = sub.add_parser("ablate", help="the paper's ablation studies over several seeds")
     abl.add_argument("--study", action="append", default=None,
-                     help="component, memory, t0, capacity, sensitivity (repeatable; default all)")
+                     help="component, memory, t0, capacity, sensitivity, default_shift_tries "
+                          "(repeatable; default all)")
     abl.add_argument("--variant", action="append", default=None,
                      help="run only these variants of the studies (repeatable)")
     abl.add_argument("--seeds", default="10000,20000,30000", help="comma-separated deployment seeds")

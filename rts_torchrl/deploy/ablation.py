@@ -55,6 +55,15 @@ STUDIES: dict[str, list[tuple[str, dict | None]]] = {
         *[(f"C={c}", {"memory": {"capacity": c}}) for c in (0, 100, 300, 1000)],
         ("C=unlimited", {}),
     ],
+    # what was tried under the default shift (layout 0.3), where full RtS did not help
+    "default_shift_tries": [
+        ("base", None),
+        ("full RtS", {}),
+        ("gate quantile 0.75", {"rts": {"gate_quantile": 0.75}}),
+        ("t_min=0.6", {"rts": {"t_min": 0.6}}),
+        ("fixed t0=0.8", {"rts": {"fixed_t0": 0.8}}),
+        ("direct replay", {"sampler": {"name": "direct_replay"}}),
+    ],
     "sensitivity": [
         ("K=5", {"rts": {"k": 5}}),
         ("K=20", {"rts": {"k": 20}}),

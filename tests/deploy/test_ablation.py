@@ -55,4 +55,4 @@ def test_cli_writes_tables_and_rejects_unknown_names(tmp_path, capsys):
         main(["ablate", "--study", "everything", "--out", str(out)])
     with pytest.raises(ValueError, match="valid studies"):
         study_variants("nope")
-    assert set(STUDIES) == {"component", "memory", "t0", "capacity", "sensitivity"}
+    assert {"component", "memory", "t0", "capacity", "sensitivity"} <= set(STUDIES)
