@@ -280,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
                      help="run nothing: tables from the runs already cached under --out")
     abl.add_argument("overrides", nargs="*", help="Hydra overrides of the deploy config")
     abl.set_defaults(func=_ablate)
+    from rts_torchrl.policies.critic_training import add_critic_parser
+
+    add_critic_parser(sub)
     mem = sub.add_parser("memory", help="success-memory utilities")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
     inspect = mem_sub.add_parser("inspect", help="print the stats of a persisted memory")

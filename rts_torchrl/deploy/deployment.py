@@ -213,8 +213,19 @@ def _estimator(cfg: MemoryConfig):
     from rts_torchrl.policies.critic import CriticProgress, PairwiseProgressCritic
 
     critic = PairwiseProgressCritic.load(str(_resolve_checkpoint(cfg.critic)))
-    camera = critic.config.camera if hasattr(critic.config, "camera") else "top"
-    return CriticProgress(critic), ("observation", "image", camera)
+    # the critic reads {camera: frame} of its cameras at the memory's evaluation times
+    return CriticProgress(critic), ("observation", "image")
+
+
+def env_cameras(cfg: DeployConfig, policy) -> tuple[str, ...]:
+    """Cameras the env renders: the policy's, plus the critic's for ``estimator=critic``."""
+    cams = list(policy.config.cameras)
+    if cfg.memory.estimator == "critic" and cfg.memory.critic:
+        from rts_torchrl.policies.critic import PairwiseProgressCritic
+
+        critic = PairwiseProgressCritic.load(str(_resolve_checkpoint(cfg.memory.critic)))
+        cams += [c for c in critic.config.cameras if c not in cams]
+    return tuple(cams)
 
 
 def make_memory(cfg: DeployConfig, policy, num_envs: int):
@@ -242,10 +253,11 @@ def make_env(cfg: DeployConfig, policy, writer=None, video_logger=None, video_ta
 
     pcfg = policy.config
     shift = make_shifts(cfg.env)
+    cameras = env_cameras(cfg, policy)
 
     def make_one():
         return AlohaBimanualEnv(cfg.env.task, action_mode=cfg.env.action_mode,
-                                cameras=pcfg.cameras, image_size=pcfg.image_size,
+                                cameras=cameras, image_size=pcfg.image_size,
                                 max_steps=cfg.env.max_steps, actions_per_step=cfg.execute,
                                 shift=shift)
 

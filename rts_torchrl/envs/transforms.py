@@ -161,7 +161,8 @@ class SuccessMemoryWriter(Transform):
         """Keeps the signal of decision ``len(signals)``: scalars always, frames only at the
         evaluation times (the others are never read by the calibration)."""
         signals = self._signals[env_index]
-        if value.numel() == 1 or len(signals) % self.memory.interval == 0:
+        scalar = isinstance(value, torch.Tensor) and value.numel() == 1
+        if scalar or len(signals) % self.memory.interval == 0:
             signals.append(value.detach().clone())
         else:
             signals.append(None)

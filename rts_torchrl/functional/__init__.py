@@ -6,13 +6,14 @@ Every function keeps the dtype and device of its inputs and honours masks.
 from rts_torchrl.functional.aggregation import gripper_vote, softmax_weights
 from rts_torchrl.functional.dtw import dtw, dtw_keep_mask, inconsistency_scores, pairwise_dtw
 from rts_torchrl.functional.guidance import guidance_t0, prior_init, retrieval_confidence
-from rts_torchrl.functional.progress import accumulate_progress, progress_peak
+from rts_torchrl.functional.progress import accumulate_progress, progress_peak, vlac_pair_labels
 from rts_torchrl.functional.retrieval import cosine_topk
 from rts_torchrl.functional.so3 import so3_exp, so3_log, so3_weighted_mean
 
 __all__ = [
     "accumulate_progress",
     "progress_peak",
+    "vlac_pair_labels",
     "cosine_topk",
     "dtw",
     "pairwise_dtw",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["accumulate_progress", "progress_peak"]
+__all__ = ["accumulate_progress", "progress_peak", "vlac_pair_labels"]
 
 
 def accumulate_progress(deltas: Tensor) -> Tensor:
@@ -73,3 +73,56 @@ def progress_peak(v: Tensor) -> tuple[Tensor, Tensor]:
     at_peak = v == peak.unsqueeze(-1)
     index = torch.where(at_peak, positions, v.shape[-1]).min(dim=-1).values
     return peak / 100.0, index
+
+
+def vlac_pair_labels(first: Tensor, second: Tensor, length: Tensor | int) -> Tensor:
+    r"""VLAC progress labels of frame pairs of a successful demonstration (paper, App. A).
+
+    For a demonstration whose frames are indexed ``0 .. T`` (frame ``T`` completes the task),
+    a forward pair :math:`(o_i, o_j)`, :math:`i < j`, is labelled with the fraction of the
+    remaining work done between the two frames, on the ``[-100, 100]`` scale of the
+    accumulation rule; the reversed pair :math:`(o_j, o_i)` gets the negative, a static pair
+    :math:`(o_i, o_i)` zero:
+
+    .. math::
+
+        c(o_a, o_b) = 100 \, \frac{b - a}{T - \min(a, b)}
+
+    So :math:`c(o_i, o_j) = 100 \, \Delta t / (T - i)` with :math:`\Delta t = j - i`, and
+    :math:`c(o_j, o_i) = -c(o_i, o_j)`. Along a demonstration, forward labels accumulated
+    with :func:`accumulate_progress` give exactly the time fraction: :math:`v = 100\, t / T`.
+
+    Args:
+        first (Tensor): integer index :math:`a` of the first frame of each pair ``[...]``.
+        second (Tensor): integer index :math:`b` of the second frame ``[...]``.
+        length (Tensor or int): index :math:`T \ge 1` of the completing frame (broadcast).
+
+    Returns:
+        ``[...]`` labels in ``[-100, 100]`` (default floating dtype).
+
+    Raises:
+        ValueError: if ``length < 1`` or an index is outside ``[0, T]``.
+
+    Examples:
+        >>> import torch
+        >>> vlac_pair_labels(torch.tensor([0, 50, 90, 10, 40]), torch.tensor([10, 60, 100, 0, 40]), 100)
+        tensor([ 10.,  20., 100., -10.,   0.])
+    """
+    a = torch.as_tensor(first)
+    b = torch.as_tensor(second)
+    t = torch.as_tensor(length, device=a.device)
+    dtype = torch.get_default_dtype()
+    if t.numel() and int(t.min()) < 1:
+        raise ValueError(f"vlac_pair_labels: length T must be >= 1, got min {int(t.min())}.")
+    lo = torch.minimum(a, b)
+    hi = torch.maximum(a, b)
+    if lo.numel() and (int(lo.min()) < 0 or bool((hi > t).any())):
+        raise ValueError(
+            "vlac_pair_labels: frame indices must lie in [0, T]; got first in "
+            f"[{int(a.min())}, {int(a.max())}], second in [{int(b.min())}, {int(b.max())}], "
+            f"T in [{int(t.min())}, {int(t.max())}]."
+        )
+    remaining = (t - lo).to(dtype)
+    # a == b == T (a static pair at completion): no remaining work, label 0
+    return torch.where(remaining > 0, 100.0 * (b - a).to(dtype) / remaining.clamp_min(1.0),
+                       torch.zeros((), dtype=dtype))

@@ -7,6 +7,11 @@ package never imports LeRobot.
 from importlib import import_module
 
 from rts_torchrl.policies.base import GenerativePolicy, freeze, parameter_hash
+from rts_torchrl.policies.critic import (
+    CriticProgress,
+    PairwiseProgressCritic,
+    PairwiseProgressCriticConfig,
+)
 from rts_torchrl.policies.reference import ReferenceVLA, ReferenceVLAConfig
 from rts_torchrl.policies.torchrl_adapters import DiffusionActorAdapter, FlowMatchingPolicyAdapter
 
@@ -18,6 +23,9 @@ __all__ = [
     "DiffusionActorAdapter",
     "ReferenceVLA",
     "ReferenceVLAConfig",
+    "PairwiseProgressCritic",
+    "PairwiseProgressCriticConfig",
+    "CriticProgress",
     "LeRobotFlowAdapter",
     "LeRobotDiffusionAdapter",
     "import_lerobot",
