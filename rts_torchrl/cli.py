@@ -200,7 +200,10 @@ def _ablate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     name = args.name or "_".join(studies)
     (out / f"ablation_{name}.json").write_text(json.dumps(result, indent=2))
-    command = "rts ablate " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["ablate"] else "rts ablate"
+    import shlex
+
+    command = ("rts ablate " + shlex.join(sys.argv[2:]) if sys.argv[1:2] == ["ablate"]
+               else "rts ablate")
     lines = [f"Command: `{command}`", f"Seeds: {seeds}; {result['episodes']} episodes per run; "
              f"machine: {platform.machine()}, {os.cpu_count()} cores; wall time "
              f"{(time.time() - start) / 60:.1f} min (cached runs are not re-run).", ""]
