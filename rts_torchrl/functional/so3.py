@@ -78,6 +78,42 @@ def _matrix_to_quaternion(matrix: Tensor) -> Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
+def _quat_exp(rotvec: Tensor) -> Tensor:
+    """Axis-angle ``[..., 3]`` to unit quaternions ``(w, x, y, z)``."""
+    theta2 = (rotvec * rotvec).sum(-1, keepdim=True)
+    theta = theta2.sqrt()
+    small = theta2 < 1e-8
+    safe = torch.where(small, torch.ones_like(theta), theta)
+    half_sinc = torch.where(small, 0.5 - theta2 / 48.0, torch.sin(0.5 * safe) / safe)
+    return torch.cat([torch.cos(0.5 * theta), half_sinc * rotvec], -1)
+
+
+def _quat_conj(q: Tensor) -> Tensor:
+    return torch.cat([q[..., :1], -q[..., 1:]], -1)
+
+
+def _quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    w1, x1, y1, z1 = a.unbind(-1)
+    w2, x2, y2, z2 = b.unbind(-1)
+    return torch.stack([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ], -1)
+
+
+def _quat_log(q: Tensor) -> Tensor:
+    """Unit quaternions to axis-angle vectors with angle in ``[0, pi]`` (``q`` ~ ``-q``)."""
+    q = torch.where(q[..., :1] < 0, -q, q)
+    w, v = q[..., :1], q[..., 1:]
+    sin_half = v.norm(dim=-1, keepdim=True)
+    angle = 2.0 * torch.atan2(sin_half, w)
+    small = sin_half < 1e-7
+    scale = torch.where(small, 2.0 / w.clamp_min(1e-12), angle / sin_half.clamp_min(1e-12))
+    return v * scale
+
+
 def so3_log(matrix: Tensor) -> Tensor:
     r"""Logarithm map from rotation matrices to axis-angle vectors, with angle in ``[0, \pi]``.
 
@@ -97,13 +133,7 @@ def so3_log(matrix: Tensor) -> Tensor:
     """
     if matrix.shape[-2:] != (3, 3):
         raise ValueError(f"so3_log: expected [..., 3, 3] matrices, got {tuple(matrix.shape)}.")
-    q = _matrix_to_quaternion(matrix)
-    w, v = q[..., :1], q[..., 1:]
-    sin_half = v.norm(dim=-1, keepdim=True)
-    angle = 2.0 * torch.atan2(sin_half, w)
-    small = sin_half < 1e-7
-    scale = torch.where(small, 2.0 / w.clamp_min(1e-12), angle / sin_half.clamp_min(1e-12))
-    return v * scale
+    return _quat_log(_matrix_to_quaternion(matrix))
 
 
 def so3_weighted_mean(
@@ -118,7 +148,7 @@ def so3_weighted_mean(
     Minimises :math:`\sum_i w_i \lVert \operatorname{Log}(R_i^\top R) \rVert_2^2` by the
     fixed-point iteration :math:`R \leftarrow R \operatorname{Exp}(\sum_i w_i
     \operatorname{Log}(R^\top R_i) / \sum_i w_i)`, started at the heaviest rotation and
-    stopped when every update is below ``tol`` radians.
+    stopped when every update is below ``tol`` radians (computed on unit quaternions).
 
     Args:
         rotvecs (Tensor): ``[..., K, 3]`` axis-angle vectors.
@@ -145,14 +175,17 @@ def so3_weighted_mean(
     weights = weights.to(rotvecs.dtype).clamp_min(0.0)
     total = weights.sum(-1, keepdim=True)
     norm_w = weights / total.clamp_min(torch.finfo(rotvecs.dtype).tiny)
-    rots = so3_exp(rotvecs)  # [..., K, 3, 3]
+    # The iteration runs on unit quaternions: the same geodesic steps as with matrices
+    # (Log(R^T R_i) = 2 log(q^* q_i)), at a fraction of the cost of matrix <-> quaternion
+    # conversions.
+    quats = _quat_exp(rotvecs)  # [..., K, 4]
     start = weights.argmax(-1)
-    mean = rots.gather(-3, start[..., None, None, None].expand(*start.shape, 1, 3, 3)).squeeze(-3)
+    mean = quats.gather(-2, start[..., None, None].expand(*start.shape, 1, 4)).squeeze(-2)
     for _ in range(max_iter):
-        rel = so3_log(mean.unsqueeze(-3).transpose(-1, -2) @ rots)  # [..., K, 3]
+        rel = _quat_log(_quat_mul(_quat_conj(mean).unsqueeze(-2), quats))  # [..., K, 3]
         step = (norm_w.unsqueeze(-1) * rel).sum(-2)
-        mean = mean @ so3_exp(step)
+        mean = torch.nn.functional.normalize(_quat_mul(mean, _quat_exp(step)), dim=-1)
         if step.norm(dim=-1).max() < tol:
             break
-    out = so3_log(mean)
+    out = _quat_log(mean)
     return torch.where(total > 0, out, torch.zeros_like(out))

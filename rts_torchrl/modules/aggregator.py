@@ -155,9 +155,13 @@ class EliteAggregator(KeyedModule):
         if eu:
             prior[..., eu] = torch.einsum("bk,bkhd->bhd", w, actions[..., eu])
         w_h = w.unsqueeze(-2).expand(*actions.shape[:1], actions.shape[2], w.shape[-1])  # [B,H,K]
-        for start in layout.rotations:
-            rot = actions[..., start : start + 3].transpose(1, 2)  # [B, H, K, 3]
-            prior[..., start : start + 3] = so3_weighted_mean(rot, w_h)
+        if layout.rotations:
+            # every rotation block in one batched mean: [B, R, H, K, 3]
+            rot = torch.stack([actions[..., s : s + 3].transpose(1, 2) for s in layout.rotations], 1)
+            w_r = w_h.unsqueeze(1).expand(rot.shape[:-1])
+            mean = so3_weighted_mean(rot, w_r)  # [B, R, H, 3]
+            for i, start in enumerate(layout.rotations):
+                prior[..., start : start + 3] = mean[:, i]
         if layout.grippers:
             s = torch.where(mask, sims, torch.full_like(sims, float("-inf"))).unsqueeze(-2)
             for g in layout.grippers:
