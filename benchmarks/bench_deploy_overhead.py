@@ -2,8 +2,9 @@
 
 First an RtS deployment of ``--episodes`` episodes (shipped transfer-cube checkpoint, layout
 shift ``--layout``) fills a success memory through the Collector and the memory writer, with
-the online gate calibration of ``rts deploy``. Then the observations of two fresh episodes
-are replayed, and each decision is timed interleaved in one run for
+the online gate calibration of ``rts deploy``. Then the observations of fresh episodes
+(steered by RtS, as in the deployment) are replayed, and each decision is timed
+interleaved in one run for
 
 - ``base``: the frozen policy's own sampler (10 Euler steps from noise);
 - ``full RtS``: key, retrieval over that memory, DTW filter, aggregation, adaptive t0 and the
@@ -63,14 +64,14 @@ def main() -> int:
     p = dict(rts.guidance.params)
     forced.guidance = AdaptiveGuidance(s_ref=p["s_ref"], s_scale=p["s_scale"], fixed_t0=1.0)
 
-    # observations of fresh episodes (new seeds), decided by the base policy
+    # observations of fresh episodes (new seeds), decided by RtS as in the deployment
     env = make_env(cfg, frozen)
     env.set_seed(args.seed + 99_991)
     observations = []
     td = env.reset()
     while len(observations) < args.decisions:
         observations.append(td.clone())
-        td = base(td)
+        td = rts(td)
         td["action"] = td["vla_action", "chunk"][: cfg.execute]
         td = env.step(td)["next"]
         if bool(td["done"]):
