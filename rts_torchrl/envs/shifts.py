@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DeploymentShift", "SHIFT_RANGES", "parse_shifts"]
+__all__ = ["DeploymentShift", "SHIFT_RANGES", "parse_shifts", "shift_arguments"]
 
 #: valid magnitude range ``(low, high]`` of each shift
 SHIFT_RANGES: dict[str, tuple[float, float]] = {
@@ -145,3 +145,25 @@ def parse_shifts(spec) -> tuple[DeploymentShift, ...]:
     raise TypeError(
         f"parse_shifts: expected None, a DeploymentShift, a mapping or a list, got {type(spec).__name__}."
     )
+
+
+def shift_arguments(items: Iterable[str] | None) -> dict[str, float] | None:
+    """``["layout=0.3", "camera=0.1"]`` (repeated ``--shift`` options) to ``{name: magnitude}``.
+
+    Examples:
+        >>> shift_arguments(["layout=0.3", "camera=0.1"])
+        {'layout': 0.3, 'camera': 0.1}
+        >>> shift_arguments(None) is None
+        True
+        >>> shift_arguments(["layout"])
+        Traceback (most recent call last):
+        ...
+        SystemExit: rts: --shift takes NAME=MAGNITUDE, got 'layout'.
+    """
+    shifts = {}
+    for item in items or []:
+        name, _, value = item.partition("=")
+        if not value:
+            raise SystemExit(f"rts: --shift takes NAME=MAGNITUDE, got {item!r}.")
+        shifts[name] = float(value)
+    return shifts or None

@@ -88,3 +88,52 @@ def parameter_hash(module: nn.Module) -> str:
         flat = t.reshape(-1)  # a 0-d tensor cannot be viewed as bytes
         digest.update(flat.view(torch.uint8).numpy().tobytes() if flat.numel() else b"")
     return digest.hexdigest()
+
+
+def load_module_checkpoint(cls, path, config_cls, *, name: str | None = None):
+    """Builds ``cls(config)`` from a weights-only checkpoint ``{format, config, state_dict,
+    extra}`` written by the module's ``save``; malformed files fail with a clear
+    ``ValueError`` and nothing is loaded.
+
+    Checks, in order: ``torch.load(weights_only=True)`` succeeds (a pickled object does not),
+    the ``format`` tag is ``cls.CHECKPOINT_FORMAT``, ``config`` and ``state_dict`` are present
+    dicts, ``config_cls(**config)`` is valid, and the tensor names and shapes match the module
+    that configuration builds.
+    """
+    import torch
+
+    name = name or f"{cls.__name__}.load"
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise ValueError(
+            f"{name}: {path} is not a loadable weights-only checkpoint ({type(err).__name__}: {err})."
+        ) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != cls.CHECKPOINT_FORMAT:
+        raise ValueError(f"{name}: {path} is not a {cls.CHECKPOINT_FORMAT} checkpoint.")
+    for key in ("config", "state_dict"):
+        if key not in ckpt:
+            raise ValueError(f"{name}: {path} lacks the {key!r} entry.")
+    if not isinstance(ckpt["config"], dict) or not isinstance(ckpt["state_dict"], dict):
+        raise ValueError(f"{name}: {path} has a malformed 'config' or 'state_dict' entry.")
+    try:
+        config = config_cls(**ckpt["config"])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: bad configuration in {path}: {err}") from None
+    module = cls(config)
+    expected = module.state_dict()
+    state = ckpt["state_dict"]
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = sorted(
+        k for k in set(expected) & set(state)
+        if not isinstance(state[k], torch.Tensor) or tuple(expected[k].shape) != tuple(state[k].shape)
+    )
+    if missing or unexpected or wrong:
+        raise ValueError(
+            f"{name}: {path} does not match its configuration: missing={missing[:5]}, "
+            f"unexpected={unexpected[:5]}, wrong shapes={wrong[:5]}."
+        )
+    module.load_state_dict(state)
+    module.extra = ckpt.get("extra", {})
+    return module

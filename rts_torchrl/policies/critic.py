@@ -32,6 +32,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from rts_torchrl.policies.base import load_module_checkpoint
+
 __all__ = ["PairwiseProgressCriticConfig", "PairwiseProgressCritic", "CriticProgress"]
 
 
@@ -264,41 +266,7 @@ class PairwiseProgressCritic(nn.Module):
                 object), missing entries, a bad configuration, or tensors whose names or shapes
                 do not match the stored configuration. Nothing is loaded in that case.
         """
-        name = f"{cls.__name__}.load"
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise ValueError(
-                f"{name}: {path} is not a loadable weights-only checkpoint ({type(err).__name__}: {err})."
-            ) from None
-        if not isinstance(ckpt, dict) or ckpt.get("format") != cls.CHECKPOINT_FORMAT:
-            raise ValueError(f"{name}: {path} is not a {cls.CHECKPOINT_FORMAT} checkpoint.")
-        for key in ("config", "state_dict"):
-            if key not in ckpt:
-                raise ValueError(f"{name}: {path} lacks the {key!r} entry.")
-        if not isinstance(ckpt["config"], dict) or not isinstance(ckpt["state_dict"], dict):
-            raise ValueError(f"{name}: {path} has a malformed 'config' or 'state_dict' entry.")
-        try:
-            config = PairwiseProgressCriticConfig(**ckpt["config"])
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"{name}: bad configuration in {path}: {err}") from None
-        critic = cls(config)
-        expected = critic.state_dict()
-        state = ckpt["state_dict"]
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
-        wrong = sorted(
-            k for k in set(expected) & set(state)
-            if not isinstance(state[k], Tensor) or tuple(expected[k].shape) != tuple(state[k].shape)
-        )
-        if missing or unexpected or wrong:
-            raise ValueError(
-                f"{name}: {path} does not match its configuration: missing={missing[:5]}, "
-                f"unexpected={unexpected[:5]}, wrong shapes={wrong[:5]}."
-            )
-        critic.load_state_dict(state)
-        critic.extra = ckpt.get("extra", {})
-        return critic
+        return load_module_checkpoint(cls, path, PairwiseProgressCriticConfig)
 
 
 class CriticProgress:

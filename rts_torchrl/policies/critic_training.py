@@ -417,13 +417,9 @@ def train_progress_critic(cfg: CriticTrainConfig | None = None, *, progress: boo
 
 # ----------------------------------------------------------------------------- CLI
 def _parse_shift(items: list[str] | None):
-    shifts = {}
-    for item in items or []:
-        name, _, value = item.partition("=")
-        if not value:
-            raise SystemExit(f"rts: --shift takes NAME=MAGNITUDE, got {item!r}.")
-        shifts[name] = float(value)
-    return shifts or None
+    from rts_torchrl.envs.shifts import shift_arguments
+
+    return shift_arguments(items)
 
 
 def _train_critic(args: argparse.Namespace) -> int:

@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
 from rts_torchrl.keys import IMAGE_KEY, INSTRUCTION_KEY, STATE_KEY
-from rts_torchrl.policies.base import GenerativePolicy
+from rts_torchrl.policies.base import GenerativePolicy, load_module_checkpoint
 
 __all__ = ["ReferenceVLAConfig", "ReferenceVLA"]
 
@@ -284,32 +284,4 @@ class ReferenceVLA(GenerativePolicy):
             ValueError: not a ReferenceVLA checkpoint, missing entries, or tensors whose shapes
                 do not match the stored configuration. Nothing is loaded in that case.
         """
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:
-            raise ValueError(
-                f"ReferenceVLA.load: {path} is not a loadable weights-only checkpoint ({type(err).__name__}: {err})."
-            ) from None
-        if not isinstance(ckpt, dict) or ckpt.get("format") != cls.CHECKPOINT_FORMAT:
-            raise ValueError(f"ReferenceVLA.load: {path} is not a {cls.CHECKPOINT_FORMAT} checkpoint.")
-        for key in ("config", "state_dict"):
-            if key not in ckpt:
-                raise ValueError(f"ReferenceVLA.load: {path} lacks the {key!r} entry.")
-        try:
-            config = ReferenceVLAConfig(**ckpt["config"])
-        except TypeError as err:
-            raise ValueError(f"ReferenceVLA.load: bad configuration in {path}: {err}") from None
-        policy = cls(config)
-        expected = policy.state_dict()
-        state = ckpt["state_dict"]
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
-        wrong = sorted(k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
-        if missing or unexpected or wrong:
-            raise ValueError(
-                f"ReferenceVLA.load: {path} does not match its configuration: missing={missing[:5]}, "
-                f"unexpected={unexpected[:5]}, wrong shapes={wrong[:5]}."
-            )
-        policy.load_state_dict(state)
-        policy.extra = ckpt.get("extra", {})
-        return policy
+        return load_module_checkpoint(cls, path, ReferenceVLAConfig)
