@@ -231,3 +231,37 @@ def test_parallel_env_batch_commits_in_the_main_process():
     data = memory.chronological()
     assert len(data) == 16 and memory.stats()["episodes_committed"] == 4
     assert data["actions"][3, :, 0].tolist() == [9, 10, 11, 12, 13, 14]
+
+
+def test_writer_with_the_shipped_critic_accepts_a_scripted_success_from_frames():
+    """Real env frames -> the learned critic at interval 10 -> the success is committed."""
+    from pathlib import Path
+
+    from rts_torchrl.envs import AlohaBimanualEnv
+    from rts_torchrl.envs.demos import make_demonstrator
+    from rts_torchrl.policies import CriticProgress, PairwiseProgressCritic
+
+    root = Path(__file__).resolve().parents[2]
+    critic = PairwiseProgressCritic.load(root / "checkpoints" / "transfer_cube_critic.pt")
+    memory = SuccessMemory(D, 8, 14, estimator=CriticProgress(critic), interval=10)
+    writer = SuccessMemoryWriter(memory, signal_key=("observation", "image"))
+    env = TransformedEnv(AlohaBimanualEnv("transfer_cube", action_mode="ee",
+                                          cameras=critic.config.cameras, seed=3), writer)
+    demo = make_demonstrator("transfer_cube", "ee")
+    td = env.reset()
+    demo.reset(td)
+    commits, decisions = [], 0
+    writer.on_commit = lambda b, cal: commits.append(cal)
+    while True:
+        decisions += 1
+        td["rts", "key"] = torch.randn(D)
+        td["action"] = demo(td)
+        td = env.step(td)["next"]
+        if bool(td["done"]):
+            break
+    assert bool(td["success"])
+    # frames were kept only at the evaluation times (every 10th decision), not every step
+    (cal,) = commits
+    assert cal.steps[:3].tolist() == [0, 10, 20] and cal.accepted and cal.score >= 0.95
+    # the peak is the final observation: every decision of the episode is kept
+    assert cal.peak_step == decisions and len(memory) == decisions
