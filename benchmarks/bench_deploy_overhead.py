@@ -53,7 +53,7 @@ def main() -> int:
     cfg = DeployConfig.from_dict({"episodes": args.episodes, "seed": args.seed, "progress": False,
                                   "env": {"shift": {"layout": args.layout}}, "logger": ""})
     frozen = ReferenceVLA.load(str(_resolve_checkpoint(cfg.checkpoint)))
-    memory, _ = make_memory(cfg, frozen, 1)
+    memory = make_memory(cfg, frozen, 1)
     _, info = run_arm(cfg, frozen, "rts", memory=memory)
     memory_stats = info["memory"]
     rts = make_policy(cfg, frozen, memory, "rts", args.seed)

@@ -72,20 +72,15 @@ def _toy(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_shift(items: list[str] | None):
-    from rts_torchrl.envs.shifts import shift_arguments
-
-    return shift_arguments(items)
-
-
 def _demos(args: argparse.Namespace) -> int:
     from rts_torchrl.envs import TASKS, AlohaBimanualEnv, parse_shifts
     from rts_torchrl.envs.demos import make_demonstrator, record_demos
+    from rts_torchrl.envs.shifts import shift_arguments
 
     if args.task not in TASKS:
         raise SystemExit(f"rts demos: unknown task {args.task!r}; valid tasks: {list(TASKS)}")
     try:
-        shift = parse_shifts(_parse_shift(args.shift))
+        shift = parse_shifts(shift_arguments(args.shift))
     except ValueError as err:
         raise SystemExit(f"rts demos: {err}") from None
     h, _, w = args.image_size.partition("x")
@@ -125,13 +120,14 @@ def _train(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from rts_torchrl.deploy.evaluate import DEFAULT_SHIFTS, evaluate_checkpoint
+    from rts_torchrl.envs.shifts import shift_arguments
 
     if args.shift == ["default"]:
         shift = DEFAULT_SHIFTS[args.task]
     elif args.shift == ["none"]:
         shift = None
     else:
-        shift = _parse_shift(args.shift)
+        shift = shift_arguments(args.shift)
     result = evaluate_checkpoint(args.checkpoint, task=args.task, action_mode=args.action_mode,
                                  episodes=args.episodes, seed=args.seed, execute=args.execute,
                                  shift=shift)

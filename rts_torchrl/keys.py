@@ -29,6 +29,8 @@ Every module declares its keys with ``_AcceptedKeys`` and accepts renames throug
 
 from __future__ import annotations
 
+import dataclasses
+
 from torchrl.data.vla.schema import (
     ACTION_CHUNK_KEY,
     IMAGE_KEY,
@@ -55,6 +57,7 @@ __all__ = [
     "CONFIDENCE_KEY",
     "T0_KEY",
     "NOISE_KEY",
+    "rename_keys",
 ]
 
 RTS_KEY = "rts"
@@ -72,3 +75,20 @@ CONFIDENCE_KEY = (RTS_KEY, "confidence")
 T0_KEY = (RTS_KEY, "t0")
 #: optional initial noise of the sampler ``[*B, H, A]`` (normalised action space)
 NOISE_KEY = (RTS_KEY, "noise")
+
+
+def rename_keys(owner, renames) -> None:
+    """Sets ``owner.tensor_keys.<name> = key`` for each rename, checking every name against
+    ``owner._AcceptedKeys`` (the ``set_keys`` of RtS modules and transforms).
+
+    Raises:
+        ValueError: for a name that is not a field of ``owner._AcceptedKeys``.
+    """
+    valid = {f.name for f in dataclasses.fields(owner._AcceptedKeys)}
+    for name, value in renames.items():
+        if name not in valid:
+            raise ValueError(
+                f"{type(owner).__name__}.set_keys: {name!r} is not one of its keys; "
+                f"valid keys are {sorted(valid)}."
+            )
+        setattr(owner.tensor_keys, name, value)

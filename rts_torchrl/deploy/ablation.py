@@ -104,10 +104,6 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     return f"{arm}-{hashlib.sha1(text.encode()).hexdigest()[:12]}"
 
 
-def _records_from(path: Path) -> list[EpisodeRecord]:
-    return [EpisodeRecord(**r) for r in json.loads(path.read_text())["records"]]
-
-
 def _run_cached(path: Path, cfg: DeployConfig, frozen, arm: str, bar) -> tuple[list, dict]:
     if path.exists():
         data = json.loads(path.read_text())

@@ -32,8 +32,11 @@ __all__ = [
 ]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+#: the env entry each progress estimator a memory config may name reads: the stage or
+#: success signal, or the frames of the critic's cameras (at the memory's evaluation times)
+SIGNAL_KEYS = {"stage": "stage", "success": "success", "critic": ("observation", "image")}
 #: progress estimators a memory config may name
-ESTIMATORS = ("stage", "success", "critic")
+ESTIMATORS = tuple(SIGNAL_KEYS)
 #: what an arm may be: the frozen base sampler, or a steered policy
 ARMS = ("base", "rts")
 
@@ -207,38 +210,34 @@ def _estimator(cfg: MemoryConfig):
     from rts_torchrl.memory import EnvStageProgress
 
     if cfg.estimator == "stage":
-        return EnvStageProgress(4), "stage"
+        return EnvStageProgress(4)
     if cfg.estimator == "success":
-        return EnvStageProgress(1), "success"
-    from rts_torchrl.policies.critic import CriticProgress, PairwiseProgressCritic
+        return EnvStageProgress(1)
+    from rts_torchrl.policies.critic import CriticProgress
 
-    critic = PairwiseProgressCritic.load(str(_resolve_checkpoint(cfg.critic)))
-    # the critic reads {camera: frame} of its cameras at the memory's evaluation times
-    return CriticProgress(critic), ("observation", "image")
+    return CriticProgress.from_checkpoint(str(_resolve_checkpoint(cfg.critic)))
 
 
-def env_cameras(cfg: DeployConfig, policy) -> tuple[str, ...]:
-    """Cameras the env renders: the policy's, plus the critic's for ``estimator=critic``."""
+def env_cameras(policy, memory=None) -> tuple[str, ...]:
+    """Cameras the env renders: the policy's, plus those of the memory's critic, if any."""
+    from rts_torchrl.policies.critic import CriticProgress
+
     cams = list(policy.config.cameras)
-    if cfg.memory.estimator == "critic" and cfg.memory.critic:
-        from rts_torchrl.policies.critic import PairwiseProgressCritic
-
-        critic = PairwiseProgressCritic.load(str(_resolve_checkpoint(cfg.memory.critic)))
-        cams += [c for c in critic.config.cameras if c not in cams]
+    if memory is not None and isinstance(memory.estimator, CriticProgress):
+        cams += [c for c in memory.estimator.critic.config.cameras if c not in cams]
     return tuple(cams)
 
 
 def make_memory(cfg: DeployConfig, policy, num_envs: int):
+    """The success memory ``cfg.memory`` describes (its estimator built once)."""
     from rts_torchrl.memory import SuccessMemory
 
-    estimator, signal_key = _estimator(cfg.memory)
-    memory = SuccessMemory(
+    return SuccessMemory(
         reference_key_dim(policy.config), policy.chunk_size, policy.action_dim,
         capacity=cfg.memory.capacity, directory=cfg.memory.dir, num_envs=num_envs,
-        estimator=estimator, interval=cfg.memory.interval, eta=cfg.memory.eta,
+        estimator=_estimator(cfg.memory), interval=cfg.memory.interval, eta=cfg.memory.eta,
         verify=cfg.memory.verify, truncate=cfg.memory.truncate,
     )
-    return memory, signal_key
 
 
 def make_env(cfg: DeployConfig, policy, writer=None, video_logger=None, video_tag: str = "episode"):
@@ -253,7 +252,7 @@ def make_env(cfg: DeployConfig, policy, writer=None, video_logger=None, video_ta
 
     pcfg = policy.config
     shift = make_shifts(cfg.env)
-    cameras = env_cameras(cfg, policy)
+    cameras = env_cameras(policy, None if writer is None else writer.memory)
 
     def make_one():
         return AlohaBimanualEnv(cfg.env.task, action_mode=cfg.env.action_mode,
@@ -276,7 +275,8 @@ def make_env(cfg: DeployConfig, policy, writer=None, video_logger=None, video_ta
     return TransformedEnv(env, Compose(*transforms)) if transforms else env
 
 
-def layout_of(cfg: DeployConfig, policy):
+def layout_of(cfg: DeployConfig):
+    """The action layout of the env's action mode (rotations and grippers of both arms)."""
     from rts_torchrl.modules import ActionLayout
 
     if cfg.env.action_mode == "ee":
@@ -302,7 +302,7 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str, seed: int):
     guidance = AdaptiveGuidance(s_ref=gamma_sim, s_scale=r.s_scale or 5e-4, alpha=r.alpha,
                                 beta=r.beta, gamma=r.gamma, t_min=r.t_min, fixed_t0=r.fixed_t0)
     return RetrieveThenSteerPolicy(
-        frozen, memory, layout=layout_of(cfg, frozen), sampler=sampler, k=r.k,
+        frozen, memory, layout=layout_of(cfg), sampler=sampler, k=r.k,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
         generator=gen,
     )
@@ -326,9 +326,7 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
                        video_tag=f"{arm}_episode")
     else:
         if memory is None:
-            memory, signal_key = make_memory(cfg, frozen, num_envs)
-        else:
-            signal_key = _estimator(cfg.memory)[1]
+            memory = make_memory(cfg, frozen, num_envs)
         info["memory_start"] = len(memory)
         policy = make_policy(cfg, frozen, memory, arm, cfg.seed)
         gate = None
@@ -347,7 +345,7 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
             if gate is not None:
                 gate(b, cal)
 
-        writer = SuccessMemoryWriter(memory, signal_key=signal_key, task=cfg.env.task,
+        writer = SuccessMemoryWriter(memory, signal_key=SIGNAL_KEYS[cfg.memory.estimator], task=cfg.env.task,
                                      on_commit=on_commit)
         env = make_env(cfg, frozen, writer, video_logger=logger if cfg.video else None,
                        video_tag=f"{arm}_episode")

@@ -11,7 +11,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
-from rts_torchrl.keys import KEY_KEY
+from rts_torchrl.keys import KEY_KEY, rename_keys
 from rts_torchrl.memory import ProgressCalibration, SuccessMemory
 
 __all__ = ["SuccessMemoryWriter"]
@@ -128,14 +128,7 @@ class SuccessMemoryWriter(Transform):
 
     def set_keys(self, **kwargs) -> SuccessMemoryWriter:
         """Renames the keys the writer reads, e.g. ``set_keys(key=("my", "key"))``."""
-        valid = set(self._AcceptedKeys.__dataclass_fields__)
-        for name, value in kwargs.items():
-            if name not in valid:
-                raise ValueError(
-                    f"SuccessMemoryWriter.set_keys: {name!r} is not a key of this transform; "
-                    f"valid keys are {sorted(valid)}."
-                )
-            setattr(self._tensor_keys, name, value)
+        rename_keys(self, kwargs)
         return self
 
     def num_decisions(self, env_index: int) -> int:
@@ -222,11 +215,11 @@ class SuccessMemoryWriter(Transform):
     def _finish(self, env_index: int, final_signal: Any) -> None:
         signals = self._signals[env_index]
         signals.append(final_signal.detach().clone())
+        signal = signals
         if isinstance(final_signal, torch.Tensor) and all(s is not None for s in signals):
-            signal = torch.stack(signals).reshape(len(signals), -1).squeeze(-1) \
-                if final_signal.numel() == 1 else torch.stack(signals)
-        else:
-            signal = signals
+            signal = torch.stack(signals)  # [T + 1, *shape]; scalars (e.g. stage [1]) -> [T + 1]
+            if final_signal.numel() == 1:
+                signal = signal.reshape(len(signals))
         buf = self.memory.buffers[env_index]
         if buf.actions:
             cal = self.memory.commit(env_index, signal, task=self.task)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 from tensordict.nn import TensorDictModuleBase
+
+from rts_torchrl.keys import rename_keys
 
 
 class KeyedModule(TensorDictModuleBase):
@@ -37,13 +37,7 @@ class KeyedModule(TensorDictModuleBase):
         Raises:
             ValueError: for a name that is not a key of this module.
         """
-        valid = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
-        for name, value in kwargs.items():
-            if name not in valid:
-                raise ValueError(
-                    f"{type(self).__name__}.set_keys: {name!r} is not a key of this module; "
-                    f"valid keys are {sorted(valid)}."
-                )
-            setattr(self._tensor_keys, name, value)
+        rename_keys(self, kwargs)
         self._refresh_keys()
         return self
+

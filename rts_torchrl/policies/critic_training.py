@@ -416,12 +416,6 @@ def train_progress_critic(cfg: CriticTrainConfig | None = None, *, progress: boo
 
 
 # ----------------------------------------------------------------------------- CLI
-def _parse_shift(items: list[str] | None):
-    from rts_torchrl.envs.shifts import shift_arguments
-
-    return shift_arguments(items)
-
-
 def _train_critic(args: argparse.Namespace) -> int:
     """``rts train-critic``: trains the pairwise progress critic on a demo dataset."""
     fields = {
@@ -447,6 +441,7 @@ def _train_critic(args: argparse.Namespace) -> int:
 
 def _eval_critic(args: argparse.Namespace) -> int:
     """``rts eval-critic``: the critic as a success discriminator on recorded rollouts."""
+    from rts_torchrl.envs.shifts import shift_arguments
     from rts_torchrl.policies.critic_eval import (
         discriminator_metrics,
         discriminator_scores,
@@ -463,7 +458,7 @@ def _eval_critic(args: argparse.Namespace) -> int:
             )
         critic = PairwiseProgressCritic.load(args.critic)
         record_rollouts(args.policy, rollouts, seeds=range(args.seed, args.seed + args.episodes),
-                        cameras=critic.config.cameras, shift=_parse_shift(args.shift))
+                        cameras=critic.config.cameras, shift=shift_arguments(args.shift))
     try:
         estimator = CriticProgress.from_checkpoint(args.critic)
         record = load_rollouts(rollouts)

@@ -131,3 +131,22 @@ def test_interrupted_deploy_keeps_committed_episodes_and_continues(tmp_path, sig
     result = json.loads((tmp_path / "b" / "results.json").read_text())
     assert result["arms"]["rts"]["memory_start"] == before
     assert result["arms"]["rts"]["memory"]["size"] == before + 2
+
+
+def test_critic_memory_loads_the_critic_once_and_renders_its_cameras(tmp_path):
+    from rts_torchrl.deploy.deployment import env_cameras, make_memory
+    from rts_torchrl.policies import CriticProgress, ReferenceVLA
+
+    cfg = config(tmp_path, episodes=1, arms=["rts"], memory={"estimator": "critic",
+                 "critic": "checkpoints/transfer_cube_critic.pt"})
+    frozen = ReferenceVLA.load(ROOT / cfg.checkpoint)
+    memory = make_memory(cfg, frozen, 1)
+    assert isinstance(memory.estimator, CriticProgress)
+    assert env_cameras(frozen, memory) == ("top", "left_wrist", "right_wrist")
+    assert env_cameras(frozen) == ("top",)
+    result = run_deployment(cfg)
+    (rec,) = result["records"]["rts"]
+    # the critic scored the failed episode from its frames: a continuous score below eta
+    # (the stage estimator only gives multiples of 0.25), so nothing was written
+    assert 0.0 < rec.score < 0.95 and rec.score % 0.25 != 0
+    assert not rec.committed and rec.memory_size == 0
