@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields, replace
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
 from rts_torchrl.keys import KEY_KEY, rename_keys
-from rts_torchrl.memory import ProgressCalibration, SuccessMemory
+from rts_torchrl.memory import CommitResult, SuccessMemory
 
 __all__ = ["SuccessMemoryWriter"]
 
@@ -20,14 +20,19 @@ __all__ = ["SuccessMemoryWriter"]
 class SuccessMemoryWriter(Transform):
     """Writes the successful prefixes of finished episodes into a :class:`SuccessMemory`.
 
-    At every decision step the transform buffers, per environment of the batch, the
-    retrieval key the policy used and the control actions the environment executed; it keeps
-    the progress signal only at the evaluation times of the memory's interval
-    :math:`\\Delta` (every step for a cheap stage signal, every :math:`\\Delta`-th frame for
-    a learned critic). When an environment reports ``done``, the episode is calibrated by the
-    memory's progress estimator and the accepted prefix (decisions up to the progress peak of
-    an episode with :math:`P \\ge \\eta`) is committed. An episode cut by a reset before
-    ``done`` is discarded.
+    At every decision step the transform records, per environment of the batch, the
+    retrieval key the policy used, the progress signal observed then and the control actions
+    the environment executed, in the memory's episode buffer
+    (:meth:`SuccessMemory.record_decision` / :meth:`~SuccessMemory.record_action`; the memory
+    keeps a frame only at the evaluation times of its interval :math:`\\Delta`). The writer
+    itself holds no per-episode state. When an environment reports done, the episode is
+    calibrated by the memory's progress estimator and the accepted prefix (decisions up to the
+    progress peak of an episode with :math:`P \\ge \\eta`) is committed. An episode cut by a
+    reset before done is discarded.
+
+    The done and reset entries are the parent environment's (its root ``done`` key and its
+    ``reset_keys``, as TorchRL's :class:`~torchrl.envs.InitTracker` reads them), unless they
+    were renamed with :meth:`set_keys`.
 
     Two ways of executing chunks are supported:
 
@@ -53,12 +58,13 @@ class SuccessMemoryWriter(Transform):
     Keyword Args:
         signal_key (NestedKey, optional): the progress signal the memory's estimator reads:
             the stage for :class:`~rts_torchrl.memory.EnvStageProgress`, a camera frame for a
-            learned critic. Defaults to ``"stage"``.
+            learned critic. Defaults to ``None``: the estimator's own ``signal_key``.
         task (str or int, optional): task of the committed entries. Defaults to ``-1``.
         key_fn (callable, optional): ``td -> key [*B, D]``, used when the input carries no key
             (chunks executed by ``MultiStepActorWrapper``). Defaults to ``None``.
-        on_commit (callable, optional): called as ``on_commit(env_index, calibration)`` after
-            each finished episode. Defaults to ``None``.
+        on_commit (callable, optional): called as ``on_commit(env_index, result)`` with the
+            :class:`~rts_torchrl.memory.CommitResult` of each finished episode. Defaults to
+            ``None``.
 
     Examples:
         >>> import torch
@@ -67,8 +73,10 @@ class SuccessMemoryWriter(Transform):
         >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
         >>> from rts_torchrl.memory import EnvStageProgress, SuccessMemory
         >>> memory = SuccessMemory(key_dim=4, horizon=2, action_dim=7,
-        ...                        estimator=EnvStageProgress(1))
-        >>> writer = SuccessMemoryWriter(memory, signal_key="done")
+        ...                        estimator=EnvStageProgress(1, signal_key="done"))
+        >>> writer = SuccessMemoryWriter(memory)
+        >>> writer.signal_key
+        'done'
         >>> env = TransformedEnv(ContinuousActionVecMockEnv(), writer)
         >>> td = env.reset()
         >>> for _ in range(3):
@@ -86,11 +94,13 @@ class SuccessMemoryWriter(Transform):
         Attributes:
             key: retrieval key of a decision. Defaults to ``("rts", "key")``.
             action: executed action(s). Defaults to ``"action"``.
-            done: end of episode. Defaults to ``"done"``.
+            done: end of episode. Defaults to the parent env's root done key (``"done"``
+                without a parent).
             executed: number of control actions executed by a step. Defaults to
                 ``"executed_actions"`` (optional entry).
             counter: ``MultiStepActorWrapper``'s action counter. Defaults to ``"counter"``.
-            reset: partial-reset mask. Defaults to ``"_reset"``.
+            reset: partial-reset mask. Defaults to the parent env's first reset key
+                (``"_reset"`` without a parent).
         """
 
         key: NestedKey = KEY_KEY
@@ -104,15 +114,23 @@ class SuccessMemoryWriter(Transform):
         self,
         memory: SuccessMemory,
         *,
-        signal_key: NestedKey = "stage",
+        signal_key: NestedKey | None = None,
         task: str | int = -1,
         key_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
-        on_commit: Callable[[int, ProgressCalibration], None] | None = None,
+        on_commit: Callable[[int, CommitResult], None] | None = None,
     ) -> None:
         if not isinstance(memory, SuccessMemory):
             raise TypeError(
                 f"SuccessMemoryWriter: memory must be a SuccessMemory, got {type(memory).__name__}."
             )
+        if signal_key is None:
+            signal_key = getattr(memory.estimator, "signal_key", None)
+            if signal_key is None:
+                raise TypeError(
+                    f"SuccessMemoryWriter: the memory's estimator {type(memory.estimator).__name__} "
+                    "declares no signal_key; pass signal_key= (the entry it reads) to the writer "
+                    "or give the estimator a signal_key attribute."
+                )
         super().__init__(in_keys=[], out_keys=[])
         self.memory = memory
         self.signal_key = signal_key
@@ -120,16 +138,77 @@ class SuccessMemoryWriter(Transform):
         self.key_fn = key_fn
         self.on_commit = on_commit
         self._tensor_keys = self._AcceptedKeys()
-        self._signals: list[list[Any]] = [[] for _ in memory.buffers]
+        self._renamed: set[str] = set()
+        self._env_keys_read = False  # done/reset keys taken from the current parent
 
     @property
-    def tensor_keys(self):
+    def tensor_keys(self) -> SuccessMemoryWriter._AcceptedKeys:
+        """The keys the writer reads; done/reset follow the parent env unless renamed."""
+        self._read_env_keys()
         return self._tensor_keys
 
     def set_keys(self, **kwargs) -> SuccessMemoryWriter:
-        """Renames the keys the writer reads, e.g. ``set_keys(key=("my", "key"))``."""
+        """Renames the keys the writer reads, e.g. ``set_keys(key=("my", "key"))``.
+
+        A renamed ``done`` or ``reset`` key is used as given, whatever the parent env declares.
+        """
         rename_keys(self, kwargs)
+        self._renamed.update(kwargs)
         return self
+
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        self._env_keys_read = False
+
+    def reset_parent(self) -> None:
+        super().reset_parent()
+        self._env_keys_read = False
+
+    def clone(self) -> SuccessMemoryWriter:
+        """A writer of the same memory with its own keys and no parent."""
+        other = super().clone()
+        other._tensor_keys = replace(self._tensor_keys)
+        other._renamed = set(self._renamed)
+        other._env_keys_read = False
+        return other
+
+    def _read_env_keys(self) -> None:
+        """Takes the done and reset keys from the parent env (once per parent)."""
+        if self._env_keys_read:
+            return
+        parent = self.parent if "_container" in self.__dict__ else None
+        if parent is None:
+            return
+        defaults = {f.name: f.default for f in fields(self._AcceptedKeys)}
+        done, reset = self._parent_done_reset(parent)
+        for name, value in (("done", done), ("reset", reset)):
+            if name not in self._renamed:
+                setattr(self._tensor_keys, name, defaults[name] if value is None else value)
+        self._env_keys_read = True
+
+    @staticmethod
+    def _parent_done_reset(parent: EnvBase) -> tuple[NestedKey | None, NestedKey | None]:
+        """``(done key, reset key)`` of ``parent``'s shallowest done group."""
+        reset_keys = list(parent.reset_keys)
+        if not reset_keys:
+            return None, None
+        reset = reset_keys[0]  # sorted by depth: the root group first
+        root = () if isinstance(reset, str) else tuple(reset[:-1])
+
+        def leaf(key):
+            return key if isinstance(key, str) else key[-1]
+
+        group = [k for k in parent.done_keys if (() if isinstance(k, str) else tuple(k[:-1])) == root]
+        named = [k for k in group if leaf(k) == "done"]
+        others = [k for k in group if leaf(k) not in ("terminated", "truncated")]
+        if named:
+            return named[0], reset
+        if len(others) == 1:
+            return others[0], reset
+        raise ValueError(
+            f"SuccessMemoryWriter: cannot tell the end-of-episode key among the parent env's "
+            f"done keys {parent.done_keys}; pass it with writer.set_keys(done=...)."
+        )
 
     def num_decisions(self, env_index: int) -> int:
         """Decisions buffered for the running episode of ``env_index``."""
@@ -149,16 +228,6 @@ class SuccessMemoryWriter(Transform):
                 f"memory holds {len(self.memory.buffers)} episode buffers; build the memory "
                 f"with SuccessMemory(..., num_envs={n})."
             )
-
-    def _keep_signal(self, env_index: int, value: Any) -> None:
-        """Keeps the signal of decision ``len(signals)``: scalars always, frames only at the
-        evaluation times (the others are never read by the calibration)."""
-        signals = self._signals[env_index]
-        scalar = isinstance(value, torch.Tensor) and value.numel() == 1
-        if scalar or len(signals) % self.memory.interval == 0:
-            signals.append(value.detach().clone())
-        else:
-            signals.append(None)
 
     def _decision_keys(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``(mask [N] of decision envs, keys [n_decisions, D])``, or ``None``."""
@@ -189,17 +258,17 @@ class SuccessMemoryWriter(Transform):
         td, nxt = self._flat(tensordict), self._flat(next_tensordict)
         n = td.shape[0]
         self._check_batch(n)
+        keys_in = self.tensor_keys
         decisions = self._decision_keys(td)
-        actions = td.get(self.tensor_keys.action)
-        done = nxt.get(self.tensor_keys.done).reshape(n)
-        executed = nxt.get(self.tensor_keys.executed, None)
-        signal = td.get(self.signal_key)
+        actions = td.get(keys_in.action)
+        done = self._get(nxt, keys_in.done, "done").reshape(n)
+        executed = nxt.get(keys_in.executed, None)
+        signal = self._get(td, self.signal_key, "signal")
         mask, keys = decisions
         rows = iter(keys) if keys is not None else iter(())
         for b in range(n):
             if mask[b]:
-                self.memory.record_decision(next(rows), b)
-                self._keep_signal(b, signal[b])
+                self.memory.record_decision(next(rows), b, signal=signal[b])
             if not self.memory.buffers[b].num_decisions:
                 continue  # the writer joined mid-episode: wait for the next episode
             act = actions[b]
@@ -209,25 +278,26 @@ class SuccessMemoryWriter(Transform):
             for a in act[:count]:
                 self.memory.record_action(a, b)
             if done[b]:
-                self._finish(b, nxt.get(self.signal_key)[b])
+                self._finish(b, self._get(nxt, self.signal_key, "signal")[b])
         return next_tensordict
 
-    def _finish(self, env_index: int, final_signal: Any) -> None:
-        signals = self._signals[env_index]
-        signals.append(final_signal.detach().clone())
-        signal = signals
-        if isinstance(final_signal, torch.Tensor) and all(s is not None for s in signals):
-            signal = torch.stack(signals)  # [T + 1, *shape]; scalars (e.g. stage [1]) -> [T + 1]
-            if final_signal.numel() == 1:
-                signal = signal.reshape(len(signals))
-        buf = self.memory.buffers[env_index]
-        if buf.actions:
-            cal = self.memory.commit(env_index, signal, task=self.task)
+    def _get(self, td: TensorDictBase, key: NestedKey, what: str):
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"SuccessMemoryWriter: the env's step output holds no {what} entry {key!r} "
+                f"(it has {sorted(map(str, td.keys(True, True)))}); rename it with "
+                + ("signal_key=." if what == "signal" else f"writer.set_keys({what}=...).")
+            )
+        return value
+
+    def _finish(self, env_index: int, final_signal) -> None:
+        if self.memory.buffers[env_index].actions:
+            result = self.memory.commit(env_index, final_signal=final_signal, task=self.task)
             if self.on_commit is not None:
-                self.on_commit(env_index, cal)
+                self.on_commit(env_index, result)
         else:
             self.memory.discard(env_index)
-        self._signals[env_index] = []
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         n = len(self.memory.buffers)
@@ -239,8 +309,6 @@ class SuccessMemoryWriter(Transform):
         for b in envs:
             if b < n and self.memory.buffers[b].num_decisions:
                 self.memory.discard(b)
-            if b < n:
-                self._signals[b] = []
         return tensordict_reset
 
     def __repr__(self) -> str:

@@ -9,11 +9,12 @@ from rts_torchrl.memory.progress import (
     calibrate_episode,
     evaluation_steps,
 )
-from rts_torchrl.memory.success_memory import EpisodeBuffer, SuccessMemory
+from rts_torchrl.memory.success_memory import CommitResult, EpisodeBuffer, SuccessMemory
 
 __all__ = [
     "SuccessMemory",
     "EpisodeBuffer",
+    "CommitResult",
     "ProgressEstimator",
     "EnvStageProgress",
     "KalmanProgressSmoother",

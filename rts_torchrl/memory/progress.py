@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import torch
+from tensordict.utils import NestedKey
 from torch import Tensor
 
 from rts_torchrl.functional import accumulate_progress, progress_peak
@@ -31,10 +32,15 @@ __all__ = [
 class ProgressEstimator(Protocol):
     """What the success memory needs from a progress estimator.
 
-    ``deltas(signal)`` receives the signal at the ``M + 1`` evaluation times (a tensor, or
-    a sequence of frames for a learned critic) and returns the ``M`` signed progress
-    changes :math:`c_m = \\Phi(o_{\\tau_{m-1}}, o_{\\tau_m})` on the ``[-100, 100]`` scale.
+    ``signal_key`` is the entry of the environment's tensordict the estimator reads (the
+    stage, the success label, a camera frame): :class:`~rts_torchrl.envs.SuccessMemoryWriter`
+    reads it there by default. ``deltas(signal)`` receives the signal at the ``M + 1``
+    evaluation times (a tensor, or a sequence of frames for a learned critic) and returns the
+    ``M`` signed progress changes :math:`c_m = \\Phi(o_{\\tau_{m-1}}, o_{\\tau_m})` on the
+    ``[-100, 100]`` scale.
     """
+
+    signal_key: NestedKey
 
     def deltas(self, signal: Any) -> Tensor: ...
 
@@ -47,11 +53,16 @@ class EnvStageProgress:
     :math:`c_m = 100 (p_m - v_{m-1}) / (100 - v_{m-1})`, clamped to ``[-100, 100]`` (so a
     drop larger than the remaining room is only partly followed, e.g. stages 0, 3, 0 of 4
     give 0, 75, 50) and ``0`` once :math:`v_{m-1} = 100`. Score and peak are exact.
-    A boolean success signal is a stage signal with ``num_stages=1``.
+    A boolean success signal is a stage signal with ``num_stages=1``
+    (``EnvStageProgress(1, signal_key="success")``).
 
     Args:
         num_stages (int, optional): the stage that means "task complete". Defaults to ``4``
             (the ALOHA tasks' reward scale).
+
+    Keyword Args:
+        signal_key (NestedKey, optional): the environment entry holding the stage (or the
+            success label). Defaults to ``"stage"``.
 
     Examples:
         >>> import torch
@@ -60,12 +71,20 @@ class EnvStageProgress:
         >>> c = est.deltas(torch.tensor([0, 1, 3, 4, 2]))
         >>> accumulate_progress(c)
         tensor([  0.,  25.,  75., 100., 100.])
+        >>> est.signal_key, EnvStageProgress(1, signal_key="success").signal_key
+        ('stage', 'success')
     """
 
-    def __init__(self, num_stages: int = 4) -> None:
+    def __init__(self, num_stages: int = 4, *, signal_key: NestedKey = "stage") -> None:
         if num_stages < 1:
             raise ValueError(f"EnvStageProgress: num_stages must be >= 1, got {num_stages}.")
+        if not isinstance(signal_key, (str, tuple)) or not signal_key:
+            raise TypeError(
+                f"EnvStageProgress: signal_key must be a non-empty str or tuple of str, got "
+                f"{signal_key!r}."
+            )
         self.num_stages = num_stages
+        self.signal_key = signal_key
 
     def deltas(self, signal: Tensor) -> Tensor:
         stage = torch.as_tensor(signal).to(torch.get_default_dtype())
@@ -108,6 +127,8 @@ class KalmanProgressSmoother:
         >>> c = smooth.deltas(torch.tensor([0, 1, 2, 3, 4, 4]))
         >>> c.shape
         torch.Size([5])
+        >>> smooth.signal_key  # it reads what the wrapped estimator reads
+        'stage'
     """
 
     def __init__(
@@ -122,6 +143,11 @@ class KalmanProgressSmoother:
         self.estimator = estimator
         self.measurement_noise = measurement_noise
         self.process_noise = process_noise
+
+    @property
+    def signal_key(self) -> NestedKey:
+        """The signal key of the wrapped estimator."""
+        return self.estimator.signal_key
 
     def deltas(self, signal: Any) -> Tensor:
         import numpy as np

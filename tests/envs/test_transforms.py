@@ -121,7 +121,7 @@ def test_writer_commits_exactly_the_accepted_prefixes():
     run(env, CountingActor(3), frames=5 + 4 + 4)
     assert [c.accepted for c in commits] == [True, False, True]
     # progress signal per decision = stage observed before it, plus the final one
-    assert [c.peak_step for c in commits] == [3, 3, 4]
+    assert [c.calibration.peak_step for c in commits] == [3, 3, 4]
     assert [c.score for c in commits] == [1.0, 0.5, 1.0]
     data = memory.chronological()
     assert data["episode"].tolist() == [0, 0, 0, 0, 2, 2, 2, 2]
@@ -261,7 +261,8 @@ def test_writer_with_the_shipped_critic_accepts_a_scripted_success_from_frames()
             break
     assert bool(td["success"])
     # frames were kept only at the evaluation times (every 10th decision), not every step
-    (cal,) = commits
+    (result,) = commits
+    cal = result.calibration
     assert cal.steps[:3].tolist() == [0, 10, 20] and cal.accepted and cal.score >= 0.95
     # the peak is the final observation: every decision of the episode is kept
     assert cal.peak_step == decisions and len(memory) == decisions

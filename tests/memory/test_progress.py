@@ -29,6 +29,8 @@ def recursion(deltas):
 class FixedCritic:
     """A stand-in learned critic: returns preset interval changes and records its input."""
 
+    signal_key = ("observation", "image")
+
     def __init__(self, changes):
         self.changes = torch.tensor(changes, dtype=F64)
         self.seen = None
@@ -92,6 +94,25 @@ class TestCalibrateEpisode:
         assert isinstance(FixedCritic([0.0]), ProgressEstimator)
         assert isinstance(EnvStageProgress(), ProgressEstimator)
         assert isinstance(KalmanProgressSmoother(EnvStageProgress()), ProgressEstimator)
+
+        class NoKey:
+            def deltas(self, signal):
+                return torch.zeros(len(signal) - 1)
+
+        # an estimator must say which signal it reads
+        assert not isinstance(NoKey(), ProgressEstimator)
+
+    def test_signal_keys(self):
+        assert EnvStageProgress().signal_key == "stage"
+        assert EnvStageProgress(1, signal_key="success").signal_key == "success"
+        assert EnvStageProgress(4, signal_key=("robot", "stage")).signal_key == ("robot", "stage")
+        # the smoother reads what it smooths
+        smooth = KalmanProgressSmoother(EnvStageProgress(1, signal_key="success"))
+        assert smooth.signal_key == "success"
+        assert KalmanProgressSmoother(FixedCritic([0.0])).signal_key == ("observation", "image")
+        for bad in ("", 3, None):
+            with pytest.raises(TypeError, match="signal_key"):
+                EnvStageProgress(4, signal_key=bad)
 
     def test_errors(self):
         est = EnvStageProgress(4)

@@ -164,7 +164,7 @@ class TestFifo:
         memory = SuccessMemory(2, 2, 1, capacity=0)
         memory.extend(unit(torch.ones(3, 2)), torch.zeros(3, 2, 1))
         play(memory, [torch.ones(2)] * 2, [[torch.ones(1)]] * 2)
-        cal = memory.commit(0, torch.tensor([0, 4, 4]))
+        cal = memory.commit(0, torch.tensor([0, 4, 4])).calibration
         assert cal.accepted
         assert len(memory) == 0
         assert memory.keys().shape == (0, 2)
@@ -183,7 +183,7 @@ class TestCommit:
         keys = [torch.tensor([1.0, float(t)]) for t in range(5)]
         play(memory, keys, [[torch.tensor([float(t)])] for t in range(5)])
         # stages at t = 0..5 (5 decisions + final observation): peak 4 first reached at t=3
-        cal = memory.commit(0, torch.tensor([0, 1, 2, 4, 4, 3]))
+        cal = memory.commit(0, torch.tensor([0, 1, 2, 4, 4, 3])).calibration
         assert cal.accepted and cal.score == 1.0 and cal.peak_step == 3
         chron = memory.chronological()
         assert chron["step"].tolist() == [0, 1, 2, 3]
@@ -202,7 +202,7 @@ class TestCommit:
         # T=6: evaluation times {0, 2, 4, 6}; the stage 4 at t=1 is never evaluated.
         # stages there 0, 2, 4, 3 -> progress 0, 50, 100, (100: completion is absorbing)
         signal = torch.tensor([0, 4, 2, 1, 4, 4, 3])
-        cal = memory.commit(0, signal)
+        cal = memory.commit(0, signal).calibration
         assert cal.steps.tolist() == [0, 2, 4, 6]
         torch.testing.assert_close(cal.progress, torch.tensor([0.0, 50.0, 100.0, 100.0]))
         assert cal.peak_step == 4
@@ -217,7 +217,7 @@ class TestCommit:
              [[torch.tensor([float(t)])] for t in range(7)])
         # T=7: evaluation times {0, 3, 6} u {7}; stages 0, 2, 3, 4 -> 0, 50, 75, 100
         signal = torch.tensor([0, 0, 0, 2, 4, 4, 3, 4])
-        cal = memory.commit(0, signal)
+        cal = memory.commit(0, signal).calibration
         assert cal.steps.tolist() == [0, 3, 6, 7]
         torch.testing.assert_close(cal.progress, torch.tensor([0.0, 50.0, 75.0, 100.0]))
         # the peak is the final observation (t = T): every decision is kept
@@ -235,7 +235,7 @@ class TestCommit:
         # T=8: times {0, 3, 6, 8}; stage 4 at t=3, back to 2 at t=6, 4 again at t=8:
         # the earliest argmax, t=3, is tau*
         signal = torch.tensor([0, 1, 1, 4, 1, 1, 2, 1, 4])
-        cal = memory.commit(0, signal)
+        cal = memory.commit(0, signal).calibration
         assert cal.peak_step == 3
         assert memory.chronological()["step"].tolist() == [0, 1, 2, 3]
 
@@ -277,7 +277,7 @@ class TestCommit:
         seed_rows(memory, [7])
         before = snapshot(memory)
         play(memory, [torch.ones(2)] * 4, [[torch.ones(1)]] * 4)
-        cal = memory.commit(0, torch.tensor([0, 1, 3, 3, 2]))  # P = 0.75 < 0.95
+        cal = memory.commit(0, torch.tensor([0, 1, 3, 3, 2])).calibration  # P = 0.75 < 0.95
         assert not cal.accepted and cal.score == 0.75
         assert len(memory) == 1
         assert_same_entries(snapshot(memory), before)
@@ -289,7 +289,7 @@ class TestCommit:
     def test_eta_boundary_is_accepted(self):
         memory = SuccessMemory(2, 2, 1, eta=0.75)
         play(memory, [torch.ones(2)] * 4, [[torch.ones(1)]] * 4)
-        cal = memory.commit(0, torch.tensor([0, 1, 3, 3, 2]))
+        cal = memory.commit(0, torch.tensor([0, 1, 3, 3, 2])).calibration
         assert cal.accepted and cal.peak_step == 2
         assert len(memory) == 3
 
@@ -297,7 +297,7 @@ class TestCommit:
         memory = SuccessMemory(2, 2, 1, verify=False)
         play(memory, [torch.tensor([1.0, float(t)]) for t in range(4)],
              [[torch.tensor([float(t)])] for t in range(4)])
-        cal = memory.commit(0, torch.tensor([0, 2, 1, 0, 0]))  # a failure peaking at t=1
+        cal = memory.commit(0, torch.tensor([0, 2, 1, 0, 0])).calibration  # a failure peaking at t=1
         assert not cal.accepted
         assert memory.chronological()["step"].tolist() == [0, 1, 2, 3]
         play(memory, [torch.ones(2)] * 3, [[torch.ones(1)]] * 3)
@@ -312,7 +312,7 @@ class TestCommit:
         memory = SuccessMemory(2, 2, 1, truncate=False)
         play(memory, [torch.tensor([1.0, float(t)]) for t in range(5)],
              [[torch.tensor([float(t)])] for t in range(5)])
-        cal = memory.commit(0, torch.tensor([0, 4, 4, 2, 1, 1]))
+        cal = memory.commit(0, torch.tensor([0, 4, 4, 2, 1, 1])).calibration
         assert cal.accepted and cal.peak_step == 1
         chron = memory.chronological()
         assert chron["step"].tolist() == [0, 1, 2, 3, 4]
@@ -689,7 +689,7 @@ def test_custom_estimator_is_used():
     memory = SuccessMemory(2, 1, 1, estimator=Halves(), eta=0.85)
     play(memory, [torch.ones(2)] * 3, [[torch.ones(1)]] * 3)
     # v = 0, 50, 75, 87.5 -> P = 0.875 >= 0.85, peak at t = 3 = T
-    cal = memory.commit(0, [None] * 4)
+    cal = memory.commit(0, [None] * 4).calibration
     assert cal.accepted and cal.peak_step == 3
     torch.testing.assert_close(memory.chronological()["progress"], torch.tensor([0.0, 0.5, 0.75]))
 
