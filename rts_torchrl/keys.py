@@ -20,11 +20,15 @@ entries under the ``"rts"`` namespace::
             has_prior: bool [*B],              # a prior was built
             confidence: float [*B],            # c = alpha s~ - beta sigma_DTW
             t0: float [*B],                    # sampler start time (1 = base sampler)
+            noise: float [*B, H, A],           # optional input: the sampler's initial noise
+            latency: float64 [*B],             # wall-clock seconds of the decision (deploy)
         ),
     )
 
 Every module declares its keys with ``_AcceptedKeys`` and accepts renames through
-``set_keys``.
+``set_keys``; a composite (:class:`~rts_torchrl.modules.RetrieveThenSteerPolicy`, the deployed
+actor) forwards them to its parts, so read keys from a module's ``tensor_keys`` rather than
+from these constants when the module may have been renamed.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ __all__ = [
     "CONFIDENCE_KEY",
     "T0_KEY",
     "NOISE_KEY",
+    "LATENCY_KEY",
     "rename_keys",
 ]
 
@@ -75,20 +80,46 @@ CONFIDENCE_KEY = (RTS_KEY, "confidence")
 T0_KEY = (RTS_KEY, "t0")
 #: optional initial noise of the sampler ``[*B, H, A]`` (normalised action space)
 NOISE_KEY = (RTS_KEY, "noise")
+#: wall-clock seconds of the decision (policy call) that produced a step's action
+LATENCY_KEY = (RTS_KEY, "latency")
 
 
 def rename_keys(owner, renames) -> None:
     """Sets ``owner.tensor_keys.<name> = key`` for each rename, checking every name against
     ``owner._AcceptedKeys`` (the ``set_keys`` of RtS modules and transforms).
 
+    Every name is checked before anything changes. As in TorchRL's ``LossModule.set_keys``, a
+    value of ``None`` restores the field's default.
+
     Raises:
         ValueError: for a name that is not a field of ``owner._AcceptedKeys``.
+
+    Examples:
+        >>> from rts_torchrl.modules import RetrievalKeyEncoder
+        >>> enc = RetrievalKeyEncoder()
+        >>> rename_keys(enc, {"key": ("my", "key")})
+        >>> enc.tensor_keys.key
+        ('my', 'key')
+        >>> rename_keys(enc, {"key": None})
+        >>> enc.tensor_keys.key
+        ('rts', 'key')
     """
-    valid = {f.name for f in dataclasses.fields(owner._AcceptedKeys)}
+    fields = {f.name: f for f in dataclasses.fields(owner._AcceptedKeys)}
+    unknown = [name for name in renames if name not in fields]
+    if unknown:
+        raise ValueError(
+            f"{type(owner).__name__}.set_keys: {unknown[0]!r} is not one of its keys; "
+            f"valid keys are {sorted(fields)}."
+        )
     for name, value in renames.items():
-        if name not in valid:
-            raise ValueError(
-                f"{type(owner).__name__}.set_keys: {name!r} is not one of its keys; "
-                f"valid keys are {sorted(valid)}."
-            )
+        if value is None:
+            value = _default(fields[name])
         setattr(owner.tensor_keys, name, value)
+
+
+def _default(field: dataclasses.Field):
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return None

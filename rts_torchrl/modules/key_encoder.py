@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -25,6 +27,8 @@ class RetrievalKeyEncoder(KeyedModule):
     Keyword Args:
         pool (int, optional): pooling window. Defaults to ``2``.
 
+    Size a memory for a policy's tokens with :meth:`key_dim`, without knowing the pooling.
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -34,6 +38,8 @@ class RetrievalKeyEncoder(KeyedModule):
         >>> pooled = torch.tensor([2.5, 4.5, 10.5, 12.5])
         >>> torch.allclose(td["rts", "key"][0], pooled / pooled.norm())
         True
+        >>> RetrievalKeyEncoder.key_dim(tokens.shape)
+        4
     """
 
     @dataclass
@@ -56,6 +62,42 @@ class RetrievalKeyEncoder(KeyedModule):
             raise ValueError(f"RetrievalKeyEncoder: pool must be >= 1, got {pool}.")
         self.pool = pool
         super().__init__()
+
+    @staticmethod
+    def key_dim(token_shape: Sequence[int], *, pool: int = 2) -> int:
+        """Size ``D`` of the key of tokens shaped ``(views, h, w, channels)``.
+
+        ``D = views * ceil(h / pool) * ceil(w / pool) * channels``, the size :meth:`encode`
+        gives (average pooling with ``ceil_mode``), so a :class:`~rts_torchrl.memory.SuccessMemory`
+        can be sized from a policy's token grid alone.
+
+        Args:
+            token_shape (sequence of int): ``(V, h, w, C)``; a longer shape (with batch
+                dimensions in front, e.g. ``tokens.shape``) uses its last four sizes.
+
+        Keyword Args:
+            pool (int, optional): the encoder's pooling window. Defaults to ``2`` (the
+                default encoder).
+
+        Raises:
+            ValueError: for fewer than four sizes, a size below 1 or ``pool < 1``.
+
+        Examples:
+            >>> RetrievalKeyEncoder.key_dim((2, 7, 7, 16))  # 2 views of a 7x7 grid -> 2 x 4 x 4 x 16
+            512
+            >>> RetrievalKeyEncoder.key_dim((1, 1, 1, 3))   # a one-token "grid"
+            3
+        """
+        shape = tuple(int(s) for s in token_shape)
+        if len(shape) < 4 or min(shape[-4:]) < 1:
+            raise ValueError(
+                "RetrievalKeyEncoder.key_dim: token_shape must end in (views, h, w, channels) "
+                f"sizes >= 1, got {tuple(token_shape)!r}."
+            )
+        if int(pool) < 1:
+            raise ValueError(f"RetrievalKeyEncoder.key_dim: pool must be >= 1, got {pool!r}.")
+        views, h, w, c = shape[-4:]
+        return views * math.ceil(h / pool) * math.ceil(w / pool) * c
 
     def encode(self, tokens: torch.Tensor) -> torch.Tensor:
         """``[*B, V, h, w, C]`` tokens -> ``[*B, D]`` unit keys."""

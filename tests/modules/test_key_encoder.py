@@ -109,3 +109,27 @@ def test_bad_tokens_and_pool():
         RetrievalKeyEncoder().encode(torch.randn(4, 4, 3))
     with pytest.raises(ValueError, match="pool"):
         RetrievalKeyEncoder(pool=0)
+
+
+@pytest.mark.parametrize("pool", [1, 2, 3])
+@pytest.mark.parametrize("shape", [(1, 1, 1, 3), (2, 3, 3, 1), (3, 5, 4, 2), (1, 7, 2, 8), (2, 6, 6, 4)])
+def test_key_dim_is_the_size_of_the_encoders_key(shape, pool):
+    tokens = torch.randn(2, *shape)
+    key = RetrievalKeyEncoder(pool=pool).encode(tokens)
+    assert RetrievalKeyEncoder.key_dim(shape, pool=pool) == key.shape[-1]
+    assert RetrievalKeyEncoder.key_dim(tokens.shape, pool=pool) == key.shape[-1]  # batch dims
+
+
+def test_key_dim_default_pool_by_hand():
+    # 2 views of a 5x3 grid, 4 channels: 2 x ceil(5/2) x ceil(3/2) x 4 = 2 x 3 x 2 x 4
+    assert RetrievalKeyEncoder.key_dim((2, 5, 3, 4)) == 48
+    assert RetrievalKeyEncoder().key_dim((2, 5, 3, 4)) == 48
+
+
+def test_key_dim_bad_shape():
+    with pytest.raises(ValueError, match="views, h, w, channels"):
+        RetrievalKeyEncoder.key_dim((4, 4, 3))
+    with pytest.raises(ValueError, match="views, h, w, channels"):
+        RetrievalKeyEncoder.key_dim((1, 0, 4, 3))
+    with pytest.raises(ValueError, match="pool"):
+        RetrievalKeyEncoder.key_dim((1, 4, 4, 3), pool=0)
