@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -10,13 +11,20 @@ from tensordict.utils import NestedKey
 
 from rts_torchrl.keys import (
     ACTION_CHUNK_KEY,
+    CAND_ACTIONS_KEY,
+    CAND_INDEX_KEY,
     CAND_MASK_KEY,
     CONFIDENCE_KEY,
+    DTW_R_KEY,
     HAS_PRIOR_KEY,
+    KEY_KEY,
     NOISE_KEY,
     PRIOR_KEY,
+    SIMS_KEY,
     T0_KEY,
     TOKENS_KEY,
+    WEIGHTS_KEY,
+    rename_keys,
 )
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules._keys import KeyedModule
@@ -41,6 +49,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
     intermediate results land under ``"rts"``. The policy is frozen on construction and its
     parameters are never touched. With an empty memory, or when nothing passes the gates,
     the chunk is exactly the base sampler's for the same noise.
+
+    Every decision writes the same entries, :attr:`out_keys`: the chunk, ``tokens``, ``key``,
+    the candidates (``sims``, ``cand_index``, ``cand_actions``, ``cand_mask``), ``dtw_r``
+    (with ``use_dtw``), ``weights``, ``prior``, ``has_prior``, ``confidence`` and ``t0``;
+    where no retrieval runs (empty memory, or a sampler that uses no prior) they hold what an
+    empty memory gives (no candidate, ``has_prior = False``, ``t0 = 1``). Keys are renamed with
+    :meth:`set_keys`, which forwards each rename to every stage that reads or writes the entry.
 
     Wrap it in :class:`~torchrl.modules.MultiStepActorWrapper` to execute chunks.
 
@@ -82,29 +97,63 @@ class RetrieveThenSteerPolicy(KeyedModule):
         >>> td = rts(td)
         >>> td["vla_action", "chunk"].shape, td["rts", "t0"]
         (torch.Size([2, 2]), tensor(1.))
+
+    A rename reaches the stage that writes the entry:
+
+        >>> _ = rts.set_keys(t0=("steer", "t0"))
+        >>> rts.guidance.tensor_keys.t0, rts(td)["steer", "t0"]
+        (('steer', 't0'), tensor(1.))
     """
 
     @dataclass
     class _AcceptedKeys:
-        """Keys of :class:`RetrieveThenSteerPolicy`.
+        """Keys of :class:`RetrieveThenSteerPolicy` and of all its stages.
+
+        A rename made with :meth:`RetrieveThenSteerPolicy.set_keys` reaches every stage that
+        reads or writes that entry.
 
         Attributes:
-            action_chunk: output chunk. Defaults to ``("vla_action", "chunk")``.
-            noise: optional initial noise (normalised space). Defaults to ``("rts", "noise")``.
-            tokens, prior, has_prior, t0, confidence, cand_mask: RtS entries.
+            action_chunk: output chunk ``[*B, H, A]`` (environment action space). Defaults to
+                ``("vla_action", "chunk")``.
+            noise: optional input, the sampler's initial noise ``[*B, H, A]`` (normalised
+                space). Defaults to ``("rts", "noise")``.
+            tokens: patch tokens of the frozen encoder. Defaults to ``("rts", "tokens")``.
+            key: retrieval key. Defaults to ``("rts", "key")``.
+            sims, cand_index, cand_actions, cand_mask: the retrieved candidates (gate, then
+                DTW mask). Default to ``("rts", <name>)``.
+            dtw_r: DTW inconsistency scores (written with ``use_dtw`` only). Defaults to
+                ``("rts", "dtw_r")``.
+            weights, prior, has_prior: aggregation. Default to ``("rts", <name>)``.
+            confidence, t0: guidance. Default to ``("rts", <name>)``.
+            observation, image, state, instruction: the frozen policy's observation keys,
+                where its adapter declares them in its own ``tensor_keys`` (``set_keys``
+                forwards the rename to it); ``None`` where it does not (the keys it reads are
+                then fixed by the adapter, e.g. a ``FlowMatchingPolicy``'s ``in_keys``; see
+                :attr:`in_keys`).
         """
 
         action_chunk: NestedKey = ACTION_CHUNK_KEY
         noise: NestedKey = NOISE_KEY
         tokens: NestedKey = TOKENS_KEY
+        key: NestedKey = KEY_KEY
+        sims: NestedKey = SIMS_KEY
+        cand_index: NestedKey = CAND_INDEX_KEY
+        cand_actions: NestedKey = CAND_ACTIONS_KEY
+        cand_mask: NestedKey = CAND_MASK_KEY
+        dtw_r: NestedKey = DTW_R_KEY
+        weights: NestedKey = WEIGHTS_KEY
         prior: NestedKey = PRIOR_KEY
         has_prior: NestedKey = HAS_PRIOR_KEY
-        t0: NestedKey = T0_KEY
         confidence: NestedKey = CONFIDENCE_KEY
-        cand_mask: NestedKey = CAND_MASK_KEY
+        t0: NestedKey = T0_KEY
+        observation: NestedKey | None = None
+        image: NestedKey | None = None
+        state: NestedKey | None = None
+        instruction: NestedKey | None = None
 
+    #: fields of ``_AcceptedKeys`` that belong to the frozen policy (forwarded to its adapter)
+    OBSERVATION_FIELDS = ("observation", "image", "state", "instruction")
     _in = ()
-    _out = ("action_chunk", "has_prior", "t0")
 
     def __init__(
         self,
@@ -151,13 +200,104 @@ class RetrieveThenSteerPolicy(KeyedModule):
         self.aggregator = EliteAggregator(layout or ActionLayout(policy.action_dim), tau=tau)
         self.guidance = guidance if guidance is not None else AdaptiveGuidance(s_ref=gamma_sim)
         self.generator = generator
-        self._observation_keys = list(getattr(policy, "observation_keys", ()))
+        self._pull_observation_keys()
+        self._forward_stage_keys()
         self._refresh_keys()
 
+    # ------------------------------------------------------------------ keys
+    def stages(self) -> list[KeyedModule]:
+        """The keyed stages in call order (the DTW filter only with ``use_dtw``)."""
+        return [s for s in (self.key_encoder, self.retriever, self.consistency_filter,
+                            self.aggregator, self.guidance) if s is not None]
+
+    def _policy_key_fields(self) -> set[str]:
+        """Observation fields the frozen policy's adapter declares in its ``tensor_keys``."""
+        keys = getattr(getattr(self, "policy", None), "tensor_keys", None)
+        if keys is None or not dataclasses.is_dataclass(keys):
+            return set()
+        return {f.name for f in dataclasses.fields(keys)} & set(self.OBSERVATION_FIELDS)
+
+    def _pull_observation_keys(self) -> None:
+        declared = self._policy_key_fields()
+        for name in self.OBSERVATION_FIELDS:
+            value = getattr(self.policy.tensor_keys, name) if name in declared else None
+            setattr(self._tensor_keys, name, value)
+
+    def _forward_stage_keys(self) -> None:
+        """Gives every stage the policy's key for each field it has (TorchRL's
+        ``LossModule._forward_value_estimator_keys`` pattern)."""
+        for stage in self.stages():
+            names = {f.name for f in dataclasses.fields(stage.tensor_keys)}
+            stage.set_keys(**{n: getattr(self.tensor_keys, n) for n in names
+                              if hasattr(self.tensor_keys, n)})
+
+    def _written_fields(self) -> tuple[str, ...]:
+        names = ["action_chunk", "tokens", "key", "sims", "cand_index", "cand_actions",
+                 "cand_mask"]
+        if getattr(self, "consistency_filter", None) is not None:
+            names.append("dtw_r")
+        return (*names, "weights", "prior", "has_prior", "confidence", "t0")
+
     def _refresh_keys(self) -> None:
-        super()._refresh_keys()
-        # what this module reads: the frozen policy's observation keys
-        self.in_keys = list(getattr(self, "_observation_keys", []))
+        # what this module reads: the frozen policy's observation keys (``noise`` is optional)
+        policy = getattr(self, "policy", None)
+        self.in_keys = list(getattr(policy, "observation_keys", ()))
+        self.out_keys = [getattr(self.tensor_keys, n) for n in self._written_fields()]
+
+    def set_keys(self, **kwargs) -> RetrieveThenSteerPolicy:
+        """Renames tensordict keys here and in every stage (and in the frozen policy's
+        adapter for its observation keys), e.g. ``set_keys(t0=("my", "t0"))``.
+
+        ``None`` restores a field's default. After replacing a stage (e.g.
+        ``rts.guidance = AdaptiveGuidance(...)``), call ``set_keys()`` to give it the
+        policy's keys.
+
+        Raises:
+            ValueError: for a name that is not a key of this module, or an observation key
+                the frozen policy's adapter does not declare.
+        """
+        fields = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
+        unknown = [n for n in kwargs if n not in fields]
+        if unknown:
+            raise ValueError(
+                f"{type(self).__name__}.set_keys: {unknown[0]!r} is not one of its keys; "
+                f"valid keys are {sorted(fields)}."
+            )
+        obs = {n: v for n, v in kwargs.items() if n in self.OBSERVATION_FIELDS}
+        undeclared = sorted(set(obs) - self._policy_key_fields())
+        if undeclared:
+            raise ValueError(
+                f"{type(self).__name__}.set_keys: the frozen {type(self.policy).__name__} does "
+                f"not declare a renameable {undeclared[0]!r} key (it reads "
+                f"{list(self.policy.observation_keys)}). Build the policy with the keys you "
+                "need (e.g. FlowMatchingPolicy(..., in_keys=[...])) or give its adapter an "
+                "_AcceptedKeys / set_keys."
+            )
+        if obs:
+            self.policy.set_keys(**obs)
+        rename_keys(self, {n: v for n, v in kwargs.items() if n not in obs})
+        self._pull_observation_keys()
+        self._forward_stage_keys()
+        self._refresh_keys()
+        return self
+
+    def _fill_without_retrieval(self, td: TensorDictBase, shape: tuple[int, int, int]) -> None:
+        """Writes what the stages write for a decision without a prior (no retrieval run):
+        the same entries with the values an empty memory gives."""
+        keys = self.tensor_keys
+        key = td.get(keys.key)
+        batch, k, device = shape[0], self.retriever.k, key.device
+        td.set(keys.sims, key.new_full((batch, k), float("-inf")))
+        td.set(keys.cand_index, torch.zeros(batch, k, dtype=torch.long, device=device))
+        td.set(keys.cand_actions, key.new_zeros(batch, k, *shape[1:]))
+        td.set(keys.cand_mask, torch.zeros(batch, k, dtype=torch.bool, device=device))
+        if self.consistency_filter is not None:
+            td.set(keys.dtw_r, key.new_zeros(batch, k))
+        td.set(keys.weights, key.new_zeros(batch, k))
+        td.set(keys.prior, key.new_zeros(shape))
+        td.set(keys.has_prior, torch.zeros(batch, dtype=torch.bool, device=device))
+        td.set(keys.confidence, key.new_zeros(batch))
+        td.set(keys.t0, key.new_ones(batch))
 
     @torch.no_grad()
     def retrieval_key(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -171,7 +311,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if unbatched:
             td = td.unsqueeze(0)
         td.set(self.tensor_keys.tokens, self.policy.encode(td).get("tokens"))
-        key = self.key_encoder(td).get(self.key_encoder.tensor_keys.key)
+        key = self.key_encoder(td).get(self.tensor_keys.key)
         return key.squeeze(0) if unbatched else key
 
     @torch.no_grad()
@@ -183,10 +323,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{type(self).__name__}: expected an unbatched or 1-D batched tensordict, got "
                 f"batch_size={tuple(tensordict.batch_size)}. Flatten the batch first."
             )
-        policy = self.policy
+        policy, keys = self.policy, self.tensor_keys
         cond = policy.encode(td)
-        td.set(self.tensor_keys.tokens, cond.get("tokens"))
+        td.set(keys.tokens, cond.get("tokens"))
         self.key_encoder(td)
+        key = td.get(keys.key)
         batch = td.shape[0]
         shape = (batch, policy.chunk_size, policy.action_dim)
         if self.sampler.uses_prior and len(self.memory) > 0:
@@ -195,28 +336,23 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 self.consistency_filter(td)
             self.aggregator(td)
             self.guidance(td)
-            prior = policy.normalize(td.get(self.tensor_keys.prior))
-            has_prior = td.get(self.tensor_keys.has_prior)
-            t0 = td.get(self.tensor_keys.t0)
+            prior = policy.normalize(td.get(keys.prior))
         else:
-            key = td.get(self.key_encoder.tensor_keys.key)
+            # no retrieval: the same entries, with the values of an empty memory
+            self._fill_without_retrieval(td, shape)
             prior = key.new_zeros(shape)
-            has_prior = torch.zeros(batch, dtype=torch.bool, device=key.device)
-            t0 = key.new_ones(batch)
-            td.set(self.tensor_keys.prior, prior)
-            td.set(self.tensor_keys.has_prior, has_prior)
-            td.set(self.tensor_keys.t0, t0)
-        noise = td.get(self.tensor_keys.noise, None)
+        has_prior = td.get(keys.has_prior)
+        t0 = td.get(keys.t0)
+        noise = td.get(keys.noise, None)
         if noise is None:
-            key = td.get(self.key_encoder.tensor_keys.key)
             noise = torch.randn(shape, generator=self.generator, dtype=key.dtype)
         elif tuple(noise.shape) != shape:
             raise ValueError(
-                f"{type(self).__name__}: noise at {self.tensor_keys.noise} must have shape "
+                f"{type(self).__name__}: noise at {keys.noise} must have shape "
                 f"{shape}, got {tuple(noise.shape)}."
             )
         x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior)
-        td.set(self.tensor_keys.action_chunk, policy.unnormalize(x))
+        td.set(keys.action_chunk, policy.unnormalize(x))
         if unbatched:
             tensordict.update(td.squeeze(0))
         return tensordict

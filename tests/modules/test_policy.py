@@ -1,5 +1,7 @@
 """RetrieveThenSteerPolicy end to end on real TorchRL actors, memories and environments."""
 
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -7,8 +9,10 @@ from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import DiffusionActor, FlowMatchingPolicy, MultiStepActorWrapper
 
+from rts_torchrl.keys import rename_keys
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules import (
+    AdaptiveGuidance,
     DDIMSampler,
     DDPMSampler,
     DirectReplay,
@@ -317,3 +321,171 @@ class TestErrors:
         rts = RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A))
         with pytest.raises(ValueError, match="batch"):
             rts(TensorDict(observation=torch.randn(2, 3, OBS), batch_size=[2, 3]))
+
+
+# --------------------------------------------------------------------------- key contract
+class RenamableFlowAdapter(FlowMatchingPolicyAdapter):
+    """A FlowMatchingPolicyAdapter that declares its observation key in ``tensor_keys``, the
+    adapter protocol RetrieveThenSteerPolicy forwards observation renames to."""
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        observation: object = "observation"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.tensor_keys = self._AcceptedKeys(observation=self.observation_key)
+
+    def set_keys(self, **kwargs):
+        rename_keys(self, kwargs)
+        self.observation_key = self.tensor_keys.observation
+        self.observation_keys = (self.observation_key,)
+        return self
+
+
+def consistent_memory(obs):
+    """Five entries at ``obs`` (all pass the gate); the last chunk disagrees (DTW drops it)."""
+    base = stored_chunk()
+    chunks = torch.stack([base, base + 0.01, base - 0.01, base + 0.02, -base])
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs.expand(5, OBS) + 0.01 * torch.randn(5, OBS, generator=torch.Generator().manual_seed(0)),
+                  chunks, episode=torch.arange(5))
+    return memory
+
+
+def written_keys(rts, td_in):
+    inputs = set(td_in.keys(True, True))
+    out = rts(td_in.clone())
+    return out, set(out.keys(True, True)) - inputs
+
+
+def all_renames(rts, namespace="mine"):
+    """Every key the policy declares, moved under ``namespace``."""
+    return {name: (namespace, name) for name, value in dataclasses.asdict(rts.tensor_keys).items()
+            if value is not None}
+
+
+@pytest.mark.parametrize("use_dtw", [True, False])
+@pytest.mark.parametrize("sampler", ["prior_guided_flow", "flow_euler", "direct_replay"])
+@pytest.mark.parametrize("filled", [True, False])
+def test_out_keys_are_exactly_what_every_branch_writes(use_dtw, sampler, filled):
+    _, policy = flow_policy()
+    obs = torch.randn(2, OBS)
+    memory = consistent_memory(obs[0]) if filled else SuccessMemory(OBS, H, A)
+    rts = RetrieveThenSteerPolicy(policy, memory, sampler=sampler, use_dtw=use_dtw, k=5,
+                                  gamma_sim=0.5)
+    td = TensorDict({"observation": obs, ("rts", "noise"): torch.randn(2, H, A)}, [2])
+    out, written = written_keys(rts, td)
+    assert written == set(rts.out_keys)
+    assert (("rts", "dtw_r") in written) == use_dtw
+    assert len(rts.out_keys) == len(set(rts.out_keys))
+    if filled and sampler != "flow_euler":
+        assert out["rts", "has_prior"][0]  # the retrieval branch ran
+    else:
+        # no retrieval: the entries an empty memory gives
+        assert not out["rts", "cand_mask"].any() and not out["rts", "has_prior"].any()
+        assert torch.equal(out["rts", "sims"], torch.full((2, 5), float("-inf")))
+        assert torch.equal(out["rts", "t0"], torch.ones(2))
+        assert torch.equal(out["rts", "confidence"], torch.zeros(2))
+        assert torch.equal(out["rts", "weights"], torch.zeros_like(out["rts", "sims"]))
+
+
+def test_retrieval_entries_without_prior_match_an_empty_memory_run():
+    # the no-retrieval fill writes what the stages write on an empty memory
+    _, policy = flow_policy()
+    obs, noise = torch.randn(3, OBS), torch.randn(3, H, A)
+    rts = RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A))
+    filled = decide(rts, obs, noise)
+    td = decide(rts, obs, noise).exclude(*[k for k in rts.out_keys if k[0] == "rts" and k[1] != "key"])
+    for stage in rts.stages()[1:]:
+        td = stage(td)
+    for key in rts.out_keys:
+        if key[0] == "rts" and key[1] not in ("tokens", "key"):
+            assert torch.equal(filled.get(key), td.get(key)), key
+
+
+@pytest.mark.parametrize("filled", [True, False])
+def test_renaming_every_key_reaches_every_stage(filled):
+    _, plain = flow_policy()
+    actor, _ = flow_policy()
+    renamable = RenamableFlowAdapter(actor, H, A)
+    obs, noise = torch.randn(2, OBS), torch.randn(2, H, A)
+    memory = consistent_memory(obs[0]) if filled else SuccessMemory(OBS, H, A)
+    kwargs = dict(k=5, gamma_sim=0.5, generator=torch.Generator().manual_seed(0))
+    reference = RetrieveThenSteerPolicy(plain, memory, **kwargs)
+    rts = RetrieveThenSteerPolicy(renamable, memory, **kwargs)
+    renames = all_renames(rts)
+    assert set(renames) == {f.name for f in dataclasses.fields(rts.tensor_keys)} - {
+        "image", "state", "instruction"}  # the adapter declares only its observation key
+    rts.set_keys(**renames)
+    # every stage and the adapter hold the new names
+    for stage in [*rts.stages(), renamable]:
+        for f in dataclasses.fields(stage.tensor_keys):
+            assert getattr(stage.tensor_keys, f.name) == ("mine", f.name), (stage, f.name)
+    assert rts.in_keys == [("mine", "observation")]
+    assert set(rts.out_keys) == {v for n, v in renames.items() if n not in ("observation", "noise")}
+
+    expected = decide(reference, obs, noise)
+    td = TensorDict({("mine", "observation"): obs, ("mine", "noise"): noise}, [2])
+    out, written = written_keys(rts, td)
+    assert written == set(rts.out_keys)
+    assert all(key[0] == "mine" for key in out.keys(True, True))  # nothing at a default key
+    if filled:
+        assert expected["rts", "has_prior"][0] and not expected["rts", "cand_mask"].all()
+    defaults = {"observation": "observation"}
+    for name, key in renames.items():
+        default = defaults.get(name, getattr(reference.tensor_keys, name))
+        assert torch.equal(out.get(key), expected.get(default)), name
+    steered = not torch.equal(out["mine", "action_chunk"], base_chunk(plain, obs, noise))
+    assert steered == filled
+
+
+def test_retrieval_key_and_unbatched_decisions_follow_renames():
+    actor, _ = flow_policy()
+    obs = torch.randn(OBS)
+    rts = RetrieveThenSteerPolicy(RenamableFlowAdapter(actor, H, A), consistent_memory(obs),
+                                  gamma_sim=0.5)
+    rts.set_keys(**all_renames(rts, "x"))
+    td = TensorDict({("x", "observation"): obs, ("x", "noise"): torch.randn(H, A)}, [])
+    out = rts(td.clone())
+    assert out["x", "t0"].shape == () and bool(out["x", "has_prior"])
+    torch.testing.assert_close(rts.retrieval_key(td), out["x", "key"])
+    assert "rts" not in out.keys() and "vla_action" not in out.keys()
+
+
+def test_set_keys_none_restores_the_default_everywhere():
+    _, policy = flow_policy()
+    rts = RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A)).set_keys(t0="start", cand_mask="m")
+    assert rts.guidance.tensor_keys.t0 == "start" and rts.retriever.tensor_keys.cand_mask == "m"
+    assert rts.consistency_filter.tensor_keys.cand_mask == "m" and rts.aggregator.tensor_keys.cand_mask == "m"
+    rts.set_keys(t0=None, cand_mask=None)
+    assert rts.guidance.tensor_keys.t0 == ("rts", "t0")
+    assert all(s.tensor_keys.cand_mask == ("rts", "cand_mask") for s in rts.stages()[1:4])
+
+
+def test_set_keys_after_replacing_a_stage():
+    _, policy = flow_policy()
+    obs = torch.randn(1, OBS)
+    rts = RetrieveThenSteerPolicy(policy, consistent_memory(obs[0]), gamma_sim=0.5).set_keys(t0="start")
+    rts.guidance = AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4)
+    assert rts.guidance.tensor_keys.t0 == ("rts", "t0")
+    rts.set_keys()
+    td = decide(rts, obs, torch.randn(1, H, A))
+    torch.testing.assert_close(td["start"], torch.tensor([0.4]))
+    assert ("rts", "t0") not in td.keys(True)
+
+
+def test_set_keys_errors():
+    _, policy = flow_policy()
+    rts = RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A))
+    with pytest.raises(ValueError, match="valid keys"):
+        rts.set_keys(t0="x", not_a_key="y")
+    assert rts.tensor_keys.t0 == ("rts", "t0")  # nothing changed
+    with pytest.raises(ValueError, match="FlowMatchingPolicyAdapter.*'observation'"):
+        rts.set_keys(observation=("my", "obs"), t0="x")
+    assert rts.tensor_keys.t0 == ("rts", "t0") and rts.tensor_keys.observation is None
+    actor, _ = flow_policy()
+    renamable = RetrieveThenSteerPolicy(RenamableFlowAdapter(actor, H, A), SuccessMemory(OBS, H, A))
+    assert renamable.tensor_keys.observation == "observation"
+    with pytest.raises(ValueError, match="'state'"):
+        renamable.set_keys(state=("my", "state"))
