@@ -2,36 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
-from rts_torchrl.keys import (
-    ACTION_CHUNK_KEY,
-    CAND_ACTIONS_KEY,
-    CAND_INDEX_KEY,
-    CAND_MASK_KEY,
-    DTW_R_KEY,
-    NOISE_KEY,
-    PRIOR_KEY,
-    SIMS_KEY,
-    TOKENS_KEY,
-    WEIGHTS_KEY,
-)
+from rts_torchrl.keys import LATENCY_KEY, rename_keys
 from rts_torchrl.memory import calibrate_similarity
 from rts_torchrl.modules import RetrieveThenSteerPolicy
 
 __all__ = ["ChunkExecutionActor", "LATENCY_KEY", "OnlineSimilarityCalibration"]
 
-#: wall-clock seconds of the decision (policy call) that produced the step's action
-LATENCY_KEY = ("rts", "latency")
-
-# per-decision intermediates that are large or change shape with the memory: not kept in
-# the collected rollouts
-_DROPPED = (TOKENS_KEY, SIMS_KEY, CAND_INDEX_KEY, CAND_ACTIONS_KEY, CAND_MASK_KEY, DTW_R_KEY,
-            WEIGHTS_KEY, PRIOR_KEY, NOISE_KEY, ("rts", "confidence"))
+# LATENCY_KEY lives in rts_torchrl.keys; imported above and re-exported here.
+# TODO(issue 9): remove once callers moved
 
 
 class ChunkExecutionActor(TensorDictModuleBase):
@@ -40,13 +28,23 @@ class ChunkExecutionActor(TensorDictModuleBase):
     The env steps the slice at once (``action`` ``[*B, execute, A]``, e.g.
     :class:`~rts_torchrl.envs.AlohaBimanualEnv` with ``actions_per_step=execute``), so
     every TorchRL step is one decision. The actor writes the decision latency at
-    ``("rts", "latency")`` and drops the bulky per-decision intermediates (tokens,
-    candidates) so collector rollouts keep a fixed set of entries: the chunk, the key,
-    ``has_prior``, ``t0`` and the latency.
+    ``("rts", "latency")`` and keeps, with TorchRL's
+    :meth:`~tensordict.nn.TensorDictModuleBase.select_out_keys`, only some of the policy's
+    entries, so collector rollouts hold a fixed set: by default the action, the chunk, the
+    key, ``has_prior``, ``t0`` and the latency (:attr:`out_keys`; everything the call writes
+    is in :attr:`out_keys_source`). Inputs, such as a ``noise`` entry, are left as they are.
+
+    Keys are those of the policy plus the actor's own ``action`` and ``latency``, all in
+    :attr:`tensor_keys`. :meth:`set_keys` renames any of them and forwards the policy's to
+    the policy (and from there to its stages); rename through the actor once it is built.
 
     Args:
         policy (RetrieveThenSteerPolicy): the steered (or base-sampler) policy.
         execute (int): actions executed per decision, ``1 <= execute <= H``.
+
+    Keyword Args:
+        keep (sequence of str, optional): the ``tensor_keys`` fields kept in the output.
+            Defaults to :attr:`KEEP`.
 
     Examples:
         >>> import torch
@@ -57,14 +55,41 @@ class ChunkExecutionActor(TensorDictModuleBase):
         >>> actor = FlowMatchingPolicy(torch.nn.Linear(3 + 8 + 1, 8), action_dim=8)
         >>> frozen = FlowMatchingPolicyAdapter(actor, chunk_size=4, action_dim=2)
         >>> rts = RetrieveThenSteerPolicy(frozen, SuccessMemory(3, 4, 2))
-        >>> td = ChunkExecutionActor(rts, execute=3)(TensorDict(observation=torch.randn(2, 3),
-        ...                                                     batch_size=[2]))
+        >>> chunk_actor = ChunkExecutionActor(rts, execute=3)
+        >>> td = chunk_actor(TensorDict(observation=torch.randn(2, 3), batch_size=[2]))
         >>> td["action"].shape, ("rts", "tokens") in td.keys(True)
         (torch.Size([2, 3, 2]), False)
+        >>> _ = chunk_actor.set_keys(t0=("log", "t0"), latency=("log", "latency"))
+        >>> td = chunk_actor(TensorDict(observation=torch.randn(2, 3), batch_size=[2]))
+        >>> td["log", "t0"], td["log", "latency"].dtype, rts.tensor_keys.t0
+        (tensor([1., 1.]), torch.float64, ('log', 't0'))
     """
 
-    def __init__(self, policy: RetrieveThenSteerPolicy, execute: int) -> None:
+    @dataclass
+    class _AcceptedKeys(RetrieveThenSteerPolicy._AcceptedKeys):
+        """Keys of :class:`ChunkExecutionActor`: the policy's (see
+        :class:`RetrieveThenSteerPolicy`), and
+
+        Attributes:
+            action: the executed slice ``[*B, execute, A]``. Defaults to ``"action"``.
+            latency: wall-clock seconds of the decision, float64 ``[*B]``. Defaults to
+                ``("rts", "latency")``.
+        """
+
+        action: NestedKey = "action"
+        latency: NestedKey = LATENCY_KEY
+
+    #: the ``tensor_keys`` fields a rollout keeps by default
+    KEEP = ("action", "action_chunk", "key", "has_prior", "t0", "latency")
+
+    def __init__(self, policy: RetrieveThenSteerPolicy, execute: int, *,
+                 keep: Sequence[str] | None = None) -> None:
         super().__init__()
+        if not isinstance(policy, RetrieveThenSteerPolicy):
+            raise TypeError(
+                "ChunkExecutionActor: policy must be a RetrieveThenSteerPolicy, got "
+                f"{type(policy).__name__}."
+            )
         chunk = policy.policy.chunk_size
         if not 1 <= int(execute) <= chunk:
             raise ValueError(
@@ -73,18 +98,73 @@ class ChunkExecutionActor(TensorDictModuleBase):
             )
         self.policy = policy
         self.execute = int(execute)
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = ["action", ACTION_CHUNK_KEY, *policy.out_keys[1:], LATENCY_KEY,
-                         ("rts", "key")]
+        self._tensor_keys = self._AcceptedKeys()
+        keep = tuple(self.KEEP if keep is None else keep)
+        fields = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
+        bad = [n for n in keep if n not in fields]
+        if bad:
+            raise ValueError(
+                f"ChunkExecutionActor: keep names {bad!r}, which are not keys of the actor; "
+                f"valid keys are {sorted(fields)}."
+            )
+        self.keep = keep
+        self._refresh_keys()
+
+    @property
+    def tensor_keys(self) -> _AcceptedKeys:
+        return self._tensor_keys
+
+    def _policy_fields(self) -> list[str]:
+        return [f.name for f in dataclasses.fields(self.policy.tensor_keys)]
+
+    def _refresh_keys(self) -> None:
+        for name in self._policy_fields():
+            setattr(self._tensor_keys, name, getattr(self.policy.tensor_keys, name))
+        keys = self.tensor_keys
+        self.reset_out_keys()
+        self.in_keys = list(self.policy.in_keys)
+        written = [keys.action, *self.policy.out_keys, keys.latency]
+        self.out_keys = list(dict.fromkeys(written))
+        kept = [getattr(keys, n) for n in self.keep]
+        missing = [n for n, k in zip(self.keep, kept) if k not in self.out_keys]
+        if missing:
+            raise ValueError(
+                f"ChunkExecutionActor: keep names {missing!r}, which this policy does not write "
+                f"(it writes {self.out_keys}); e.g. dtw_r needs use_dtw=True."
+            )
+        self.select_out_keys(*kept)
+
+    def set_keys(self, **kwargs) -> ChunkExecutionActor:
+        """Renames keys of the actor and, for the policy's, of the policy and its stages,
+        e.g. ``set_keys(latency=("log", "latency"), t0=("log", "t0"))``.
+
+        Raises:
+            ValueError: for a name that is not a key of the actor (or that the policy refuses).
+        """
+        fields = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
+        unknown = [n for n in kwargs if n not in fields]
+        if unknown:
+            raise ValueError(
+                f"{type(self).__name__}.set_keys: {unknown[0]!r} is not one of its keys; "
+                f"valid keys are {sorted(fields)}."
+            )
+        policy_fields = set(self._policy_fields())
+        renames = {n: v for n, v in kwargs.items() if n in policy_fields}
+        if renames:
+            self.policy.set_keys(**renames)  # forwarded to the stages from there
+        rename_keys(self, {n: v for n, v in kwargs.items() if n not in policy_fields})
+        self._refresh_keys()
+        return self
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
         start = time.perf_counter()
         tensordict = self.policy(tensordict)
         latency = time.perf_counter() - start
-        chunk = tensordict.get(self.policy.tensor_keys.action_chunk)
-        tensordict.set("action", chunk[..., : self.execute, :])
-        tensordict.set(LATENCY_KEY, torch.full(tensordict.shape, latency, dtype=torch.float64))
-        return tensordict.exclude(*_DROPPED, inplace=True)
+        chunk = tensordict.get(keys.action_chunk)
+        tensordict.set(keys.action, chunk[..., : self.execute, :])
+        tensordict.set(keys.latency, torch.full(tensordict.shape, latency, dtype=torch.float64))
+        return tensordict  # the select_out_keys hook drops the entries not kept
 
 
 class OnlineSimilarityCalibration:
