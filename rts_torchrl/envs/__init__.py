@@ -1,26 +1,61 @@
-"""Environments: ALOHA bimanual tasks on dm_control/MuJoCo, deployment shifts."""
+"""Environments: ALOHA bimanual tasks on dm_control/MuJoCo, the task registry, deployment
+shifts, scripted demonstrators and demo datasets.
 
-from rts_torchrl.envs._mujoco import ensure_headless_gl
+Importing this package changes nothing in the process environment: the headless GL backend
+(``MUJOCO_GL=egl`` when nothing is set and there is no display) is chosen when the first
+environment or physics is built.
+"""
 
-ensure_headless_gl()
-
-from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, TASKS, AlohaBimanualEnv  # noqa: E402
-from rts_torchrl.envs.demos import DemoDataset, record_demos  # noqa: E402
-from rts_torchrl.envs.fetch import ScriptedFetchPickAndPlace, make_fetch_env  # noqa: E402
-from rts_torchrl.envs.shifts import SHIFT_RANGES, DeploymentShift, parse_shifts  # noqa: E402
-from rts_torchrl.envs.transforms import SuccessMemoryWriter  # noqa: E402
+from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, AlohaBimanualEnv
+from rts_torchrl.envs.demos import (
+    DemoDataset,
+    DemosConfig,
+    make_demonstrator,
+    record_demos,
+    run_demos,
+)
+from rts_torchrl.envs.episodes import EpisodeFrames, EpisodeRecord, EpisodeStatistics
+from rts_torchrl.envs.fetch import ScriptedFetchPickAndPlace, make_fetch_env
+from rts_torchrl.envs.runner import DemonstratorActor, EpisodeRun, run_episodes
+from rts_torchrl.envs.scripted import Demonstrator, as_policy
+from rts_torchrl.envs.shifts import (
+    SHIFT_RANGES,
+    DeploymentShift,
+    make_shifts,
+    parse_shifts,
+    resolve_shift,
+)
+from rts_torchrl.envs.tasks import ACTION_MODES, TASKS, TaskSpec, get_task, register_task
+from rts_torchrl.envs.transforms import SuccessMemoryWriter
 
 __all__ = [
     "AlohaBimanualEnv",
     "TASKS",
+    "ACTION_MODES",
+    "TaskSpec",
+    "get_task",
+    "register_task",
     "CAMERAS",
     "INSTRUCTIONS",
     "DeploymentShift",
     "SHIFT_RANGES",
     "parse_shifts",
+    "resolve_shift",
+    "make_shifts",
+    "Demonstrator",
+    "as_policy",
+    "make_demonstrator",
     "record_demos",
+    "DemosConfig",
+    "run_demos",
     "DemoDataset",
     "make_fetch_env",
     "ScriptedFetchPickAndPlace",
     "SuccessMemoryWriter",
+    "run_episodes",
+    "EpisodeRun",
+    "DemonstratorActor",
+    "EpisodeRecord",
+    "EpisodeStatistics",
+    "EpisodeFrames",
 ]

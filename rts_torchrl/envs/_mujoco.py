@@ -1,19 +1,31 @@
-"""Headless rendering set-up: MuJoCo picks its GL backend at import time."""
+"""Headless rendering set-up, done lazily: MuJoCo picks its GL backend when first imported.
+
+Nothing here runs at import time. :func:`ensure_headless_gl` is called right before the
+first MuJoCo / dm_control / gym-aloha / gymnasium-robotics import, when an environment,
+its physics or the demonstrators' kinematics are built; it sets ``MUJOCO_GL=egl`` only
+when the user set no backend and there is no display.
+"""
 
 from __future__ import annotations
 
 import os
 
+__all__ = ["ensure_headless_gl", "require_aloha"]
+
 
 def ensure_headless_gl() -> None:
-    """Selects EGL rendering when nothing is configured and there is no display."""
+    """Selects EGL rendering when ``MUJOCO_GL`` is unset and there is no ``DISPLAY``.
+
+    Call it before the first import of ``mujoco`` (which reads ``MUJOCO_GL`` once); a
+    backend chosen by the user (or a display) is left alone.
+    """
     if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         os.environ["MUJOCO_GL"] = "egl"
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
 def require_aloha():
-    """Imports gym-aloha's assets and task classes, or says how to install them."""
+    """Imports gym-aloha's assets and task classes (headless GL first), or says how to install them."""
     ensure_headless_gl()
     try:
         import gym_aloha  # noqa: F401

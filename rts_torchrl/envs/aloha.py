@@ -20,59 +20,18 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from rts_torchrl.envs._mujoco import require_aloha
-from rts_torchrl.envs.shifts import DeploymentShift, parse_shifts
+from rts_torchrl.envs.shifts import DeploymentShift, parse_shifts, resolve_shift
+from rts_torchrl.envs.tasks import TASKS, get_task
+from rts_torchrl.functional.so3 import quat_from_rotvec, quat_mul
 
 __all__ = ["AlohaBimanualEnv", "TASKS", "CAMERAS", "INSTRUCTIONS"]
 
-TASKS = ("transfer_cube", "insertion")
 CAMERAS = ("top", "left_wrist", "right_wrist", "angle", "front_close")
-INSTRUCTIONS = {
-    "transfer_cube": "pick up the red cube with the right arm and hand it over to the left arm",
-    "insertion": "pick up the peg and the socket and insert the peg into the socket",
-}
-# Object sampling ranges of gym-aloha's tasks (x, y, z boxes).
-_LAYOUT = {
-    "transfer_cube": {"red_box_joint": ([0.0, 0.4, 0.05], [0.2, 0.6, 0.05])},
-    "insertion": {
-        "red_peg_joint": ([0.1, 0.4, 0.05], [0.2, 0.6, 0.05]),
-        "blue_socket_joint": ([-0.2, 0.4, 0.05], [-0.1, 0.6, 0.05]),
-    },
-}
+#: ``{task: instruction}``, a view of the registry (:mod:`rts_torchrl.envs.tasks`)
+INSTRUCTIONS = {name: spec.instruction for name, spec in TASKS.items()}
+# End-effector action bounds of one arm (xyz, axis-angle, gripper): the robot's reach.
 _EE_LOW = np.array([-0.6, 0.0, 0.0, -np.pi, -np.pi, -np.pi, 0.0], dtype=np.float32)
 _EE_HIGH = np.array([0.6, 1.0, 0.7, np.pi, np.pi, np.pi, 1.0], dtype=np.float32)
-_MAX_STAGE = 4
-
-
-def rotvec_to_quat(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle ``[3]`` to a unit quaternion ``(w, x, y, z)``."""
-    angle = float(np.linalg.norm(rotvec))
-    if angle < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    axis = rotvec / angle
-    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
-
-
-def quat_to_rotvec(quat: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` to axis-angle ``[3]`` with angle in ``[0, pi]``."""
-    q = np.asarray(quat, float) / np.linalg.norm(quat)
-    if q[0] < 0:
-        q = -q
-    s = np.linalg.norm(q[1:])
-    if s < 1e-12:
-        return 2.0 * q[1:]
-    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions ``(w, x, y, z)``."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
 
 
 class AlohaBimanualEnv(EnvBase):
@@ -81,7 +40,8 @@ class AlohaBimanualEnv(EnvBase):
     Observations follow TorchRL's VLA schema: ``("observation", "image", <camera>)``
     uint8 ``[3, H, W]`` per requested camera, ``("observation", "state")`` the 14 joint
     positions (6 joints + normalised gripper per arm), ``"language_instruction"``, plus
-    ``success`` (bool), ``stage`` (the task's 0..4 reward), ``executed_actions`` (control
+    ``success`` (bool), ``stage`` (the task's reward, bounded ``0 .. num_stages``; 4 for
+    both ALOHA tasks), ``executed_actions`` (control
     actions applied by the last step: fewer than ``actions_per_step`` when the episode ended
     inside the step, ``0`` after a reset) and, for scripted
     demonstrators, ``("observation", "env_state")`` (object poses). The reward is the stage.
@@ -93,8 +53,13 @@ class AlohaBimanualEnv(EnvBase):
     usable. If the simulation becomes unstable (dm_control's ``PhysicsError``) the episode
     ends as truncated, with a warning.
 
+    The task's facts (instruction, object layout ranges, gym-aloha model and task class,
+    number of stages, default shift) come from its :class:`~rts_torchrl.envs.tasks.TaskSpec`
+    (:attr:`spec`).
+
     Args:
-        task (str): ``"transfer_cube"`` or ``"insertion"``.
+        task (str): a registered task (:data:`~rts_torchrl.envs.tasks.TASKS`):
+            ``"transfer_cube"`` or ``"insertion"``.
 
     Keyword Args:
         action_mode (str, optional): ``"joint"`` or ``"ee"``. Defaults to ``"joint"``.
@@ -104,8 +69,12 @@ class AlohaBimanualEnv(EnvBase):
         max_steps (int, optional): control steps before truncation. Defaults to ``400``.
         actions_per_step (int, optional): control steps per TorchRL step; the action then
             has shape ``[n, 14]`` and frames are rendered once per step. Defaults to ``1``.
-        terminate_on_success (bool, optional): end the episode at stage 4. Defaults to ``True``.
-        shift: deployment shifts (see :func:`~rts_torchrl.envs.shifts.parse_shifts`).
+        terminate_on_success (bool, optional): end the episode at the last stage. Defaults
+            to ``True``.
+        shift: deployment shifts: ``"default"`` / ``"none"`` or a ``"name=magnitude"``
+            string (see :func:`~rts_torchrl.envs.shifts.resolve_shift`), or anything
+            :func:`~rts_torchrl.envs.shifts.parse_shifts` takes (mappings,
+            :class:`~rts_torchrl.envs.DeploymentShift` objects, lists of those).
         seed (int, optional): seed of the object layouts.
 
     Examples:
@@ -134,10 +103,11 @@ class AlohaBimanualEnv(EnvBase):
         seed: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
-        if task not in TASKS:
-            raise ValueError(f"AlohaBimanualEnv: unknown task {task!r}; valid tasks are {list(TASKS)}.")
-        if action_mode not in ("joint", "ee"):
-            raise ValueError(f"AlohaBimanualEnv: action_mode must be 'joint' or 'ee', got {action_mode!r}.")
+        try:
+            spec = get_task(task)
+            spec.check_action_mode(action_mode)
+        except ValueError as err:
+            raise ValueError(f"AlohaBimanualEnv: {err}") from None
         bad = [c for c in cameras if c not in CAMERAS]
         if bad:
             raise ValueError(f"AlohaBimanualEnv: unknown cameras {bad}; valid cameras are {list(CAMERAS)}.")
@@ -147,15 +117,19 @@ class AlohaBimanualEnv(EnvBase):
             raise ValueError(f"AlohaBimanualEnv: image_size must be (H, W) >= 8, got {image_size!r}.")
         super().__init__(device=device, batch_size=torch.Size([]))
         require_aloha()
+        self.spec = spec
         self.task_name = task
         self.action_mode = action_mode
+        self.num_stages = spec.num_stages
         self.cameras = tuple(cameras)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.max_steps = int(max_steps)
         self.actions_per_step = int(actions_per_step)
         self.terminate_on_success = bool(terminate_on_success)
+        if isinstance(shift, str):
+            shift = resolve_shift(task, shift)
         self.shifts: tuple[DeploymentShift, ...] = parse_shifts(shift)
-        self.instruction = INSTRUCTIONS[task]
+        self.instruction = spec.instruction
         self._build_physics()
         self._make_specs()
         self._rng = np.random.RandomState(seed)
@@ -163,17 +137,12 @@ class AlohaBimanualEnv(EnvBase):
 
     # ----------------------------------------------------------------- set-up
     def _build_physics(self) -> None:
+        cls = self.spec.task_class(self.action_mode)  # imports gym-aloha (headless GL first)
         from dm_control import mujoco
-        from gym_aloha.constants import ASSETS_DIR, DT
-        from gym_aloha.tasks import sim, sim_end_effector
+        from gym_aloha.constants import DT
+        from gym_aloha.tasks import sim
 
-        prefix = "bimanual_viperx_end_effector_" if self.action_mode == "ee" else "bimanual_viperx_"
-        physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / f"{prefix}{self.task_name}.xml"))
-        if self.action_mode == "ee":
-            cls = {"transfer_cube": sim_end_effector.TransferCubeEndEffectorTask,
-                   "insertion": sim_end_effector.InsertionEndEffectorTask}[self.task_name]
-        else:
-            cls = {"transfer_cube": sim.TransferCubeTask, "insertion": sim.InsertionTask}[self.task_name]
+        physics = mujoco.Physics.from_xml_path(str(self.spec.model_path(self.action_mode)))
         self._sim_module = sim
         self._task = cls(random=np.random.RandomState(0))
         self._physics = physics
@@ -194,7 +163,7 @@ class AlohaBimanualEnv(EnvBase):
                     pos = s.bias(6)
                     self._bias = np.concatenate([pos[:3], np.zeros(4), pos[3:], np.zeros(4)])
         self._layout = {}
-        for joint, (low, high) in _LAYOUT[self.task_name].items():
+        for joint, (low, high) in self.spec.layout.items():
             low, high = np.array(low), np.array(high)
             for s in self.shifts:
                 if s.name == "layout":
@@ -208,7 +177,8 @@ class AlohaBimanualEnv(EnvBase):
                 cam = model.name2id("top", "camera")
                 translation, quat = s.camera_offset()
                 model.cam_pos[cam] += translation
-                model.cam_quat[cam] = quat_mul(quat, model.cam_quat[cam])
+                model.cam_quat[cam] = quat_mul(torch.as_tensor(quat, dtype=torch.float64),
+                                               torch.as_tensor(model.cam_quat[cam], dtype=torch.float64)).numpy()
             elif s.name == "lighting":
                 model.light_diffuse[:] = np.clip(model.light_diffuse * s.light_scale(), 0, 1)
                 names = [model.id2name(i, "geom") for i in range(model.ngeom)]
@@ -244,7 +214,7 @@ class AlohaBimanualEnv(EnvBase):
              for c in self.cameras},
             shape=(),
         )
-        n_objects = len(_LAYOUT[self.task_name])
+        n_objects = self.spec.num_objects
         self.observation_spec = Composite(
             observation=Composite(
                 image=images,
@@ -254,7 +224,7 @@ class AlohaBimanualEnv(EnvBase):
             ),
             language_instruction=NonTensor(shape=(), example_data=self.instruction, device=self.device),
             success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
-            stage=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
+            stage=Bounded(0, self.num_stages, shape=(1,), dtype=torch.int64, device=self.device),
             executed_actions=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
             shape=(),
         )
@@ -281,7 +251,7 @@ class AlohaBimanualEnv(EnvBase):
 
     def _object_state(self) -> np.ndarray:
         qpos = self._physics.named.data.qpos
-        return np.concatenate([qpos[j] for j in _LAYOUT[self.task_name]])
+        return np.concatenate([qpos[j] for j in self.spec.layout])
 
     def _observation(self, stage: int, executed: int = 0) -> TensorDict:
         qpos = self._task.get_qpos(self._physics)
@@ -293,7 +263,7 @@ class AlohaBimanualEnv(EnvBase):
                     "env_state": torch.as_tensor(self._object_state(), dtype=torch.float32),
                 },
                 "language_instruction": self.instruction,
-                "success": torch.tensor([stage >= _MAX_STAGE]),
+                "success": torch.tensor([stage >= self.num_stages]),
                 "stage": torch.tensor([stage], dtype=torch.int64),
                 "executed_actions": torch.tensor([executed], dtype=torch.int64),
             },
@@ -313,10 +283,9 @@ class AlohaBimanualEnv(EnvBase):
         action = action + self._bias
         if self.action_mode == "joint":
             return action
-        out = []
-        for arm in (action[:7], action[7:]):
-            out.append(np.concatenate([arm[:3], rotvec_to_quat(arm[3:6]), arm[6:7]]))
-        return np.concatenate(out)
+        arms = action.reshape(2, 7)
+        quats = quat_from_rotvec(torch.as_tensor(arms[:, 3:6], dtype=torch.float64)).numpy()
+        return np.concatenate([arms[:, :3], quats, arms[:, 6:7]], axis=1).reshape(-1)
 
     # ------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -367,9 +336,9 @@ class AlohaBimanualEnv(EnvBase):
                 break
             self._step_count += 1
             best = max(best, int(self._task.get_reward(physics)))
-            if (best >= _MAX_STAGE and self.terminate_on_success) or self._step_count >= self.max_steps:
+            if (best >= self.num_stages and self.terminate_on_success) or self._step_count >= self.max_steps:
                 break
-        terminated = best >= _MAX_STAGE and self.terminate_on_success
+        terminated = best >= self.num_stages and self.terminate_on_success
         truncated = (unstable or self._step_count >= self.max_steps) and not terminated
         out = self._observation(best, self._step_count - start)
         out.set("reward", torch.tensor([float(best)]))

@@ -18,96 +18,52 @@ import json
 import os
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, RoundRobinWriter
 
-__all__ = ["Demonstrator", "record_demos", "DemoDataset", "as_policy", "make_demonstrator"]
+from rts_torchrl._io import atomic_write_json
+from rts_torchrl.envs.scripted import Demonstrator, as_policy
+
+__all__ = [
+    "Demonstrator",
+    "record_demos",
+    "DemoDataset",
+    "as_policy",
+    "make_demonstrator",
+    "DemosConfig",
+    "run_demos",
+]
 
 _MANIFEST = "manifest.json"
 
 
-class Demonstrator(Protocol):
-    """A scripted policy: ``reset(td)`` at each episode start, then ``td = demo(td)`` writes ``"action"``."""
+def make_demonstrator(task: str, action_mode: str, **env_kwargs) -> Demonstrator:
+    """The scripted :class:`~rts_torchrl.envs.scripted.Demonstrator` the registry names for
+    ``task`` (:meth:`~rts_torchrl.envs.tasks.TaskSpec.make_demonstrator`): the EE waypoint
+    script (``"ee"``) or the replay of its recorded joint trajectory (``"joint"``, which
+    needs ``reset(td, seed=seed)``). ``env_kwargs`` (e.g. a layout ``shift``) reach the EE
+    env used to record joint trajectories.
 
-    def reset(self, tensordict: TensorDictBase) -> None: ...
+    Examples:
+        >>> type(make_demonstrator("insertion", "ee")).__name__
+        'ScriptedInsertion'
+        >>> make_demonstrator("insertion", "velocity")
+        Traceback (most recent call last):
+        ...
+        ValueError: make_demonstrator: task 'insertion': action_mode must be one of ['joint', 'ee'], got 'velocity'.
+    """
+    from rts_torchrl.envs.tasks import get_task
 
-    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase: ...
+    try:
+        return get_task(task).make_demonstrator(action_mode, **env_kwargs)
+    except ValueError as err:
+        raise ValueError(f"make_demonstrator: {err}") from None
 
-
-class _ActionPolicy:
-    """Adapts a demonstrator returning an action tensor to a TorchRL policy (td -> td)."""
-
-    def __init__(self, demonstrator) -> None:
-        self.demonstrator = demonstrator
-
-    def begin(self, seed: int) -> None:
-        if hasattr(self.demonstrator, "begin"):
-            self.demonstrator.begin(seed)
-
-    def reset(self, tensordict: TensorDictBase) -> None:
-        self.demonstrator.reset(tensordict)
-
-    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = self.demonstrator(tensordict)
-        if isinstance(out, TensorDictBase):
-            return out
-        tensordict.set("action", out)
-        return tensordict
-
-
-class _JointReplayOfEE:
-    """Joint-space demonstrator: runs the EE script for the episode's seed, replays its joints."""
-
-    def __init__(self, task: str, env_kwargs: dict | None = None) -> None:
-        self.task = task
-        self.env_kwargs = env_kwargs or {}
-        self._seed = 0
-
-    def begin(self, seed: int) -> None:
-        self._seed = int(seed)
-
-    def reset(self, tensordict: TensorDictBase) -> None:
-        from rts_torchrl.envs.scripted import JointReplay, record_joint_trajectory
-
-        trajectory = record_joint_trajectory(self.task, self._seed, **self.env_kwargs)
-        self.replay = JointReplay(trajectory)
-        self.replay.reset(tensordict)
-
-    def __call__(self, tensordict: TensorDictBase):
-        return self.replay(tensordict)
-
-
-def make_demonstrator(task: str, action_mode: str, **env_kwargs):
-    """The scripted demonstrator of ``task``: the EE waypoint script (``"ee"``) or the replay
-    of its recorded joint trajectory (``"joint"``). ``env_kwargs`` (e.g. a layout ``shift``)
-    reach the EE env used to record joint trajectories."""
-    from rts_torchrl.envs.scripted import SCRIPTED_POLICIES
-
-    if task not in SCRIPTED_POLICIES:
-        raise ValueError(f"make_demonstrator: no demonstrator for {task!r}; valid: {sorted(SCRIPTED_POLICIES)}.")
-    if action_mode == "ee":
-        return SCRIPTED_POLICIES[task]()
-    if action_mode == "joint":
-        return _JointReplayOfEE(task, env_kwargs)
-    raise ValueError(f"make_demonstrator: action_mode must be 'ee' or 'joint', got {action_mode!r}.")
-
-
-def as_policy(demonstrator) -> _ActionPolicy:
-    """Wraps a demonstrator so that ``env.rollout(policy=...)`` can run it."""
-    return demonstrator if isinstance(demonstrator, _ActionPolicy) else _ActionPolicy(demonstrator)
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _episode_rows(rollout: TensorDictBase, episode: int, cameras) -> TensorDict:
@@ -146,7 +102,9 @@ def record_demos(
 ) -> dict[str, Any]:
     """Runs ``demonstrator`` in fresh seeded episodes and stores ``episodes`` of them.
 
-    Episode ``i`` of the attempt sequence uses seed ``seed + i``; with ``keep_failures=False``
+    Attempt ``i`` seeds the env with ``env.set_seed(seed + i)``, resets it and calls
+    ``demonstrator.reset(td, seed=seed + i)`` (the :class:`Demonstrator` protocol); with
+    ``keep_failures=False``
     (default) only successful episodes are stored, and attempts continue until ``episodes``
     are stored or ``max_attempts`` (default ``2 * episodes``) is reached.
 
@@ -170,7 +128,7 @@ def record_demos(
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise FileExistsError(
-                f"record_demos: {out} is not empty; pass --overwrite to replace it."
+                f"record_demos: {out} is not empty; pass overwrite=true to replace it."
             )
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -198,14 +156,13 @@ def record_demos(
         "successes": 0,
         **(metadata or {}),
     }
-    _write_json(out / _MANIFEST, manifest)
+    atomic_write_json(out / _MANIFEST, manifest)
     bar = tqdm(total=episodes, disable=not progress, desc=f"demos {manifest['task']}")
     attempt = 0
     while manifest["num_episodes"] < episodes and attempt < max_attempts:
         env.set_seed(seed + attempt)
-        demonstrator.begin(seed + attempt)
         td = env.reset()
-        demonstrator.reset(td)
+        demonstrator.reset(td, seed=seed + attempt)
         rollout = env.rollout(int(getattr(env, "max_steps", 1000)), policy=demonstrator,
                               tensordict=td, auto_reset=False, break_when_any_done=True)
         success = bool(rollout.get(("next", "success")).any())
@@ -222,7 +179,7 @@ def record_demos(
             manifest["num_episodes"] += 1
             manifest["num_steps"] = start + rows.shape[0]
             bar.update()
-        _write_json(out / _MANIFEST, manifest)
+        atomic_write_json(out / _MANIFEST, manifest)
         bar.set_postfix(success_rate=f"{manifest['successes'] / manifest['attempts']:.2f}")
         attempt += 1
     bar.close()
@@ -273,3 +230,107 @@ class DemoDataset:
         """The steps of episode ``index``."""
         info = self.manifest["episodes"][index]
         return self.steps[info["start"] : info["start"] + info["length"]]
+
+
+def _as_list(value, name: str, cast=str) -> list:
+    """A list from a list or a ``"a,b"`` string (``"96x128"`` for integers)."""
+    if isinstance(value, str):
+        value = [v for v in value.replace("x", ",").split(",") if v.strip()] if cast is int else \
+            [v.strip() for v in value.split(",") if v.strip()]
+    try:
+        return [cast(v) for v in value]
+    except (TypeError, ValueError):
+        raise ValueError(f"DemosConfig.{name}: expected a list of {cast.__name__}, got {value!r}.") from None
+
+
+@dataclass
+class DemosConfig:
+    """``rts demos``: record scripted demonstrations of a task (see :func:`run_demos`).
+
+    ``__post_init__`` validates every field and raises a ``ValueError`` naming it.
+    ``cameras`` also takes ``"top,left_wrist"`` and ``image_size`` ``"96x128"``; ``shift`` is
+    anything :func:`~rts_torchrl.envs.shifts.resolve_shift` takes (``"none"``, ``"default"``,
+    ``{layout: 0.3}``, ``"layout=0.3"``), seeded with ``shift_seed``.
+
+    Examples:
+        >>> DemosConfig(task="insertion", cameras="top,left_wrist", image_size="64x96").image_size
+        [64, 96]
+        >>> DemosConfig(episodes=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: DemosConfig.episodes must be >= 1, got 0.
+    """
+
+    task: str = "transfer_cube"
+    episodes: int = 50
+    out: str = "demos/transfer_cube"
+    action_mode: str = "ee"
+    cameras: list[str] = field(default_factory=lambda: ["top"])
+    image_size: list[int] = field(default_factory=lambda: [96, 128])
+    max_steps: int = 400
+    shift: Any = "none"
+    shift_seed: int = 0
+    seed: int = 0
+    keep_failures: bool = False
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        from rts_torchrl.envs.aloha import CAMERAS
+        from rts_torchrl.envs.shifts import resolve_shift
+        from rts_torchrl.envs.tasks import get_task
+
+        try:
+            spec = get_task(self.task)
+        except ValueError as err:
+            raise ValueError(f"DemosConfig.task: {err}") from None
+        if self.action_mode not in spec.action_modes:
+            raise ValueError(
+                f"DemosConfig.action_mode must be one of {list(spec.action_modes)}, got {self.action_mode!r}."
+            )
+        for name in ("episodes", "max_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"DemosConfig.{name} must be >= 1, got {getattr(self, name)!r}.")
+        if not str(self.out):
+            raise ValueError("DemosConfig.out must name the dataset directory, got ''.")
+        self.cameras = _as_list(self.cameras, "cameras")
+        bad = [c for c in self.cameras if c not in CAMERAS]
+        if not self.cameras or bad:
+            raise ValueError(
+                f"DemosConfig.cameras must name one or more of {list(CAMERAS)}, got {self.cameras!r}."
+            )
+        self.image_size = _as_list(self.image_size, "image_size", int)
+        if len(self.image_size) != 2 or min(self.image_size) < 8:
+            raise ValueError(f"DemosConfig.image_size must be [H, W] >= 8, got {self.image_size!r}.")
+        try:
+            resolve_shift(self.task, self.shift)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"DemosConfig.shift: {err}") from None
+        self.episodes, self.max_steps = int(self.episodes), int(self.max_steps)
+        self.seed, self.shift_seed = int(self.seed), int(self.shift_seed)
+
+
+def run_demos(cfg: DemosConfig, *, progress: bool = True) -> dict[str, Any]:
+    """``rts demos``: records ``cfg.episodes`` demonstrations of the task's scripted
+    demonstrator (:func:`make_demonstrator`) with :func:`record_demos`.
+
+    Returns:
+        the dataset's manifest.
+
+    Raises:
+        FileExistsError: ``cfg.out`` holds a dataset and ``cfg.overwrite`` is false.
+    """
+    from rts_torchrl.envs.aloha import AlohaBimanualEnv
+    from rts_torchrl.envs.shifts import make_shifts
+
+    if not isinstance(cfg, DemosConfig):
+        raise TypeError(f"run_demos: expected a DemosConfig, got {type(cfg).__name__}.")
+    shift = make_shifts(cfg.task, cfg.shift, seed=cfg.shift_seed)
+
+    def make_env():
+        return AlohaBimanualEnv(cfg.task, action_mode=cfg.action_mode, cameras=tuple(cfg.cameras),
+                                image_size=tuple(cfg.image_size), max_steps=cfg.max_steps,
+                                shift=shift)
+
+    demonstrator = make_demonstrator(cfg.task, cfg.action_mode, shift=shift, max_steps=cfg.max_steps)
+    return record_demos(make_env, demonstrator, cfg.episodes, cfg.out, seed=cfg.seed,
+                        keep_failures=cfg.keep_failures, overwrite=cfg.overwrite, progress=progress)

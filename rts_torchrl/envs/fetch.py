@@ -12,7 +12,8 @@ keys the rest of the package reads (TorchRL's VLA schema, like
 
 The env is state-only: nothing is rendered, and a 50-step episode takes about 0.1 s on
 one CPU core. :class:`ScriptedFetchPickAndPlace` is a scripted demonstrator for
-``FetchPickAndPlace`` that can be passed to ``env.rollout`` as the policy.
+``FetchPickAndPlace`` (a :class:`~rts_torchrl.envs.scripted.Demonstrator`); its
+:meth:`~ScriptedFetchPickAndPlace.as_policy` can be passed to ``env.rollout`` as the policy.
 
 Layout of ``("observation", "state")`` for the object tasks (PickAndPlace, Push, Slide);
 the slices are the module constants below (``FetchReach`` has no object: its state is
@@ -52,6 +53,7 @@ from torchrl.envs import (
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 from rts_torchrl.envs._mujoco import ensure_headless_gl
+from rts_torchrl.envs.scripted import as_policy
 from rts_torchrl.keys import INSTRUCTION_KEY, STATE_KEY
 
 __all__ = [
@@ -171,7 +173,7 @@ def make_fetch_env(
         (torch.Size([31]), torch.float32)
         >>> td["language_instruction"]
         'pick up the block and place it at the target'
-        >>> rollout = env.rollout(100, ScriptedFetchPickAndPlace())
+        >>> rollout = env.rollout(100, ScriptedFetchPickAndPlace().as_policy())
         >>> rollout.shape, bool(rollout["next", "success"][-1])
         (torch.Size([50]), True)
     """
@@ -205,7 +207,11 @@ def make_fetch_env(
 
 
 class ScriptedFetchPickAndPlace:
-    """Scripted pick-and-place demonstrator for ``FetchPickAndPlace`` (a TorchRL policy).
+    """Scripted pick-and-place demonstrator for ``FetchPickAndPlace``.
+
+    A :class:`~rts_torchrl.envs.scripted.Demonstrator`: ``reset(td, seed=None)`` (a no-op),
+    then ``demonstrator(td) -> action``; :meth:`as_policy` is the TorchRL ``td -> td`` policy
+    (for ``env.rollout``).
 
     A stateless phase controller on ``("observation", "state")`` (see the module doc
     for the slices it reads: :data:`GRIP_POS`, :data:`OBJECT_POS`, :data:`FINGERS`,
@@ -239,13 +245,14 @@ class ScriptedFetchPickAndPlace:
             nothing. Defaults to ``0.02``.
         hold_tol (float): distance grip site - block within which a closed hand
             holds the block. Defaults to ``0.03``.
-        state_key, action_key: the keys read and written.
+        state_key, action_key: the keys read, and written by :meth:`as_policy`.
 
     Examples:
         >>> env = make_fetch_env(seed=1)
-        >>> policy = ScriptedFetchPickAndPlace()
-        >>> td = policy(env.reset())
-        >>> td["action"].shape
+        >>> demo = ScriptedFetchPickAndPlace()
+        >>> demo(env.reset()).shape
+        torch.Size([4])
+        >>> env.reset().update(demo.as_policy()(env.reset()))["action"].shape
         torch.Size([4])
     """
 
@@ -300,12 +307,14 @@ class ScriptedFetchPickAndPlace:
         fingers = torch.where(close, -torch.ones_like(width), torch.ones_like(width))
         return torch.cat([move, fingers], dim=-1)
 
-    def reset(self, tensordict: TensorDictBase | None = None) -> None:
-        """No-op (the controller is stateless); here for the ``reset(td)`` / ``td = demo(td)``
-        demonstrator protocol."""
+    def reset(self, tensordict: TensorDictBase | None = None, *, seed: int | None = None) -> None:
+        """No-op (the controller is stateless); here for the
+        :class:`~rts_torchrl.envs.scripted.Demonstrator` protocol."""
 
-    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes ``action`` ``[*B, 4]`` into ``tensordict`` and returns it."""
-        state = tensordict.get(self.state_key)
-        tensordict.set(self.action_key, self.action(state))
-        return tensordict
+    def __call__(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The action ``[*B, 4]`` for the observation in ``tensordict`` (nothing is written)."""
+        return self.action(tensordict.get(self.state_key))
+
+    def as_policy(self):
+        """A ``td -> td`` TorchRL policy writing ``self(td)`` to ``action_key`` (for ``env.rollout``)."""
+        return as_policy(self, action_key=self.action_key)

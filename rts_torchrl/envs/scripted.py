@@ -8,11 +8,14 @@ between waypoints, one EE action per control step. A joint-space demonstration i
 joint trajectory such a rollout reaches (:func:`record_joint_trajectory`), replayed as
 joint targets in ``action_mode="joint"`` with the same seed (:class:`JointReplay`).
 
-Every demonstrator is a policy object: ``reset(td)`` on the tensordict that
-``env.reset()`` returns, then ``__call__(td) -> action`` on each observation, a ``[14]``
-tensor (``[n, 14]`` when built with ``actions_per_step=n`` for an env with
+Every demonstrator follows the :class:`Demonstrator` protocol: ``reset(td, seed=seed)`` on
+the tensordict that ``env.reset()`` returns (``seed``: the seed the env was given with
+``env.set_seed`` before that reset, needed by demonstrators that re-run the episode, such as
+:class:`JointReplayDemonstrator`), then ``__call__(td) -> action`` on each observation, a
+``[14]`` tensor (``[n, 14]`` when built with ``actions_per_step=n`` for an env with
 ``actions_per_step=n``). :func:`run_episode` runs one seeded episode with either kind;
-:meth:`as_policy` wraps one for :meth:`~torchrl.envs.EnvBase.rollout`.
+:meth:`as_policy` (or :func:`as_policy`) wraps one for :meth:`~torchrl.envs.EnvBase.rollout`.
+The registry (:mod:`rts_torchrl.envs.tasks`) names each task's demonstrator.
 
 What the plans are built around (measured on gym-aloha's MJCF, mujoco 3.8):
 
@@ -65,24 +68,32 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar, Protocol
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from rts_torchrl.envs.aloha import quat_mul as _quat_mul
-from rts_torchrl.envs.aloha import quat_to_rotvec, rotvec_to_quat
+from rts_torchrl.functional.so3 import (
+    quat_conj,
+    quat_from_rotvec,
+    quat_mul,
+    quat_rotate,
+    quat_slerp,
+    quat_to_rotvec,
+)
 
 __all__ = [
+    "Demonstrator",
+    "as_policy",
     "Waypoint",
     "interpolate_waypoints",
     "ScriptedEEPolicy",
     "ScriptedTransferCube",
     "ScriptedInsertion",
-    "SCRIPTED_POLICIES",
     "JointTrajectory",
     "JointReplay",
+    "JointReplayDemonstrator",
     "record_joint_trajectory",
     "EpisodeResult",
     "run_episode",
@@ -117,15 +128,9 @@ class Waypoint:
     gripper: float = 1.0
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
-    dot = float(np.dot(q0, q1))
-    if dot < 0.0:  # take the short way round
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + u * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(dot)
-    return (np.sin((1 - u) * theta) * q0 + np.sin(u * theta) * q1) / np.sin(theta)
+def _f64(x) -> torch.Tensor:
+    """float64 tensor view of numpy data (the demonstrators plan in float64)."""
+    return torch.as_tensor(np.asarray(x, dtype=float), dtype=torch.float64)
 
 
 def interpolate_waypoints(
@@ -154,27 +159,27 @@ def interpolate_waypoints(
     times = [w.t for w in wps]
     if len(set(times)) != len(times):
         raise ValueError(f"interpolate_waypoints: duplicate waypoint times {times}.")
-    xyz = [np.asarray(w.xyz, float) for w in wps]
-    quats = [rotvec_to_quat(np.asarray(w.rotvec, float)) for w in wps]
+    xyz = np.array([np.asarray(w.xyz, float) for w in wps])  # [W, 3]
+    grip = np.array([float(w.gripper) for w in wps])
+    quats = quat_from_rotvec(_f64([np.asarray(w.rotvec, float) for w in wps]))  # [W, 4]
+    steps = np.arange(horizon)
+    # j: the last waypoint at or before step k; held before the first and after the last
+    j = np.clip(np.searchsorted(times, steps, side="right") - 1, 0, len(wps) - 1)
+    hold = (steps <= times[0]) | (j + 1 == len(wps))
+    nxt = np.minimum(j + 1, len(wps) - 1)
+    span = np.maximum(np.asarray(times)[nxt] - np.asarray(times)[j], 1)
+    u = np.where(hold, 0.0, (steps - np.asarray(times)[j]) / span)
+    pos = np.where(hold[:, None], xyz[j], (1 - u)[:, None] * xyz[j] + u[:, None] * xyz[nxt])
+    quat = torch.where(torch.as_tensor(hold)[:, None], quats[j],
+                       quat_slerp(quats[j], quats[nxt], torch.as_tensor(u)))
+    if heading_arm is not None:
+        yaw = np.deg2rad(_heading(heading_arm, pos))  # [horizon]
+        turn = quat_from_rotvec(_f64(np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], -1)))
+        quat = quat_mul(turn, quat)
     out = np.empty((horizon, 7))
-    j = 0
-    for k in range(horizon):
-        while j + 1 < len(wps) and wps[j + 1].t <= k:
-            j += 1
-        if k <= wps[0].t or j + 1 == len(wps):
-            i = 0 if k <= wps[0].t else j
-            pos, quat, grip = xyz[i], quats[i], wps[i].gripper
-        else:
-            u = (k - wps[j].t) / (wps[j + 1].t - wps[j].t)
-            pos = (1 - u) * xyz[j] + u * xyz[j + 1]
-            quat = _slerp(quats[j], quats[j + 1], u)
-            grip = (1 - u) * wps[j].gripper + u * wps[j + 1].gripper
-        if heading_arm is not None:
-            h = np.deg2rad(_heading(heading_arm, pos)) / 2
-            quat = _quat_mul(np.array([np.cos(h), 0.0, 0.0, np.sin(h)]), quat)
-        out[k, :3] = pos
-        out[k, 3:6] = quat_to_rotvec(quat)
-        out[k, 6] = grip
+    out[:, :3] = pos
+    out[:, 3:6] = quat_to_rotvec(quat).numpy()
+    out[:, 6] = np.where(hold, grip[j], (1 - u) * grip[j] + u * grip[nxt])
     return out
 
 
@@ -189,29 +194,73 @@ def _orientation(arm: str, pitch: float = 0.0, yaw: float = 0.0, roll: float = 0
     the gripper about its own pointing axis (jaws opening along y at 0).
     """
     sign = 1.0 if arm == "left" else -1.0  # the right gripper points along -x at rest
-
-    def about(axis, degrees):
-        h = np.deg2rad(degrees) / 2
-        return np.concatenate([[np.cos(h)], np.sin(h) * np.asarray(axis, float)])
-
-    q = _quat_mul(about((0, 0, 1), yaw), about((0, sign, 0), pitch))
-    q = _quat_mul(q, about((sign, 0, 0), roll))
-    return quat_to_rotvec(q)
+    about = quat_from_rotvec(_f64([[0.0, 0.0, yaw], [0.0, sign * pitch, 0.0], [sign * roll, 0.0, 0.0]])
+                             * (np.pi / 180.0))
+    q = quat_mul(quat_mul(about[0], about[1]), about[2])
+    return quat_to_rotvec(q).numpy()
 
 
-def _heading(arm: str, xy) -> float:
-    """Yaw (degrees) that points ``arm``'s gripper from its base toward ``xy``."""
-    d = np.asarray(xy, float)[:2] - _BASE_XY[arm]
+def _heading(arm: str, xy):
+    """Yaw (degrees) that points ``arm``'s gripper from its base toward ``xy`` (``[..., >= 2]``;
+    a float for one point)."""
+    xy = np.asarray(xy, float)
+    d = xy[..., :2] - _BASE_XY[arm]
     if arm == "right":
         d = -d
-    return float(np.degrees(np.arctan2(d[1], d[0])))
+    yaw = np.degrees(np.arctan2(d[..., 1], d[..., 0]))
+    return float(yaw) if yaw.ndim == 0 else yaw
 
 
 # ------------------------------------------------------------------------ policies
-class _Policy(Protocol):
-    def reset(self, td: TensorDictBase) -> None: ...
+@runtime_checkable
+class Demonstrator(Protocol):
+    """The one demonstrator protocol of the package (scripted ALOHA and Fetch policies,
+    joint replays, scripted failures).
 
-    def __call__(self, td: TensorDictBase) -> torch.Tensor: ...
+    ``reset(tensordict, seed=None)`` starts an episode on the tensordict ``env.reset()``
+    returned; ``seed`` is the seed given to ``env.set_seed`` before that reset (demonstrators
+    that re-run or perturb the episode from its seed need it, the others ignore it). Then
+    ``demonstrator(tensordict)`` returns the action for that observation (a tensor; it
+    writes nothing). :func:`as_policy` turns a demonstrator into a TorchRL ``td -> td`` policy.
+    """
+
+    def reset(self, tensordict: TensorDictBase, *, seed: int | None = None) -> None: ...
+
+    def __call__(self, tensordict: TensorDictBase) -> torch.Tensor: ...
+
+
+_Policy = Demonstrator  # the name run_episode's annotation uses
+
+
+class _DemonstratorPolicy:
+    """A :class:`Demonstrator` as a TorchRL policy: writes ``demonstrator(td)`` to ``"action"``."""
+
+    def __init__(self, demonstrator: Demonstrator, action_key: Any = "action") -> None:
+        self.demonstrator = demonstrator
+        self.action_key = action_key
+
+    def reset(self, tensordict: TensorDictBase, *, seed: int | None = None) -> None:
+        self.demonstrator.reset(tensordict, seed=seed)
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(self.action_key, self.demonstrator(tensordict))
+
+
+def as_policy(demonstrator: Demonstrator, *, action_key: Any = "action"):
+    """Wraps a :class:`Demonstrator` into a ``td -> td`` callable for ``env.rollout(policy=...)``
+    (it forwards ``reset(td, seed=...)``; call it on the reset tensordict first).
+
+    Raises:
+        TypeError: ``demonstrator`` does not follow the :class:`Demonstrator` protocol.
+    """
+    if isinstance(demonstrator, _DemonstratorPolicy):
+        return demonstrator
+    if not isinstance(demonstrator, Demonstrator):
+        raise TypeError(
+            f"as_policy: {type(demonstrator).__name__} is not a Demonstrator; it needs "
+            "reset(td, seed=None) and __call__(td) -> action."
+        )
+    return _DemonstratorPolicy(demonstrator, action_key)
 
 
 class _OpenLoop:
@@ -241,11 +290,7 @@ class _OpenLoop:
     def as_policy(self):
         """A ``td -> td`` callable that writes ``self(td)`` to ``"action"`` (for
         ``env.rollout``; call :meth:`reset` on the reset tensordict first)."""
-
-        def policy(td: TensorDictBase) -> TensorDictBase:
-            return td.set("action", self(td))
-
-        return policy
+        return as_policy(self)
 
 
 class _ArmKinematics:
@@ -259,6 +304,9 @@ class _ArmKinematics:
     _shared: _ArmKinematics | None = None
 
     def __init__(self) -> None:
+        from rts_torchrl.envs._mujoco import require_aloha
+
+        require_aloha()  # MuJoCo picks its GL backend when first imported
         import mujoco
         from gym_aloha.constants import ASSETS_DIR
 
@@ -272,10 +320,9 @@ class _ArmKinematics:
             [m.jnt_qposadr[m.joint(f"vx300s_{arm}/{j}").id] for j in _ARM_JOINTS]
             for arm in ("left", "right")
         ]
-        self._rel = []
-        for body in self._grippers:
-            eq = int(np.flatnonzero(m.eq_obj2id == body)[0])
-            self._rel.append((m.eq_data[eq, 3:6].copy(), m.eq_data[eq, 6:10].copy()))
+        rel = [int(np.flatnonzero(m.eq_obj2id == body)[0]) for body in self._grippers]
+        self._rel_pos = _f64(m.eq_data[rel, 3:6])  # [2, 3]
+        self._rel_quat_conj = quat_conj(_f64(m.eq_data[rel, 6:10]))  # [2, 4]
 
     @classmethod
     def shared(cls) -> _ArmKinematics:
@@ -289,29 +336,18 @@ class _ArmKinematics:
         d.qpos[self._arm_qpos[0]] = state[0:6]
         d.qpos[self._arm_qpos[1]] = state[7:13]
         self._mj.mj_kinematics(self.model, d)
-        out = []
-        for body, (rel_pos, rel_quat) in zip(self._grippers, self._rel):
-            q_g = d.xquat[body].copy()
-            q_m = _quat_mul(q_g, _quat_conj(rel_quat))
-            p_m = d.xpos[body] - _rotate(q_m, rel_pos)
-            out.append((p_m, q_m))
-        return out
+        q_m = quat_mul(_f64(d.xquat[self._grippers]), self._rel_quat_conj)  # [2, 4]
+        p_m = _f64(d.xpos[self._grippers]) - quat_rotate(q_m, self._rel_pos)
+        return [(p_m[arm].numpy(), q_m[arm].numpy()) for arm in range(2)]
 
 
 _ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 
 
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return _quat_mul(_quat_mul(q, np.concatenate([[0.0], v])), _quat_conj(q))[1:]
-
-
 def _clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v if n <= limit else v * (limit / n)
+    """``v`` (``[..., d]``) scaled down to norm ``limit`` where it is longer."""
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, limit / np.maximum(n, 1e-300))
 
 
 class ScriptedEEPolicy(_OpenLoop):
@@ -386,8 +422,9 @@ class ScriptedEEPolicy(_OpenLoop):
         )
         return torch.as_tensor(seq, dtype=torch.float32)
 
-    def reset(self, td: TensorDictBase) -> None:
-        """Plans the episode from ``td["observation", "env_state"]`` (a reset tensordict)."""
+    def reset(self, td: TensorDictBase, *, seed: int | None = None) -> None:
+        """Plans the episode from ``td["observation", "env_state"]`` (a reset tensordict;
+        ``seed`` is not needed)."""
         env_state = td.get(("observation", "env_state")).detach().cpu().double().numpy()
         self.waypoints = self.plan(env_state)
         self._start(self.actions(env_state, self.horizon))
@@ -408,28 +445,27 @@ class ScriptedEEPolicy(_OpenLoop):
         return torch.as_tensor(rows, dtype=torch.float32).reshape(out.shape)
 
     def _servo(self, rows: np.ndarray, state: np.ndarray) -> None:
-        target = rows[0]
+        # Both arms at once: [2, ...] per quantity, left first.
+        target = rows[0].reshape(2, 7)
         max_pos, max_rot = self.max_correction
         # One measurement per call: spread over a chunk of n steps, the gain is cut by n.
         gain, rot_gain = self.gain / len(rows), self.rot_gain / len(rows)
-        for arm, (pos, quat) in enumerate(self._kin.mocap_pose(state)):
-            sl = slice(7 * arm, 7 * arm + 7)
-            t_pos, t_quat = target[sl][:3].copy(), rotvec_to_quat(target[sl][3:6])
-            turn = np.array([1.0, 0.0, 0.0, 0.0])
-            if self._radial(arm):
-                # Aim the orientation from where the arm is, not where it should be: a
-                # lagging waist then asks for no yaw, which the wrist would give by twisting.
-                name = ("left", "right")[arm]
-                h = np.deg2rad(_heading(name, pos) - _heading(name, t_pos)) / 2
-                turn = np.array([np.cos(h), 0.0, 0.0, np.sin(h)])
-                t_quat = _quat_mul(turn, t_quat)
-            e_pos = t_pos - pos
-            e_rot = quat_to_rotvec(_quat_mul(t_quat, _quat_conj(quat)))
-            dp = _clip_norm(gain * e_pos, max_pos)
-            dq = _quat_mul(rotvec_to_quat(_clip_norm(rot_gain * e_rot, max_rot)), turn)
-            for row in rows:
-                row[sl][:3] += dp
-                row[sl][3:6] = quat_to_rotvec(_quat_mul(dq, rotvec_to_quat(row[sl][3:6])))
+        reached = self._kin.mocap_pose(state)
+        pos = np.stack([p for p, _ in reached])
+        quat = _f64(np.stack([q for _, q in reached]))
+        t_pos = target[:, :3].copy()
+        # Aim the orientation from where the arm is, not where it should be: a lagging
+        # waist then asks for no yaw, which the wrist would give by twisting.
+        yaw = [np.deg2rad(_heading(name, pos[arm]) - _heading(name, t_pos[arm])) if self._radial(arm) else 0.0
+               for arm, name in enumerate(("left", "right"))]
+        turn = quat_from_rotvec(_f64([[0.0, 0.0, y] for y in yaw]))
+        t_quat = quat_mul(turn, quat_from_rotvec(_f64(target[:, 3:6])))
+        e_rot = quat_to_rotvec(quat_mul(t_quat, quat_conj(quat))).numpy()
+        dp = _clip_norm(gain * (t_pos - pos), max_pos)
+        dq = quat_mul(quat_from_rotvec(_f64(_clip_norm(rot_gain * e_rot, max_rot))), turn)
+        arms = rows.reshape(len(rows), 2, 7)  # a view: rows change in place
+        arms[..., :3] += dp
+        arms[..., 3:6] = quat_to_rotvec(quat_mul(dq, quat_from_rotvec(_f64(arms[..., 3:6])))).numpy()
 
 
 def _object(env_state, index: int) -> np.ndarray:
@@ -553,8 +589,8 @@ class ScriptedInsertion(ScriptedEEPolicy):
             Waypoint(t_in, meet + [sign * cls.inserted, 0.0, dz], carry, 0.0),
         ]
 
-    def reset(self, td: TensorDictBase) -> None:
-        super().reset(td)
+    def reset(self, td: TensorDictBase, *, seed: int | None = None) -> None:
+        super().reset(td, seed=seed)
         self._align = np.zeros(3)
 
     def _steer(self, step: int, rows: np.ndarray, td: TensorDictBase) -> None:
@@ -562,19 +598,19 @@ class ScriptedInsertion(ScriptedEEPolicy):
         # right arm's targets, frozen once the peg's end is inside the socket.
         if step < self.times[6] or self.align_rate <= 0:
             return
-        state = td.get(("observation", "env_state")).detach().cpu().double().numpy()
-        q_peg = state[3:7] / np.linalg.norm(state[3:7])
-        q_socket = state[10:14] / np.linalg.norm(state[10:14])
-        to_socket = lambda p: _rotate(_quat_conj(q_socket), p - state[7:10])  # noqa: E731
-        # The peg's end nearer the socket, in the socket's frame.
-        ends = [to_socket(state[0:3] + _rotate(q_peg, [s * self.peg_length / 2, 0.0, 0.0]))
-                for s in (-1.0, 1.0)]
+        state = td.get(("observation", "env_state")).detach().cpu().double()
+        q_peg = state[3:7] / state[3:7].norm()
+        q_socket = state[10:14] / state[10:14].norm()
+        # The peg's two ends, then the one nearer the socket, in the socket's frame.
+        half = _f64([[-self.peg_length / 2, 0.0, 0.0], [self.peg_length / 2, 0.0, 0.0]])
+        ends = state[0:3] + quat_rotate(q_peg.expand(2, 4), half)
+        ends = quat_rotate(quat_conj(q_socket).expand(2, 4), ends - state[7:10]).numpy()
         tip = min(ends, key=lambda e: abs(e[0]))
         if abs(tip[0]) < self.socket_length / 2:  # inside the socket: leave it to contact
             rows[:, 7:10] += self._align
             return
         offset = np.array([0.0, tip[1], tip[2]])
-        step_back = self.align_rate * _rotate(q_socket, offset)  # per call
+        step_back = self.align_rate * quat_rotate(q_socket, _f64(offset)).numpy()  # per call
         self._align = _clip_norm(self._align - step_back, self.max_align)
         rows[:, 7:10] += self._align
 
@@ -588,10 +624,14 @@ class ScriptedInsertion(ScriptedEEPolicy):
         return left, right
 
 
-SCRIPTED_POLICIES: dict[str, type[ScriptedEEPolicy]] = {
-    "transfer_cube": ScriptedTransferCube,
-    "insertion": ScriptedInsertion,
-}
+def __getattr__(name: str):
+    # TODO(issue 9): remove once callers moved (benchmarks/eval_scripted.py); the registry
+    # (rts_torchrl.envs.tasks, TaskSpec.demonstrator) names each task's demonstrator.
+    if name == "SCRIPTED_POLICIES":
+        from rts_torchrl.envs.tasks import TASKS
+
+        return {task: spec.demonstrator for task, spec in TASKS.items()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ---------------------------------------------------------------------- episodes
@@ -686,13 +726,14 @@ def record_joint_trajectory(
     The EE env is seeded with ``env.set_seed(seed)`` before its reset, as a replay must be.
     The rollout takes all ``max_steps`` control steps, one per env step
     (``terminate_on_success=False``, ``actions_per_step=1``), so that a replay reaching
-    stage 4 a little later than the EE run still has targets. ``policy`` defaults to
-    ``SCRIPTED_POLICIES[task]()``; ``env_kwargs`` go to :class:`AlohaBimanualEnv`
-    (``cameras=()`` unless given).
+    stage 4 a little later than the EE run still has targets. ``policy`` defaults to the
+    task's registered demonstrator (``get_task(task).demonstrator()``); ``env_kwargs`` go to
+    :class:`AlohaBimanualEnv` (``cameras=()`` unless given).
     """
     from rts_torchrl.envs.aloha import AlohaBimanualEnv
+    from rts_torchrl.envs.tasks import get_task
 
-    policy = policy if policy is not None else SCRIPTED_POLICIES[task]()
+    policy = policy if policy is not None else get_task(task).demonstrator()
     if policy.actions_per_step != 1:
         raise ValueError("record_joint_trajectory: the policy must take one control step a call.")
     env_kwargs.setdefault("cameras", ())
@@ -762,8 +803,9 @@ class JointReplay(_OpenLoop):
         self.gain = float(gain)
         self.check_layout = check_layout
 
-    def reset(self, td: TensorDictBase) -> None:
-        """Starts the replay; ``td`` is the tensordict ``env.reset()`` returned."""
+    def reset(self, td: TensorDictBase, *, seed: int | None = None) -> None:
+        """Starts the replay; ``td`` is the tensordict ``env.reset()`` returned (``seed`` is
+        not needed: the layout check compares the object poses)."""
         if self.check_layout:
             env_state = td.get(("observation", "env_state")).detach().cpu()
             if not torch.allclose(env_state, self.trajectory.env_state.cpu(), atol=1e-5):
@@ -784,3 +826,46 @@ class JointReplay(_OpenLoop):
         err[[6, 13]] = 0.0  # grippers: commanded openings, not positions to reach
         rows += (self.gain / len(rows)) * err
         return rows.reshape(out.shape)
+
+
+class JointReplayDemonstrator:
+    """The joint-space demonstrator of a task: for each episode, runs the task's EE script on
+    the episode's seed (:func:`record_joint_trajectory`) and replays the joints it reached
+    (:class:`JointReplay`).
+
+    ``reset(td, seed=seed)`` needs the seed the joint env was given before its reset (the EE
+    recording is seeded the same way, so both start from the same layout).
+
+    Args:
+        task (str): a registered task.
+        env_kwargs (dict, optional): extra :class:`AlohaBimanualEnv` arguments of the EE
+            recording env (e.g. a layout ``shift``, ``max_steps``).
+
+    Keyword Args:
+        actions_per_step (int, optional): control steps per call. Defaults to ``1``.
+        gain (float, optional): :class:`JointReplay`'s joint servo gain. Defaults to ``1``.
+    """
+
+    def __init__(self, task: str, env_kwargs: dict | None = None, *, actions_per_step: int = 1,
+                 gain: float = 1.0) -> None:
+        self.task = task
+        self.env_kwargs = dict(env_kwargs or {})
+        self.actions_per_step = int(actions_per_step)
+        self.gain = float(gain)
+        self.replay: JointReplay | None = None
+
+    def reset(self, td: TensorDictBase, *, seed: int | None = None) -> None:
+        if seed is None:
+            raise ValueError(
+                "JointReplayDemonstrator: reset(td, seed=seed) needs the episode's seed (the one "
+                "given to env.set_seed before the reset): the joint trajectory is recorded by "
+                "running the EE demonstrator on that seed."
+            )
+        trajectory = record_joint_trajectory(self.task, int(seed), **self.env_kwargs)
+        self.replay = JointReplay(trajectory, self.actions_per_step, gain=self.gain)
+        self.replay.reset(td)
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        if self.replay is None:
+            raise RuntimeError("JointReplayDemonstrator: call reset(td, seed=seed) at the start of each episode.")
+        return self.replay(td)

@@ -22,10 +22,21 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import torch
 
-__all__ = ["DeploymentShift", "SHIFT_RANGES", "parse_shifts", "shift_arguments"]
+from rts_torchrl.functional.so3 import quat_from_rotvec
+
+__all__ = [
+    "DeploymentShift",
+    "SHIFT_RANGES",
+    "parse_shifts",
+    "shift_arguments",
+    "resolve_shift",
+    "make_shifts",
+]
 
 #: valid magnitude range ``(low, high]`` of each shift
 SHIFT_RANGES: dict[str, tuple[float, float]] = {
@@ -87,7 +98,7 @@ class DeploymentShift:
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         angle = np.deg2rad(10.0 * self.magnitude)
-        quat = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+        quat = quat_from_rotvec(torch.as_tensor(angle * axis, dtype=torch.float64)).numpy()
         return translation, quat
 
     def bias(self, size: int) -> np.ndarray:
@@ -150,6 +161,9 @@ def parse_shifts(spec) -> tuple[DeploymentShift, ...]:
 def shift_arguments(items: Iterable[str] | None) -> dict[str, float] | None:
     """``["layout=0.3", "camera=0.1"]`` (repeated ``--shift`` options) to ``{name: magnitude}``.
 
+    Raises:
+        ValueError: an item is not ``NAME=MAGNITUDE`` or the magnitude is not a number.
+
     Examples:
         >>> shift_arguments(["layout=0.3", "camera=0.1"])
         {'layout': 0.3, 'camera': 0.1}
@@ -158,12 +172,93 @@ def shift_arguments(items: Iterable[str] | None) -> dict[str, float] | None:
         >>> shift_arguments(["layout"])
         Traceback (most recent call last):
         ...
-        SystemExit: rts: --shift takes NAME=MAGNITUDE, got 'layout'.
+        ValueError: shift_arguments: a shift is NAME=MAGNITUDE (e.g. layout=0.3), got 'layout'.
     """
     shifts = {}
     for item in items or []:
-        name, _, value = item.partition("=")
-        if not value:
-            raise SystemExit(f"rts: --shift takes NAME=MAGNITUDE, got {item!r}.")
-        shifts[name] = float(value)
+        name, _, value = str(item).partition("=")
+        try:
+            shifts[name.strip()] = float(value)
+        except ValueError:
+            raise ValueError(
+                f"shift_arguments: a shift is NAME=MAGNITUDE (e.g. layout=0.3), got {item!r}."
+            ) from None
     return shifts or None
+
+
+_NOMINAL = ("none", "nominal", "")
+
+
+def resolve_shift(task: str, shift: Any) -> dict[str, float] | None:
+    """The ``{name: magnitude}`` mapping a config's ``shift`` means for ``task``, or ``None``.
+
+    The one place where ``shift: default`` / ``shift: none`` is interpreted.
+
+    Args:
+        task (str): a registered task (see :func:`~rts_torchrl.envs.tasks.get_task`).
+        shift: ``None``, ``"none"`` or ``"nominal"`` (no shift); ``"default"`` (the task's
+            :attr:`~rts_torchrl.envs.tasks.TaskSpec.default_shift`); a mapping
+            ``{name: magnitude}``; or a string ``"name=magnitude[,name=magnitude]"``.
+
+    Raises:
+        ValueError: an unknown task, word, shift name or a magnitude out of range.
+
+    Examples:
+        >>> resolve_shift("transfer_cube", "default")
+        {'layout': 0.3}
+        >>> resolve_shift("insertion", "none") is None, resolve_shift("insertion", None) is None
+        (True, True)
+        >>> resolve_shift("insertion", {"camera": 0.1}), resolve_shift("insertion", "layout=0.2,camera=0.1")
+        ({'camera': 0.1}, {'layout': 0.2, 'camera': 0.1})
+        >>> resolve_shift("insertion", "fog")
+        Traceback (most recent call last):
+        ...
+        ValueError: resolve_shift: shift must be 'default', 'none', 'nominal', a mapping {name: magnitude} or 'name=magnitude,...', got 'fog'.
+    """
+    from rts_torchrl.envs.tasks import get_task
+
+    spec = get_task(task)
+    if shift is None:
+        return None
+    if isinstance(shift, str):
+        word = shift.strip().lower()
+        if word in _NOMINAL:
+            return None
+        if word == "default":
+            shift = dict(spec.default_shift)
+        elif "=" in word:
+            shift = shift_arguments([s for s in shift.split(",") if s.strip()])
+        else:
+            raise ValueError(
+                "resolve_shift: shift must be 'default', 'none', 'nominal', a mapping "
+                f"{{name: magnitude}} or 'name=magnitude,...', got {shift!r}."
+            )
+    if not isinstance(shift, Mapping):
+        raise TypeError(
+            "resolve_shift: shift must be None, a string or a mapping {name: magnitude}, got "
+            f"{type(shift).__name__}."
+        )
+    resolved = {}
+    for name, magnitude in shift.items():
+        try:
+            magnitude = float(magnitude)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"resolve_shift: the magnitude of shift {name!r} must be a number, got {magnitude!r}."
+            ) from None
+        resolved[str(name)] = DeploymentShift(str(name), magnitude).magnitude  # validates
+    return resolved or None
+
+
+def make_shifts(task: str, shift: Any, *, seed: int = 0) -> tuple[DeploymentShift, ...]:
+    """The seeded :class:`DeploymentShift` tuple of ``shift`` (see :func:`resolve_shift`) for
+    ``task``: what :class:`~rts_torchrl.envs.AlohaBimanualEnv` takes as ``shift``.
+
+    Examples:
+        >>> make_shifts("transfer_cube", "default", seed=3)
+        (DeploymentShift(name='layout', magnitude=0.3, seed=3),)
+        >>> make_shifts("transfer_cube", "none")
+        ()
+    """
+    return tuple(DeploymentShift(name, magnitude, int(seed))
+                 for name, magnitude in (resolve_shift(task, shift) or {}).items())

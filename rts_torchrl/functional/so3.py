@@ -1,11 +1,26 @@
-"""Rotation maps and the weighted geodesic (Karcher) mean on SO(3) (App. C)."""
+"""Rotation maps, unit quaternions and the weighted geodesic (Karcher) mean on SO(3) (App. C).
+
+The package's one quaternion implementation: quaternions are ``(w, x, y, z)`` (scalar
+first, MuJoCo's convention), every function is batched over leading dimensions and works in
+the dtype it is given (the scripted demonstrators run in float64).
+"""
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
 
-__all__ = ["so3_exp", "so3_log", "so3_weighted_mean"]
+__all__ = [
+    "so3_exp",
+    "so3_log",
+    "so3_weighted_mean",
+    "quat_from_rotvec",
+    "quat_to_rotvec",
+    "quat_mul",
+    "quat_conj",
+    "quat_rotate",
+    "quat_slerp",
+]
 
 
 def _hat(w: Tensor) -> Tensor:
@@ -78,8 +93,20 @@ def _matrix_to_quaternion(matrix: Tensor) -> Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
-def _quat_exp(rotvec: Tensor) -> Tensor:
-    """Axis-angle ``[..., 3]`` to unit quaternions ``(w, x, y, z)``."""
+def quat_from_rotvec(rotvec: Tensor) -> Tensor:
+    r"""Axis-angle vectors ``[..., 3]`` to unit quaternions ``(w, x, y, z)`` ``[..., 4]``.
+
+    .. math::
+
+        q(\omega) = \big(\cos\tfrac{\theta}{2},\ \sin\tfrac{\theta}{2}\,\omega / \theta\big),
+        \qquad \theta = \lVert\omega\rVert
+
+    Examples:
+        >>> import math, torch
+        >>> quat_from_rotvec(torch.tensor([[0.0, 0.0, math.pi / 2], [0.0, 0.0, 0.0]])).round(decimals=4)
+        tensor([[0.7071, 0.0000, 0.0000, 0.7071],
+                [1.0000, 0.0000, 0.0000, 0.0000]])
+    """
     theta2 = (rotvec * rotvec).sum(-1, keepdim=True)
     theta = theta2.sqrt()
     small = theta2 < 1e-8
@@ -88,11 +115,28 @@ def _quat_exp(rotvec: Tensor) -> Tensor:
     return torch.cat([torch.cos(0.5 * theta), half_sinc * rotvec], -1)
 
 
-def _quat_conj(q: Tensor) -> Tensor:
+def quat_conj(q: Tensor) -> Tensor:
+    """Conjugate ``(w, -x, -y, -z)``: the inverse of a unit quaternion.
+
+    Examples:
+        >>> import torch
+        >>> quat_conj(torch.tensor([0.5, 0.5, -0.5, 0.5]))
+        tensor([ 0.5000, -0.5000,  0.5000, -0.5000])
+    """
     return torch.cat([q[..., :1], -q[..., 1:]], -1)
 
 
-def _quat_mul(a: Tensor, b: Tensor) -> Tensor:
+def quat_mul(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product ``a * b`` of quaternions ``(w, x, y, z)`` (rotation ``b`` first, then ``a``).
+
+    Broadcasts over the leading dimensions of ``a`` and ``b``.
+
+    Examples:
+        >>> import math, torch
+        >>> qz = quat_from_rotvec(torch.tensor([0.0, 0.0, math.pi / 2]))
+        >>> quat_to_rotvec(quat_mul(qz, qz)).round(decimals=4)  # two quarter turns about z
+        tensor([0.0000, 0.0000, 3.1416])
+    """
     w1, x1, y1, z1 = a.unbind(-1)
     w2, x2, y2, z2 = b.unbind(-1)
     return torch.stack([
@@ -112,6 +156,79 @@ def _quat_log(q: Tensor) -> Tensor:
     small = sin_half < 1e-7
     scale = torch.where(small, 2.0 / w.clamp_min(1e-12), angle / sin_half.clamp_min(1e-12))
     return v * scale
+
+
+def quat_to_rotvec(q: Tensor) -> Tensor:
+    r"""Quaternions ``[..., 4]`` (normalised first) to axis-angle vectors with angle in ``[0, \pi]``.
+
+    ``q`` and ``-q`` give the same rotation vector.
+
+    Examples:
+        >>> import torch
+        >>> w = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+        >>> torch.allclose(quat_to_rotvec(quat_from_rotvec(w)), w)
+        True
+        >>> torch.allclose(quat_to_rotvec(-2.0 * quat_from_rotvec(w)), w)
+        True
+    """
+    return _quat_log(torch.nn.functional.normalize(q, dim=-1))
+
+
+def quat_rotate(q: Tensor, v: Tensor) -> Tensor:
+    r"""Rotates vectors ``v [..., 3]`` by unit quaternions ``q [..., 4]``: :math:`q\,(0, v)\,q^*`.
+
+    Examples:
+        >>> import math, torch
+        >>> qz = quat_from_rotvec(torch.tensor([0.0, 0.0, math.pi / 2]))
+        >>> quat_rotate(qz, torch.tensor([1.0, 0.0, 0.0])).round(decimals=4)
+        tensor([0., 1., 0.])
+    """
+    v = torch.as_tensor(v, dtype=q.dtype, device=q.device)
+    pure = torch.cat([torch.zeros_like(v[..., :1]), v], -1)
+    return quat_mul(quat_mul(q, pure), quat_conj(q))[..., 1:]
+
+
+def quat_slerp(q0: Tensor, q1: Tensor, u: Tensor | float) -> Tensor:
+    r"""Spherical linear interpolation from ``q0`` (``u = 0``) to ``q1`` (``u = 1``), the short way.
+
+    .. math::
+
+        \operatorname{slerp}(q_0, q_1, u) = \frac{\sin((1 - u)\Omega)\, q_0 + \sin(u\Omega)\, q_1}
+        {\sin\Omega}, \qquad \cos\Omega = q_0 \cdot q_1
+
+    with ``q1`` negated first when :math:`q_0 \cdot q_1 < 0`; nearly equal quaternions
+    (:math:`q_0 \cdot q_1 > 0.9995`) are interpolated linearly and renormalised.
+
+    Args:
+        q0, q1 (Tensor): unit quaternions ``[..., 4]``.
+        u (Tensor or float): interpolation parameter ``[...]`` in ``[0, 1]``.
+
+    Examples:
+        >>> import math, torch
+        >>> q0 = quat_from_rotvec(torch.zeros(3, dtype=torch.float64))
+        >>> q1 = quat_from_rotvec(torch.tensor([0.0, 0.0, 1.2], dtype=torch.float64))
+        >>> u = torch.tensor([0.25, 0.5], dtype=torch.float64)
+        >>> quat_to_rotvec(quat_slerp(q0, q1, u)).round(decimals=4)
+        tensor([[0.0000, 0.0000, 0.3000],
+                [0.0000, 0.0000, 0.6000]], dtype=torch.float64)
+    """
+    u = torch.as_tensor(u, dtype=q0.dtype, device=q0.device).unsqueeze(-1)
+    dot = (q0 * q1).sum(-1, keepdim=True)
+    q1 = torch.where(dot < 0, -q1, q1)
+    dot = dot.abs()
+    near = dot > 0.9995
+    lerp = q0 + u * (q1 - q0)
+    lerp = lerp / lerp.norm(dim=-1, keepdim=True)
+    theta = torch.arccos(torch.where(near, torch.zeros_like(dot), dot))
+    sin = torch.where(near, torch.ones_like(theta), torch.sin(theta))
+    arc = (torch.sin((1 - u) * theta) * q0 + torch.sin(u * theta) * q1) / sin
+    return torch.where(near, lerp, arc)
+
+
+# private names used inside this module (kept short in the Karcher iteration)
+_quat_exp = quat_from_rotvec
+_quat_conj = quat_conj
+_quat_mul = quat_mul
 
 
 def so3_log(matrix: Tensor) -> Tensor:

@@ -20,7 +20,7 @@ class HoldPose:
         self.calls = 0
         self.interrupt_at = interrupt_at
 
-    def reset(self, td):
+    def reset(self, td, *, seed=None):
         self.pose = td["observation", "state"].clone()
         self.t = 0
 
@@ -64,7 +64,7 @@ def test_only_successes_by_default(tmp_path):
 def test_refuses_existing_dataset_unless_overwrite(tmp_path):
     out = tmp_path / "demos"
     record_demos(make_env, HoldPose(), 1, out, keep_failures=True, progress=False)
-    with pytest.raises(FileExistsError, match="--overwrite"):
+    with pytest.raises(FileExistsError, match="overwrite=true"):
         record_demos(make_env, HoldPose(), 1, out, keep_failures=True, progress=False)
     manifest = record_demos(make_env, HoldPose(), 2, out, keep_failures=True, overwrite=True,
                             progress=False)
@@ -79,3 +79,33 @@ def test_interrupted_run_keeps_only_whole_episodes(tmp_path):
     data = DemoDataset(out)
     assert data.num_episodes == 2 and len(data) == 24
     assert data.episode(1)["episode"].unique().tolist() == [1]
+
+
+def test_demos_config_validates_each_field():
+    from rts_torchrl.envs import DemosConfig
+
+    cfg = DemosConfig(task="insertion", cameras="top,left_wrist", image_size="64x96", shift="default")
+    assert cfg.cameras == ["top", "left_wrist"] and cfg.image_size == [64, 96]
+    for field, value, match in (("task", "stack", "DemosConfig.task: unknown task 'stack'"),
+                                ("episodes", 0, "DemosConfig.episodes must be >= 1"),
+                                ("action_mode", "torque", "DemosConfig.action_mode must be one of"),
+                                ("cameras", ["side"], "DemosConfig.cameras must name"),
+                                ("image_size", [4, 4], "DemosConfig.image_size must be"),
+                                ("shift", "fog", "DemosConfig.shift: "),
+                                ("max_steps", 0, "DemosConfig.max_steps must be >= 1")):
+        with pytest.raises(ValueError, match=match):
+            DemosConfig(**{field: value})
+
+
+def test_run_demos_records_the_registered_demonstrator(tmp_path):
+    from rts_torchrl.envs import DemosConfig, run_demos
+
+    cfg = DemosConfig(task="transfer_cube", episodes=1, out=str(tmp_path / "d"), cameras=["top"],
+                      image_size=[24, 32], shift="layout=0.5", shift_seed=2, seed=4)
+    manifest = run_demos(cfg, progress=False)
+    assert manifest["num_episodes"] == 1 and manifest["successes"] == 1
+    assert manifest["shift"] == [{"name": "layout", "magnitude": 0.5, "seed": 2}]
+    assert manifest["episodes"][0]["seed"] == 4 and manifest["action_mode"] == "ee"
+    assert json.loads((tmp_path / "d" / "manifest.json").read_text()) == manifest
+    with pytest.raises(FileExistsError, match="overwrite=true"):
+        run_demos(cfg, progress=False)

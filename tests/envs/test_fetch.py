@@ -70,9 +70,9 @@ def test_seeded_resets_are_reproducible():
     assert torch.equal(env.reset()[STATE], a)
     # The episodes that follow are reproducible too (deterministic physics).
     env.set_seed(3)
-    first = env.rollout(15, ScriptedFetchPickAndPlace())
+    first = env.rollout(15, ScriptedFetchPickAndPlace().as_policy())
     env.set_seed(3)
-    second = env.rollout(15, ScriptedFetchPickAndPlace())
+    second = env.rollout(15, ScriptedFetchPickAndPlace().as_policy())
     assert torch.equal(first["next", STATE], second["next", STATE])
 
 
@@ -87,7 +87,7 @@ def test_truncation_at_max_steps():
 @pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
 def test_demonstrator_succeeds(env, seed):
     env.set_seed(seed)
-    rollout = env.rollout(50, ScriptedFetchPickAndPlace())
+    rollout = env.rollout(50, ScriptedFetchPickAndPlace().as_policy())
     assert rollout.shape == (50,)
     assert rollout["next", "success"][-1].item()
     state = rollout["next", STATE][-1]
@@ -117,7 +117,7 @@ def test_serial_env():
     try:
         check_env_specs(env)
         env.set_seed(11)
-        rollout = env.rollout(50, ScriptedFetchPickAndPlace())
+        rollout = env.rollout(50, ScriptedFetchPickAndPlace().as_policy())
         assert rollout.shape == (2, 50)
         assert rollout["next", "success"][:, -1].all()
         # The two copies got different seeds.

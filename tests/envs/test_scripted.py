@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from rts_torchrl.envs import AlohaBimanualEnv
-from rts_torchrl.envs.aloha import quat_to_rotvec, rotvec_to_quat
+from rts_torchrl.envs import AlohaBimanualEnv, as_policy, get_task
 from rts_torchrl.envs.scripted import (
     LEFT_START,
     RIGHT_START,
-    SCRIPTED_POLICIES,
+    Demonstrator,
     JointReplay,
+    JointReplayDemonstrator,
     ScriptedInsertion,
     ScriptedTransferCube,
     Waypoint,
@@ -18,6 +18,7 @@ from rts_torchrl.envs.scripted import (
     record_joint_trajectory,
     run_episode,
 )
+from rts_torchrl.functional.so3 import quat_from_rotvec, quat_to_rotvec
 
 TASKS = ("transfer_cube", "insertion")
 
@@ -33,7 +34,7 @@ def ee_envs():
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("seed", [0, 7, 123])
 def test_ee_demonstrator_succeeds(ee_envs, task, seed):
-    result = run_episode(ee_envs[task], SCRIPTED_POLICIES[task](), seed=seed)
+    result = run_episode(ee_envs[task], get_task(task).demonstrator(), seed=seed)
     assert result.success and result.stage == 4
     assert result.steps < 400
     assert result.states.shape == (result.steps, 14)
@@ -88,7 +89,7 @@ def test_plans_stay_inside_the_action_bounds(task):
     low, high = env.action_spec.space.low, env.action_spec.space.high
     for seed in range(5):
         env.set_seed(seed)
-        plan = SCRIPTED_POLICIES[task].actions(env.reset()["observation", "env_state"])
+        plan = get_task(task).demonstrator.actions(env.reset()["observation", "env_state"])
         assert plan.shape == (400, 14)
         assert bool(((plan >= low) & (plan <= high)).all())
 
@@ -104,11 +105,11 @@ def test_start_poses_are_what_the_start_joints_reach():
 
 
 def test_interpolation_slerps_and_follows_the_heading():
-    q = rotvec_to_quat(np.array([0.0, 1.2, 0.0]))
+    q = quat_from_rotvec(torch.tensor([0.0, 1.2, 0.0], dtype=torch.float64))
     wps = [Waypoint(0, (0.0, 0.5, 0.2), gripper=0.0), Waypoint(10, (0.2, 0.5, 0.2), (0.0, 1.2, 0.0))]
     out = interpolate_waypoints(wps, 11)
     np.testing.assert_allclose(out[5, 3:6], [0.0, 0.6, 0.0], atol=1e-9)
-    np.testing.assert_allclose(out[10, 3:6], quat_to_rotvec(q), atol=1e-9)
+    np.testing.assert_allclose(out[10, 3:6], quat_to_rotvec(q).numpy(), atol=1e-9)
     assert out[5, 6] == pytest.approx(0.5)
     # Relative to the left arm's heading: on its base line (y = 0.5) nothing turns...
     np.testing.assert_allclose(interpolate_waypoints(wps, 11, heading_arm="left"), out, atol=1e-9)
@@ -118,3 +119,34 @@ def test_interpolation_slerps_and_follows_the_heading():
     np.testing.assert_allclose(turned, [0.0, 0.0, np.pi / 4], atol=1e-9)
     with pytest.raises(ValueError, match="duplicate"):
         interpolate_waypoints([Waypoint(3, (0, 0, 0)), Waypoint(3, (1, 0, 0))], 5)
+
+
+def test_every_demonstrator_follows_the_one_protocol():
+    from rts_torchrl.envs import ScriptedFetchPickAndPlace
+    from rts_torchrl.envs.demos import make_demonstrator
+
+    demos = [ScriptedTransferCube(), ScriptedInsertion(), ScriptedFetchPickAndPlace(),
+             make_demonstrator("transfer_cube", "joint"), make_demonstrator("insertion", "ee")]
+    assert all(isinstance(d, Demonstrator) for d in demos)
+    assert isinstance(demos[3], JointReplayDemonstrator)
+    with pytest.raises(TypeError, match="not a Demonstrator"):
+        as_policy(object())
+
+
+def test_joint_demonstrator_replays_the_ee_script_of_the_episode_seed():
+    env = AlohaBimanualEnv("transfer_cube", action_mode="joint", cameras=(), max_steps=6)
+    demo = JointReplayDemonstrator("transfer_cube", {"max_steps": 6})
+    env.set_seed(3)
+    td = env.reset()
+    with pytest.raises(ValueError, match="seed"):
+        demo.reset(td)
+    demo.reset(td, seed=3)
+    expected = record_joint_trajectory("transfer_cube", 3, max_steps=6).actions
+    assert torch.equal(demo.replay.trajectory.actions, expected)
+    traj = env.rollout(6, as_policy(demo), tensordict=td, auto_reset=False)
+    assert traj.shape == (6,)
+    # the first target is the recorded joint state after step 0, servoed by the replay gain
+    first = expected[0].clone()
+    err = first - td["observation", "state"]
+    err[[6, 13]] = 0.0
+    assert torch.allclose(traj["action"][0], first + err)

@@ -292,3 +292,58 @@ class TestWeightedMeanProperties:
             [torch.zeros(len(extra), dtype=F64), weights, torch.zeros(len(extra), dtype=F64)]
         )
         assert_same_rotation(so3_weighted_mean(both, both_w), ref, atol=1e-9)
+
+
+# ----------------------------------------------------------------- quaternions
+class TestQuaternions:
+    """The package's one quaternion implementation, checked against rotation matrices."""
+
+    @staticmethod
+    def rotvecs(n=64, seed=0, dtype=torch.float64):
+        g = torch.Generator().manual_seed(seed)
+        axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=dtype), dim=-1)
+        angle = torch.rand(n, 1, generator=g, dtype=dtype) * math.pi * 0.999
+        return axis * angle
+
+    def test_rotate_matches_the_rotation_matrix(self):
+        from rts_torchrl.functional.so3 import quat_from_rotvec, quat_rotate
+
+        w = self.rotvecs()
+        v = torch.randn(64, 3, dtype=torch.float64)
+        expected = (so3_exp(w) @ v.unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(quat_rotate(quat_from_rotvec(w), v), expected)
+
+    def test_product_composes_rotations(self):
+        from rts_torchrl.functional.so3 import quat_from_rotvec, quat_mul, quat_to_rotvec
+
+        a, b = self.rotvecs(seed=1), self.rotvecs(seed=2)
+        composed = so3_exp(quat_to_rotvec(quat_mul(quat_from_rotvec(a), quat_from_rotvec(b))))
+        torch.testing.assert_close(composed, so3_exp(a) @ so3_exp(b))
+
+    def test_conjugate_inverts_and_rotvec_round_trips(self):
+        from rts_torchrl.functional.so3 import quat_conj, quat_from_rotvec, quat_mul, quat_to_rotvec
+
+        w = self.rotvecs(seed=3)
+        q = quat_from_rotvec(w)
+        torch.testing.assert_close(q.norm(dim=-1), torch.ones(64, dtype=torch.float64))
+        identity = quat_mul(q, quat_conj(q))
+        torch.testing.assert_close(identity, torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(64, 4))
+        torch.testing.assert_close(quat_to_rotvec(q), w)
+        torch.testing.assert_close(quat_to_rotvec(-3.0 * q), w)  # sign and scale do not matter
+        tiny = torch.tensor([1e-9, 0.0, 0.0], dtype=torch.float64)
+        torch.testing.assert_close(quat_to_rotvec(quat_from_rotvec(tiny)), tiny)
+
+    def test_slerp_moves_at_constant_speed_along_the_short_arc(self):
+        from rts_torchrl.functional.so3 import quat_from_rotvec, quat_slerp, quat_to_rotvec
+
+        axis = torch.tensor([0.0, 0.6, 0.8], dtype=torch.float64)
+        q0, q1 = quat_from_rotvec(0.2 * axis), quat_from_rotvec(1.4 * axis)
+        u = torch.linspace(0, 1, 7, dtype=torch.float64)
+        out = quat_to_rotvec(quat_slerp(q0.expand(7, 4), q1.expand(7, 4), u))
+        torch.testing.assert_close(out, (0.2 + 1.2 * u)[:, None] * axis)
+        # -q1 is the same rotation: the short way round is taken
+        torch.testing.assert_close(quat_to_rotvec(quat_slerp(q0, -q1, 0.5)), 0.8 * axis)
+        # nearly equal rotations: linear interpolation, still unit length
+        near = quat_slerp(q0, quat_from_rotvec(0.2001 * axis), 0.5)
+        torch.testing.assert_close(near.norm(), torch.tensor(1.0, dtype=torch.float64))
+        torch.testing.assert_close(quat_to_rotvec(near), 0.20005 * axis)
