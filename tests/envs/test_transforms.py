@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.collectors import Collector
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
@@ -266,3 +266,96 @@ def test_writer_with_the_shipped_critic_accepts_a_scripted_success_from_frames()
     assert cal.steps[:3].tolist() == [0, 10, 20] and cal.accepted and cal.score >= 0.95
     # the peak is the final observation: every decision of the episode is kept
     assert cal.peak_step == decisions and len(memory) == decisions
+
+
+class NestedDoneScriptEnv(StageScriptEnv):
+    """StageScriptEnv whose done entries live under ``"robot"``: the done key is
+    ``("robot", "done")`` and the partial-reset key ``("robot", "_reset")``."""
+
+    def __init__(self, scripts, n=3):
+        super().__init__(scripts, n=n)
+        flags = {k: Categorical(2, shape=(1,), dtype=torch.bool)
+                 for k in ("done", "terminated", "truncated")}
+        self.full_done_spec = Composite(robot=Composite(**flags))
+
+    def _step(self, td):
+        out = super()._step(td)
+        for k in ("done", "terminated", "truncated"):
+            out.rename_key_(k, ("robot", k))
+        return out
+
+
+def test_writer_takes_done_and_reset_keys_from_the_parent_env():
+    memory = SuccessMemory(D, H, A, num_envs=2)
+    results = {0: [], 1: []}
+    writer = SuccessMemoryWriter(memory, on_commit=lambda b, r: results[b].append(r))
+    assert (writer.tensor_keys.done, writer.tensor_keys.reset) == ("done", "_reset")  # no parent
+    # the two envs run the scripts in different orders, so their episodes end (and are
+    # partially reset) at different steps
+    rotated = [SCRIPTS[2], SCRIPTS[0], SCRIPTS[1]]
+    env = TransformedEnv(
+        SerialEnv(2, [functools.partial(NestedDoneScriptEnv, SCRIPTS),
+                      functools.partial(NestedDoneScriptEnv, rotated)]),
+        writer)
+    assert writer.tensor_keys.done == ("robot", "done")
+    assert writer.tensor_keys.reset == ("robot", "_reset")
+    run(env, CountingActor(3), frames=2 * 13)
+    # a reset of one env must not discard the other's running episode
+    assert [r.accepted for r in results[0]] == [True, False, True]
+    assert [r.accepted for r in results[1]] == [True, True, False]
+    assert [r.written for r in results[0]] == [4, 0, 4]
+    assert [r.written for r in results[1]] == [4, 4, 0]
+    s = memory.stats()
+    assert s["episodes_committed"] == 4 and s["episodes_rejected"] == 2
+    assert s["episodes_discarded"] == 0 and len(memory) == 16
+
+
+def test_renamed_done_key_wins_over_the_parent_env():
+    writer = SuccessMemoryWriter(SuccessMemory(D, H, A)).set_keys(done=("robot", "terminated"))
+    env = TransformedEnv(NestedDoneScriptEnv(SCRIPTS), writer)
+    assert writer.tensor_keys.done == ("robot", "terminated")
+    assert writer.tensor_keys.reset == ("robot", "_reset")  # not renamed: the parent's
+    # a clone has its own keys and takes them from its own parent
+    clone = writer.clone()
+    clone.set_keys(reset="my_reset")
+    other = TransformedEnv(StageScriptEnv(SCRIPTS), clone)
+    assert (clone.tensor_keys.done, clone.tensor_keys.reset) == (("robot", "terminated"), "my_reset")
+    assert writer.tensor_keys.reset == ("robot", "_reset")
+    env.close()
+    other.close()
+
+
+def test_signal_key_defaults_to_the_estimators():
+    from rts_torchrl.memory import EnvStageProgress
+
+    assert SuccessMemoryWriter(SuccessMemory(D, H, A)).signal_key == "stage"
+    success = SuccessMemory(D, H, A, estimator=EnvStageProgress(1, signal_key="success"))
+    assert SuccessMemoryWriter(success).signal_key == "success"
+    assert SuccessMemoryWriter(success, signal_key=("my", "flag")).signal_key == ("my", "flag")
+
+    class Halves:
+        def deltas(self, signal):
+            return torch.full((len(signal) - 1,), 50.0)
+
+    with pytest.raises(TypeError, match="signal_key"):
+        SuccessMemoryWriter(SuccessMemory(D, H, A, estimator=Halves()))
+    assert SuccessMemoryWriter(SuccessMemory(D, H, A, estimator=Halves()),
+                               signal_key="stage").signal_key == "stage"
+
+
+def test_the_memory_buffer_is_the_one_recorder_of_an_episode():
+    memory = SuccessMemory(D, H, A)
+    writer = SuccessMemoryWriter(memory)
+    env = TransformedEnv(StageScriptEnv([[1, 2, 3, 4]], n=3), writer)
+    td = env.reset()
+    for _ in range(2):
+        td = env.step(CountingActor(3)(td))["next"]
+    buf = memory.buffers[0]
+    # keys, executed actions and the stage observed at each decision, side by side
+    assert buf.num_decisions == 2 and len(buf.actions) == 6
+    assert [s.tolist() for s in buf.signals] == [[0], [1]]
+    assert not hasattr(writer, "_signals")
+    td = env.step(CountingActor(3)(td))["next"]
+    td = env.step(CountingActor(3)(td))["next"]
+    assert buf.num_decisions == 0 and memory.stats()["episodes_committed"] == 1
+    assert len(memory) == 4

@@ -697,3 +697,223 @@ def test_custom_estimator_is_used():
 def test_default_estimator_has_four_stages():
     assert isinstance(SuccessMemory(2, 1, 1).estimator, EnvStageProgress)
     assert SuccessMemory(2, 1, 1).estimator.num_stages == 4
+
+
+class TestCommitResult:
+    def test_written_and_evicted_at_fifo_capacity(self):
+        memory = SuccessMemory(2, 1, 1, capacity=5)
+        results = []
+        for n, stages in ((3, [0, 0, 4, 4]), (3, [0, 0, 4, 4]), (2, [0, 1, 1]), (7, [0] * 7 + [4])):
+            play(memory, [torch.ones(2)] * n, [[torch.ones(1)]] * n)
+            before = memory.stats()
+            results.append(memory.commit(0, torch.tensor(stages)))
+            after = memory.stats()
+            # the result says what stats() would have shown as a difference
+            assert results[-1].written == after["entries_written"] - before["entries_written"]
+            assert results[-1].evicted == after["entries_evicted"] - before["entries_evicted"]
+        # 3 entries (peak at t=2) into an empty memory; 3 more: 6 > 5 evicts the oldest one;
+        # a rejected episode writes nothing; 7 entries (peak = T) through 5 slots evict the
+        # 5 stored ones and this episode's own 2 oldest
+        assert [(r.episode, r.accepted, r.written, r.evicted) for r in results] == [
+            (0, True, 3, 0), (1, True, 3, 1), (2, False, 0, 0), (3, True, 7, 7)]
+        assert [r.score for r in results] == [1.0, 1.0, 0.25, 1.0]
+        assert [r.calibration.peak_step for r in results] == [2, 2, 1, 7]
+        assert memory.chronological()["episode"].tolist() == [3] * 5
+        assert memory.chronological()["step"].tolist() == [2, 3, 4, 5, 6]
+
+    def test_unverified_and_zero_capacity(self):
+        memory = SuccessMemory(2, 1, 1, verify=False)
+        play(memory, [torch.ones(2)] * 3, [[torch.ones(1)]] * 3)
+        result = memory.commit(0, torch.tensor([0, 1, 0, 0]))
+        # written whole although its calibration is a failure
+        assert result.accepted and not result.calibration.accepted
+        assert (result.written, result.evicted, result.score) == (3, 0, 0.25)
+        empty = SuccessMemory(2, 1, 1, capacity=0)
+        play(empty, [torch.ones(2)] * 2, [[torch.ones(1)]] * 2)
+        result = empty.commit(0, torch.tensor([0, 4, 4]))
+        assert (result.accepted, result.written, result.evicted, len(empty)) == (True, 2, 2, 0)
+
+    def test_result_is_frozen(self):
+        memory = SuccessMemory(2, 1, 1)
+        play(memory, [torch.ones(2)], [[torch.ones(1)]])
+        result = memory.commit(0, torch.tensor([0, 4]))
+        with pytest.raises(AttributeError):
+            result.written = 0
+
+
+class TestRecordedSignal:
+    @staticmethod
+    def record(memory, stages, env_index=0):
+        for t, stage in enumerate(stages):
+            memory.record_decision(torch.tensor([1.0, float(t)]), env_index,
+                                   signal=torch.tensor([stage]))
+            memory.record_action(torch.tensor([float(t)]), env_index)
+
+    def test_same_result_as_the_whole_signal(self):
+        stages, final = [0, 1, 2, 4, 4], 3
+        recorded, whole = SuccessMemory(2, 2, 1), SuccessMemory(2, 2, 1)
+        self.record(recorded, stages)
+        play(whole, [torch.tensor([1.0, float(t)]) for t in range(5)],
+             [[torch.tensor([float(t)])] for t in range(5)])
+        a = recorded.commit(0, final_signal=torch.tensor([final]))
+        b = whole.commit(0, torch.tensor(stages + [final]))
+        assert (a.accepted, a.written, a.calibration.peak_step) == (True, 4, 3)
+        assert (b.accepted, b.written, b.calibration.peak_step) == (True, 4, 3)
+        for name in FIELDS:
+            if name != "time":
+                assert torch.equal(snapshot(recorded)[name], snapshot(whole)[name]), name
+
+    def test_frames_are_kept_only_at_evaluation_times(self):
+        seen = []
+
+        class Brightness:
+            """A stand-in critic: progress = 25 x mean pixel value (frames 0..4)."""
+
+            signal_key = "image"
+
+            def deltas(self, frames):
+                seen.append(list(frames))
+                v = torch.stack([25.0 * f.float().mean() for f in frames])
+                room = (100.0 - v[:-1]).clamp_min(1e-9)
+                return (100.0 * (v[1:] - v[:-1]) / room).clamp(-100.0, 100.0)
+
+        memory = SuccessMemory(2, 1, 1, estimator=Brightness(), interval=3)
+        frames = [torch.full((2, 2), float(v)) for v in (0, 1, 1, 2, 3, 3, 4)]
+        for frame in frames[:-1]:
+            memory.record_decision(torch.ones(2), signal=frame)
+            memory.record_action(torch.zeros(1))
+        # decisions 0..5 at interval 3: only frames 0 and 3 are kept; the final frame is T=6
+        kept = [s is not None for s in memory.buffers[0].signals]
+        assert kept == [True, False, False, True, False, False]
+        frames[3].fill_(99.0)  # the env may reuse its buffers: the memory kept a copy
+        result = memory.commit(0, final_signal=frames[-1])
+        assert result.calibration.steps.tolist() == [0, 3, 6]
+        assert [float(f.mean()) for f in seen[0]] == [0.0, 2.0, 4.0]
+        assert result.accepted and result.written == 6
+
+    def test_bad_signal_use_fails_without_side_effects(self):
+        memory = SuccessMemory(2, 1, 1)
+        self.record(memory, [0, 1])
+        with pytest.raises(ValueError, match="signal= at every decision"):
+            memory.record_decision(torch.ones(2))
+        with pytest.raises(ValueError, match="final_signal"):
+            memory.commit(0)
+        with pytest.raises(ValueError, match="not both"):
+            memory.commit(0, torch.tensor([0, 1, 4]))
+        assert memory.buffers[0].num_decisions == 2 and len(memory.buffers[0].signals) == 2
+        plain = SuccessMemory(2, 1, 1)
+        play(plain, [torch.ones(2)], [[torch.ones(1)]])
+        with pytest.raises(ValueError, match="signal= at every decision"):
+            plain.record_decision(torch.ones(2), signal=torch.tensor([0]))
+        with pytest.raises(ValueError, match="recorded no progress signal"):
+            plain.commit(0)
+        with pytest.raises(ValueError, match="not both"):
+            plain.commit(0, torch.tensor([0, 4]), final_signal=torch.tensor([4]))
+        assert plain.buffers[0].num_decisions == 1 and memory.stats()["episodes_committed"] == 0
+        assert memory.commit(0, final_signal=torch.tensor([4])).written == 2
+        assert memory.buffers[0].signals == []  # cleared with the episode
+
+    def test_discard_clears_the_signals(self):
+        memory = SuccessMemory(2, 1, 1)
+        self.record(memory, [0, 1, 2])
+        memory.discard(0)
+        assert memory.buffers[0].signals == []
+        memory.record_decision(torch.ones(2))  # the next episode may record without signals
+        assert memory.buffers[0].num_decisions == 1
+
+
+class TestOpen:
+    def test_reopens_from_the_directory_alone(self, tmp_path):
+        memory = SuccessMemory(3, 2, 2, capacity=5, directory=tmp_path)
+        seed_rows(memory, range(7))  # wraps: episodes 2..6 stay
+        before, stats = snapshot(memory), memory.stats()
+        del memory
+        opened = SuccessMemory.open(tmp_path)
+        assert (opened.key_dim, opened.horizon, opened.action_dim, opened.capacity) == (3, 2, 2, 5)
+        assert opened.chronological()["episode"].tolist() == [2, 3, 4, 5, 6]
+        assert_same_entries(snapshot(opened), before)
+        assert opened.stats() == stats
+        # the other arguments are overrides
+        again = SuccessMemory.open(str(tmp_path), num_envs=3, eta=0.5)
+        assert len(again.buffers) == 3 and again.eta == 0.5 and len(again) == 5
+
+    def test_errors(self, tmp_path):
+        with pytest.raises(FileNotFoundError, match="not a directory"):
+            SuccessMemory.open(tmp_path / "missing")
+        with pytest.raises(FileNotFoundError, match="no memory.json"):
+            SuccessMemory.open(tmp_path)
+        (tmp_path / "memory.json").write_text("{not json")
+        with pytest.raises(ValueError, match="not valid JSON"):
+            SuccessMemory.open(tmp_path)
+        (tmp_path / "memory.json").write_text(json.dumps({"key_dim": 3}))
+        with pytest.raises(ValueError, match="missing"):
+            SuccessMemory.open(tmp_path)
+        good = tmp_path / "good"
+        seed_rows(SuccessMemory(3, 2, 2, directory=good), [0])
+        with pytest.raises(ValueError, match="key_dim"):
+            SuccessMemory.open(good, key_dim=4)
+        with pytest.raises(TypeError, match="directory"):
+            SuccessMemory.open(good, directory=good)
+        meta = json.loads((good / "memory.json").read_text())
+        (good / "memory.json").write_text(json.dumps({**meta, "format_version": 99}))
+        with pytest.raises(ValueError, match="format_version"):
+            SuccessMemory.open(good)
+
+
+class TestMetadata:
+    def test_memory_json_holds_the_fifo_position(self, tmp_path):
+        memory = SuccessMemory(2, 1, 1, capacity=4, directory=tmp_path)
+        seed_rows(memory, range(6))
+        meta = json.loads((tmp_path / "memory.json").read_text())
+        # 6 rows through 4 slots: the oldest entry sits at row 6 % 4 = 2
+        assert (meta["format_version"], meta["rows"], meta["length"]) == (2, 6, 4)
+        assert "cursor" not in meta
+        assert memory.get(slice(0, 4))["episode"].tolist() == [4, 5, 2, 3]
+        assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
+
+    def test_inconsistent_metadata_is_refused(self, tmp_path):
+        seed_rows(SuccessMemory(2, 1, 1, capacity=4, directory=tmp_path), range(3))
+        meta = json.loads((tmp_path / "memory.json").read_text())
+        (tmp_path / "memory.json").write_text(json.dumps({**meta, "length": 2}))
+        with pytest.raises(ValueError, match="inconsistent"):
+            SuccessMemory.open(tmp_path)
+        (tmp_path / "memory.json").write_text(json.dumps({**meta, "length": 4, "rows": 4}))
+        with pytest.raises(ValueError, match="damaged"):
+            SuccessMemory.open(tmp_path)
+
+    def test_format_1_is_migrated(self, tmp_path):
+        # a format-1 directory: a TorchRL memmap storage that wrapped (7 rows through 4 slots,
+        # cursor 3) and a memory.json that recorded the cursor
+        from tensordict import TensorDict
+        from torchrl.data import LazyMemmapStorage, ReplayBuffer, RoundRobinWriter
+
+        storage_dir = tmp_path / "storage_0"
+        storage_dir.mkdir()
+        rb = ReplayBuffer(storage=LazyMemmapStorage(4, scratch_dir=storage_dir, existsok=True,
+                                                    auto_cleanup=False),
+                          writer=RoundRobinWriter(), batch_size=1)
+        for e in range(7):
+            rb.extend(TensorDict({
+                "key": unit(torch.tensor([[1.0, float(e)]])),
+                "actions": torch.full((1, 1, 1), float(e)),
+                "pad_mask": torch.zeros(1, 1, dtype=torch.bool),
+                "episode": torch.tensor([e]), "step": torch.tensor([0]),
+                "task": torch.tensor([-1]), "progress": torch.tensor([1.0]),
+                "score": torch.tensor([1.0]), "time": torch.tensor([0.0], dtype=torch.float64),
+            }, batch_size=[1]))
+        rb.storage.dumps(storage_dir)
+        counters = {"next_episode": 7, "committed": 7, "discarded": 0, "rejected": 0,
+                    "written": 7, "evicted": 3}
+        (tmp_path / "memory.json").write_text(json.dumps({
+            "format_version": 1, "key_dim": 2, "horizon": 1, "action_dim": 1, "capacity": 4,
+            "generation": 0, "max_size": 4, "length": 4, "cursor": 3, "counters": counters,
+            "tasks": {}}))
+        del rb
+        memory = SuccessMemory.open(tmp_path)
+        assert memory.chronological()["episode"].tolist() == [3, 4, 5, 6]
+        assert memory.stats()["entries_evicted"] == 3
+        # rewritten oldest first into a new generation, in format 2
+        assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["storage_1"]
+        assert json.loads((tmp_path / "memory.json").read_text())["format_version"] == 2
+        seed_rows(memory, [7])
+        assert SuccessMemory.open(tmp_path).chronological()["episode"].tolist() == [4, 5, 6, 7]
