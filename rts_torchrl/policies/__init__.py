@@ -1,17 +1,12 @@
-"""Frozen generative policies and adapters.
+"""Frozen generative policies and adapters, and the reference policy's training.
 
 The LeRobot adapters (the optional ``lerobot`` extra) are exported lazily: importing this
-package never imports LeRobot.
+package never imports LeRobot. The progress critic lives in :mod:`rts_torchrl.critic`.
 """
 
 from importlib import import_module
 
 from rts_torchrl.policies.base import GenerativePolicy, freeze, parameter_hash
-from rts_torchrl.policies.critic import (
-    CriticProgress,
-    PairwiseProgressCritic,
-    PairwiseProgressCriticConfig,
-)
 from rts_torchrl.policies.reference import ReferenceVLA, ReferenceVLAConfig
 from rts_torchrl.policies.torchrl_adapters import DiffusionActorAdapter, FlowMatchingPolicyAdapter
 
@@ -23,9 +18,6 @@ __all__ = [
     "DiffusionActorAdapter",
     "ReferenceVLA",
     "ReferenceVLAConfig",
-    "PairwiseProgressCritic",
-    "PairwiseProgressCriticConfig",
-    "CriticProgress",
     "LeRobotFlowAdapter",
     "LeRobotDiffusionAdapter",
     "import_lerobot",
@@ -37,6 +29,11 @@ _LAZY = {
     "LeRobotDiffusionAdapter": "rts_torchrl.policies.lerobot_adapters",
     "import_lerobot": "rts_torchrl.policies._lerobot_import",
     "torchvision_placeholder": "rts_torchrl.policies._lerobot_import",
+    # TODO(issue 9): remove once callers moved (tests/envs/test_transforms.py); the critic
+    # is in rts_torchrl.critic (a layer above policies, hence imported lazily here).
+    "CriticProgress": "rts_torchrl.critic",
+    "PairwiseProgressCritic": "rts_torchrl.critic",
+    "PairwiseProgressCriticConfig": "rts_torchrl.critic",
 }
 
 

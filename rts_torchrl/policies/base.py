@@ -37,6 +37,19 @@ class GenerativePolicy(nn.Module):
     action_dim: int
     num_steps: int
 
+    @property
+    def token_shape(self) -> tuple[int, int, int, int]:
+        """``(views, h, w, channels)`` of the ``"tokens"`` :meth:`encode` returns (per sample).
+
+        What a retrieval-key encoder needs to size a memory without running the policy
+        (``RetrievalKeyEncoder.key_dim(policy.token_shape)``). Subclasses whose token grid is
+        fixed by their configuration override it.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} does not declare its token shape; encode one observation and "
+            "read cond['tokens'].shape[1:], or give the memory's key_dim explicitly."
+        )
+
     def encode(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError
 

@@ -114,6 +114,8 @@ class ReferenceVLA(GenerativePolicy):
         >>> cond = policy.encode(td)
         >>> cond["tokens"].shape, policy.velocity(torch.zeros(2, 4, 2), torch.ones(2), cond).shape
         (torch.Size([2, 1, 2, 2, 32]), torch.Size([2, 4, 2]))
+        >>> policy.token_shape
+        (1, 2, 2, 32)
     """
 
     def __init__(self, config: ReferenceVLAConfig) -> None:
@@ -142,6 +144,13 @@ class ReferenceVLA(GenerativePolicy):
             self.register_buffer(f"{name}_std", torch.ones(size))
         betas = torch.linspace(1e-4, 0.02, config.num_train_timesteps)
         self.register_buffer("_alphas_cumprod", torch.cumprod(1.0 - betas, 0))
+
+    @property
+    def token_shape(self) -> tuple[int, int, int, int]:
+        """``(views, h, w, channels)`` of :meth:`encode`'s ``"tokens"``: one view per camera,
+        the encoder's ``image_size / 16`` grid, ``config.channels`` channels."""
+        gh, gw = self.config.token_grid
+        return len(self.config.cameras), gh, gw, self.config.channels
 
     # ------------------------------------------------------------ statistics
     def set_normalization(self, *, action_mean, action_std, state_mean, state_std) -> None:

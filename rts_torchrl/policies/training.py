@@ -1,13 +1,18 @@
-"""Behaviour cloning of the reference policy on a demonstration dataset (``rts train``)."""
+"""Behaviour cloning of the reference policy on a demonstration dataset (``rts train``).
+
+Periodic evaluation in the environment is injected (``train_reference_policy(cfg,
+evaluate=...)``): this module never imports the deployment code that runs episodes.
+"""
 
 from __future__ import annotations
 
 import copy
-import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -15,14 +20,30 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 from torchrl.envs.transforms import ActionChunkTransform
 
+from rts_torchrl._io import atomic_write_json
+from rts_torchrl.policies.base import freeze
 from rts_torchrl.policies.reference import ReferenceVLA, ReferenceVLAConfig
 
 __all__ = ["TrainConfig", "build_training_buffer", "train_reference_policy"]
 
+_EVAL_SHIFTS = ("none", "nominal", "default")
+
 
 @dataclass
 class TrainConfig:
-    """Settings of ``rts train`` (see ``configs/train.yaml``)."""
+    """``rts train``: settings of :func:`train_reference_policy`.
+
+    ``__post_init__`` raises a ``ValueError`` naming a bad field (``cameras`` also takes
+    ``"top,left_wrist"``).
+
+    Examples:
+        >>> TrainConfig(cameras="top,left_wrist").cameras
+        ['top', 'left_wrist']
+        >>> TrainConfig(eval_shift="fog")
+        Traceback (most recent call last):
+        ...
+        ValueError: TrainConfig.eval_shift must be one of ['none', 'nominal', 'default'], got 'fog'.
+    """
 
     data: str = "demos/transfer_cube"
     out: str = "checkpoints/transfer_cube_flow.pt"
@@ -47,6 +68,36 @@ class TrainConfig:
     eval_episodes: int = 10  #: episodes per periodic evaluation (seeds 10000.., not demo seeds)
     eval_shift: str = "none"  #: "none" or "default" (the task's default deployment shift)
     eval_execute: int = 10  #: chunk actions executed per decision during evaluation
+
+    def __post_init__(self) -> None:
+        owner = "TrainConfig"
+        for name in ("data", "out"):
+            if not str(getattr(self, name)):
+                raise ValueError(f"{owner}.{name} must name a path, got ''.")
+        if isinstance(self.cameras, str):
+            self.cameras = [c.strip() for c in self.cameras.split(",") if c.strip()]
+        self.cameras = list(self.cameras)
+        if not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"{owner}.cameras must name distinct cameras, got {self.cameras!r}.")
+        if self.kind not in ("flow", "diffusion"):
+            raise ValueError(f"{owner}.kind must be 'flow' or 'diffusion', got {self.kind!r}.")
+        minimum = {"chunk_size": 1, "num_steps": 1, "d_model": 1, "num_layers": 1, "channels": 1,
+                   "steps": 0, "batch_size": 1, "log_every": 1, "save_every": 1, "eval_every": 0,
+                   "eval_episodes": 1, "eval_execute": 1}
+        for name, low in minimum.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{owner}.{name} must be an integer >= {low}, got {value!r}.")
+        if not float(self.lr) > 0.0:
+            raise ValueError(f"{owner}.lr must be > 0, got {self.lr!r}.")
+        if float(self.weight_decay) < 0.0:
+            raise ValueError(f"{owner}.weight_decay must be >= 0, got {self.weight_decay!r}.")
+        if not float(self.max_minutes) > 0.0:
+            raise ValueError(f"{owner}.max_minutes must be > 0, got {self.max_minutes!r}.")
+        if self.max_episodes is not None and int(self.max_episodes) < 1:
+            raise ValueError(f"{owner}.max_episodes must be None or >= 1, got {self.max_episodes!r}.")
+        if str(self.eval_shift).strip().lower() not in _EVAL_SHIFTS:
+            raise ValueError(f"{owner}.eval_shift must be one of {list(_EVAL_SHIFTS)}, got {self.eval_shift!r}.")
 
 
 def build_training_buffer(dataset, cfg: TrainConfig) -> tuple[TensorDictReplayBuffer, dict]:
@@ -88,11 +139,48 @@ def build_training_buffer(dataset, cfg: TrainConfig) -> tuple[TensorDictReplayBu
     return buffer, stats
 
 
-def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
-    """Trains a :class:`ReferenceVLA` on ``cfg.data`` and saves it to ``cfg.out``."""
+def train_reference_policy(
+    cfg: TrainConfig,
+    *,
+    evaluate: Callable[..., dict[str, Any]] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Trains a :class:`ReferenceVLA` on ``cfg.data`` and saves it to ``cfg.out``.
+
+    Every ``cfg.eval_every`` steps (and after the last one) the policy is evaluated in the
+    environment by the injected ``evaluate`` callable, on a frozen deep copy (training goes
+    on bit for bit as without evaluation)::
+
+        evaluate(policy, *, task, action_mode, episodes, execute, shift) -> dict
+
+    with the dataset's task and action mode, ``cfg.eval_episodes``, ``cfg.eval_execute`` and
+    ``cfg.eval_shift`` resolved by :func:`~rts_torchrl.envs.resolve_shift` (``None`` or a
+    ``{name: magnitude}`` mapping). The numbers it returns (e.g. ``success_rate``,
+    ``mean_max_stage``) are logged under ``"evaluations"``, with ``step`` and ``minutes``.
+
+    Args:
+        cfg (TrainConfig): the settings.
+
+    Keyword Args:
+        evaluate (callable, optional): the evaluation; required when ``cfg.eval_every > 0``.
+        progress (bool, optional): show a tqdm bar. Defaults to ``True``.
+
+    Returns:
+        the summary written beside the checkpoint (``cfg.out`` with ``.json``).
+    """
     from tqdm import tqdm
 
     from rts_torchrl.envs.demos import DemoDataset
+    from rts_torchrl.envs.shifts import resolve_shift
+
+    if not isinstance(cfg, TrainConfig):
+        raise TypeError(f"train_reference_policy: expected a TrainConfig, got {type(cfg).__name__}.")
+    if cfg.eval_every and evaluate is None:
+        raise ValueError(
+            f"train_reference_policy: TrainConfig.eval_every={cfg.eval_every} needs an evaluate "
+            "callable (evaluate(policy, *, task, action_mode, episodes, execute, shift) -> dict); "
+            "pass evaluate=... or set eval_every=0."
+        )
 
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -100,7 +188,7 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
     missing = [c for c in cfg.cameras if c not in dataset.manifest["cameras"]]
     if missing:
         raise ValueError(
-            f"rts train: cameras {missing} are not in the dataset (it has {dataset.manifest['cameras']})."
+            f"train_reference_policy: TrainConfig.cameras {missing} are not in the dataset (it has {dataset.manifest['cameras']})."
         )
     buffer, stats = build_training_buffer(dataset, cfg)
     h, w = dataset.manifest["image_size"]
@@ -116,7 +204,7 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
         start_from = ReferenceVLA.load(cfg.init_from)
         if start_from.config != config:
             raise ValueError(
-                f"rts train: init_from={cfg.init_from} has configuration {start_from.config}, "
+                f"train_reference_policy: TrainConfig.init_from={cfg.init_from} has configuration {start_from.config}, "
                 f"which differs from the requested {config}."
             )
         policy.load_state_dict(start_from.state_dict())
@@ -127,25 +215,20 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
     )
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if cfg.eval_shift not in ("none", "default"):
-        raise ValueError(f"rts train: eval_shift must be 'none' or 'default', got {cfg.eval_shift!r}.")
+    task = dataset.manifest["task"]
+    eval_kwargs = {"task": task, "action_mode": dataset.manifest["action_mode"],
+                   "episodes": cfg.eval_episodes, "execute": cfg.eval_execute,
+                   "shift": resolve_shift(task, cfg.eval_shift) if cfg.eval_every else None}
     evals = []
 
-    def evaluate(step: int) -> None:
-        from rts_torchrl.deploy.evaluate import DEFAULT_SHIFTS, evaluate_policy
-
-        task = dataset.manifest["task"]
+    def run_evaluation(step: int) -> None:
         # a frozen copy: RtS freezes the policy it runs, the trained one must stay trainable
-        result = evaluate_policy(
-            copy.deepcopy(policy), task=task, action_mode=dataset.manifest["action_mode"],
-            episodes=cfg.eval_episodes, execute=cfg.eval_execute, progress=False,
-            shift=DEFAULT_SHIFTS[task] if cfg.eval_shift == "default" else None,
-        )
-        evals.append({"step": step, "success_rate": result["success_rate"],
-                      "mean_max_stage": result["mean_max_stage"],
-                      "minutes": (time.time() - start) / 60})
-        bar.write(f"step {step}: success {result['success_rate']:.2f} over {cfg.eval_episodes} "
-                  f"episodes (mean max stage {result['mean_max_stage']:.2f})")
+        result = evaluate(freeze(copy.deepcopy(policy)), **eval_kwargs)
+        numbers = {k: v for k, v in result.items() if isinstance(v, (bool, int, float, str))}
+        evals.append({**numbers, "step": step, "minutes": (time.time() - start) / 60})
+        if "success_rate" in result:
+            bar.write(f"step {step}: success {result['success_rate']:.2f} over {cfg.eval_episodes} "
+                      f"episodes (mean max stage {result.get('mean_max_stage', float('nan')):.2f})")
 
     log = []
     start = time.time()
@@ -170,15 +253,15 @@ def train_reference_policy(cfg: TrainConfig, *, progress: bool = True) -> dict:
         if step % cfg.save_every == 0 or elapsed > cfg.max_minutes:
             policy.save(out, extra={"train": asdict(cfg), "step": step, "minutes": elapsed, "log": log})
         if cfg.eval_every and done % cfg.eval_every == 0:
-            evaluate(done)
+            run_evaluation(done)
         if elapsed > cfg.max_minutes:
             break
     if cfg.eval_every and (not evals or evals[-1]["step"] != done):
-        evaluate(done)
+        run_evaluation(done)
     minutes = (time.time() - start) / 60
     policy.save(out, extra={"train": asdict(cfg), "step": done, "minutes": minutes, "log": log,
                             "evaluations": evals})
     summary = {"checkpoint": str(out), "steps": done, "minutes": minutes,
                "final_loss_ema": ema, "samples": len(buffer), "log": log, "evaluations": evals}
-    (out.with_suffix(".json")).write_text(json.dumps(summary, indent=2))
+    atomic_write_json(out.with_suffix(".json"), summary)
     return summary

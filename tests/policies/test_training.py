@@ -14,7 +14,7 @@ from rts_torchrl.policies.training import TrainConfig, build_training_buffer, tr
 
 
 class Wiggle:
-    def reset(self, td):
+    def reset(self, td, *, seed=None):
         self.pose, self.t = td["observation", "state"].clone(), 0
 
     def __call__(self, td):
@@ -134,11 +134,23 @@ def test_policy_parameters_unchanged_by_rts_decisions():
 
 
 def test_periodic_evaluation_runs_the_policy_in_the_env_and_keeps_training(tiny_dataset, tmp_path):
+    from rts_torchrl.deploy.evaluate import evaluate_policy
+
+    calls = []
+
+    def evaluate(policy, *, task, action_mode, episodes, execute, shift):
+        calls.append((task, action_mode, episodes, execute, shift, policy.training,
+                      any(p.requires_grad for p in policy.parameters())))
+        return evaluate_policy(policy, task=task, action_mode=action_mode, episodes=episodes,
+                               execute=execute, shift=shift, progress=False)
+
     cfg = tiny_config(tiny_dataset, tmp_path / "p.pt", steps=4, eval_every=2, eval_episodes=1,
-                      eval_execute=4)
-    summary = train_reference_policy(cfg, progress=False)
+                      eval_execute=4, eval_shift="default")
+    summary = train_reference_policy(cfg, evaluate=evaluate, progress=False)
     assert [e["step"] for e in summary["evaluations"]] == [2, 4]
     assert all(0.0 <= e["success_rate"] <= 1.0 for e in summary["evaluations"])
+    # the task's default shift, resolved by the registry; a frozen copy is evaluated
+    assert calls == [("transfer_cube", "joint", 1, 4, {"layout": 0.3}, False, False)] * 2
     # the evaluation runs a frozen copy: training goes on exactly as without evaluation
     plain = train_reference_policy(tiny_config(tiny_dataset, tmp_path / "q.pt", steps=4),
                                    progress=False)
@@ -148,3 +160,26 @@ def test_periodic_evaluation_runs_the_policy_in_the_env_and_keeps_training(tiny_
     with pytest.raises(ValueError, match="eval_shift"):
         train_reference_policy(tiny_config(tiny_dataset, tmp_path / "q.pt", steps=1,
                                            eval_shift="fog"), progress=False)
+    with pytest.raises(ValueError, match="needs an evaluate callable"):
+        train_reference_policy(tiny_config(tiny_dataset, tmp_path / "q.pt", steps=1, eval_every=1),
+                               progress=False)
+
+
+def test_train_config_names_the_bad_field():
+    for field, value in (("steps", -1), ("batch_size", 0), ("kind", "gan"), ("lr", 0.0),
+                         ("cameras", []), ("eval_every", -2), ("max_episodes", 0)):
+        with pytest.raises(ValueError, match=f"TrainConfig.{field}"):
+            TrainConfig(**{field: value})
+
+
+def test_token_shape_sizes_the_retrieval_key():
+    from rts_torchrl.modules import RetrievalKeyEncoder
+
+    policy = ReferenceVLA(ReferenceVLAConfig(cameras=("top", "left_wrist"), image_size=(96, 128),
+                                             chunk_size=4, d_model=32, num_heads=2, channels=8))
+    assert policy.token_shape == (2, 6, 8, 8)
+    td = TensorDict({("observation", "image", "top"): torch.zeros(1, 3, 96, 128, dtype=torch.uint8),
+                     ("observation", "image", "left_wrist"): torch.zeros(1, 3, 96, 128, dtype=torch.uint8),
+                     ("observation", "state"): torch.zeros(1, 14)}, batch_size=[1])
+    assert tuple(policy.encode(td)["tokens"].shape[1:]) == policy.token_shape
+    assert RetrievalKeyEncoder.key_dim(policy.token_shape) == 2 * 3 * 4 * 8

@@ -6,20 +6,20 @@ from pathlib import Path
 import pytest
 import torch
 
-from rts_torchrl.memory import SuccessMemory, calibrate_episode
-from rts_torchrl.policies import (
+from rts_torchrl.critic import (
     CriticProgress,
     PairwiseProgressCritic,
     PairwiseProgressCriticConfig,
 )
-from rts_torchrl.policies.critic_eval import discriminator_metrics, precision_recall_curve
-from rts_torchrl.policies.critic_training import (
-    CriticTrainConfig,
+from rts_torchrl.critic.evaluation import discriminator_metrics, precision_recall_curve
+from rts_torchrl.critic.training import (
     DemoFrames,
+    TrainCriticConfig,
     critic_loss,
     sample_pairs,
     train_progress_critic,
 )
+from rts_torchrl.memory import SuccessMemory, calibrate_episode
 
 SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "transfer_cube_critic.pt"
 
@@ -74,7 +74,7 @@ def test_bad_inputs_fail_clearly():
 # ------------------------------------------------------------------ pair sampling
 def test_sampled_labels_follow_the_equation():
     demos = moving_square_demos(episodes=3, length=24)
-    cfg = CriticTrainConfig(near_gap=5, far_fraction=0.3, end_fraction=0.2, static_fraction=0.1)
+    cfg = TrainCriticConfig(near_gap=5, far_fraction=0.3, end_fraction=0.2, static_fraction=0.1)
     pairs = sample_pairs(demos, 2000, cfg, torch.Generator().manual_seed(0))
     episode = torch.div(pairs["first"], 24, rounding_mode="floor")
     assert torch.equal(episode, torch.div(pairs["second"], 24, rounding_mode="floor"))
@@ -94,13 +94,13 @@ def test_sampled_labels_follow_the_equation():
 
 
 def test_failure_episodes_are_labelled_from_their_progress():
-    from rts_torchrl.policies.critic_data import failure_progress, progress_pair_labels
+    from rts_torchrl.critic.data import failure_progress, progress_pair_labels
 
     ok = moving_square_demos(episodes=2, length=24)
     stalled = failure_progress({"mode": "miss"}, 30, t_ref=23, t_close=10)  # stops rising at 10
     bad = DemoFrames({"top": torch.zeros(30, 3, 32, 32, dtype=torch.uint8)}, [30], [False], stalled)
     demos = DemoFrames.concat([ok, bad])
-    cfg = CriticTrainConfig(near_gap=6, failure_fraction=0.4, static_fraction=0.0)
+    cfg = TrainCriticConfig(near_gap=6, failure_fraction=0.4, static_fraction=0.0)
     pairs = sample_pairs(demos, 2000, cfg, torch.Generator().manual_seed(0))
     fail = pairs["failure"]
     assert 0.3 < fail.float().mean() < 0.5 and (pairs["first"][fail] >= 48).all()
@@ -117,7 +117,7 @@ def test_training_reduces_the_loss_in_a_few_steps():
     torch.manual_seed(0)
     demos = moving_square_demos()
     critic = PairwiseProgressCritic(tiny_config())
-    cfg = CriticTrainConfig(near_gap=8)
+    cfg = TrainCriticConfig(near_gap=8)
     pairs = sample_pairs(demos, 64, cfg, torch.Generator().manual_seed(1))
     opt = torch.optim.Adam(critic.parameters(), lr=3e-3)
     with torch.no_grad():
@@ -215,7 +215,7 @@ class Fixed(PairwiseProgressCritic):
         return (100.0 * (b - a) / (1 - torch.minimum(a, b)).clamp_min(1e-6)).clamp(-100, 100)
 
     def encode(self, frames):
-        views = self._views(frames)
+        views = self.views(frames)
         return views["top"].mean((1, 2, 3)).unsqueeze(-1)
 
 
@@ -253,7 +253,7 @@ def test_train_progress_critic_end_to_end(tmp_path):
     from rts_torchrl.envs import AlohaBimanualEnv, record_demos
 
     class Wiggle:
-        def reset(self, td):
+        def reset(self, td, *, seed=None):
             self.pose, self.t = td["observation", "state"].clone(), 0
 
         def __call__(self, td):
@@ -305,9 +305,9 @@ def test_shipped_critic_on_real_scripted_episodes():
     The scripted episodes run physics only (one servoed control step at a time, as the demos
     were recorded); their actions are then replayed ten at a time with the cameras on, so
     frames come at decision steps like a deployment's."""
+    from rts_torchrl.critic.data import ScriptedFailureTransferCube
     from rts_torchrl.envs import AlohaBimanualEnv
     from rts_torchrl.envs.scripted import ScriptedTransferCube, run_episode
-    from rts_torchrl.policies.critic_data import failure_demonstrator
 
     est = CriticProgress.from_checkpoint(SHIPPED)
     physics = AlohaBimanualEnv("transfer_cube", action_mode="ee", cameras=())
@@ -329,11 +329,22 @@ def test_shipped_critic_on_real_scripted_episodes():
                 break
         return frames, bool(td["success"])
 
+    class OnSeed:
+        """run_episode resets without the seed: pass the episode's seed to the demonstrator."""
+
+        def __init__(self, demo, seed):
+            self.demo, self.seed = demo, seed
+
+        def reset(self, td, *, seed=None):
+            self.demo.reset(td, seed=self.seed)
+
+        def __call__(self, td):
+            return self.demo(td)
+
     success, ok = frames_of(ScriptedTransferCube(), 60)
-    missing = failure_demonstrator()
-    missing.begin(60)
+    missing = ScriptedFailureTransferCube()
+    missed, failed_ok = frames_of(OnSeed(missing, 60), 60)
     assert missing.fault["mode"] == "miss"
-    missed, failed_ok = frames_of(missing, 60)
     assert ok and not failed_ok
     memory = SuccessMemory(key_dim=2, horizon=1, action_dim=1, estimator=est)
     for frames, accepted in ((success, True), (success[::-1], False), (missed, False)):
@@ -358,16 +369,15 @@ def test_metrics_by_hand():
     assert curve["recall"].tolist() == pytest.approx([1 / 3, 2 / 3, 2 / 3, 1.0])
 
 
-def test_discriminator_on_a_recording_and_the_cli(tmp_path, monkeypatch, capsys):
-    import argparse
+def test_discriminator_on_a_recording_and_the_cli(tmp_path, monkeypatch):
     import json
 
-    from rts_torchrl.policies.critic_eval import (
+    from rts_torchrl.critic import EvalCriticConfig, run_eval_critic
+    from rts_torchrl.critic.evaluation import (
         ROLLOUTS_FORMAT,
         discriminator_scores,
         load_rollouts,
     )
-    from rts_torchrl.policies.critic_training import add_critic_parser
 
     levels = [[0, 128, 255], [0, 64, 64, 0], [0, 255]]  # rises to the end / stalls / one jump
     frames = torch.cat([torch.tensor(v, dtype=torch.uint8) for v in levels])
@@ -389,11 +399,62 @@ def test_discriminator_on_a_recording_and_the_cli(tmp_path, monkeypatch, capsys)
     PairwiseProgressCritic(tiny_config()).save(ckpt)
     monkeypatch.setattr(CriticProgress, "from_checkpoint",
                         classmethod(lambda cls, path, **kw: cls(Fixed(tiny_config()))))
-    parser = argparse.ArgumentParser(prog="rts")
-    add_critic_parser(parser.add_subparsers(dest="command"))
     out = tmp_path / "eval.json"
-    args = parser.parse_args(["eval-critic", "--critic", str(ckpt), "--rollouts", str(tmp_path),
-                              "--out", str(out)])
-    assert args.func(args) == 0
-    assert "precision 0.500, recall 1.000" in capsys.readouterr().out
+    result = run_eval_critic(EvalCriticConfig(critic=str(ckpt), rollouts=str(tmp_path), out=str(out)))
+    assert result["metrics"]["precision"] == pytest.approx(0.5)
+    assert result["metrics"]["recall"] == pytest.approx(1.0)
     assert json.loads(out.read_text())["metrics"]["fp"] == 1
+    with pytest.raises(ValueError, match="holds no recording; pass policy=CHECKPOINT"):
+        run_eval_critic(EvalCriticConfig(critic=str(ckpt), rollouts=str(tmp_path / "none")))
+
+
+def test_command_configs_name_the_bad_field():
+    from rts_torchrl.critic import CriticFailuresConfig, EvalCriticConfig, TrainCriticConfig
+
+    for make, match in ((lambda: TrainCriticConfig(batch_size=0), "TrainCriticConfig.batch_size"),
+                        (lambda: TrainCriticConfig(far_fraction=2.0), "TrainCriticConfig.far_fraction"),
+                        (lambda: TrainCriticConfig(downsample="1,x"), "TrainCriticConfig.downsample"),
+                        (lambda: TrainCriticConfig(lr=0.0), "TrainCriticConfig.lr"),
+                        (lambda: EvalCriticConfig(), "EvalCriticConfig.rollouts"),
+                        (lambda: EvalCriticConfig(rollouts="r", interval=0), "EvalCriticConfig.interval"),
+                        (lambda: EvalCriticConfig(rollouts="r", shift="fog"), "EvalCriticConfig.shift"),
+                        (lambda: CriticFailuresConfig(), "CriticFailuresConfig.out"),
+                        (lambda: CriticFailuresConfig(out="d", episodes=0), "CriticFailuresConfig.episodes")):
+        with pytest.raises(ValueError, match=match):
+            make()
+    assert TrainCriticConfig(downsample="1,2,2").downsample == [1, 2, 2]
+
+
+def test_critic_progress_declares_its_signal_and_cameras():
+    est = CriticProgress(PairwiseProgressCritic(tiny_config(cameras=("top", "left_wrist"))))
+    assert est.signal_key == ("observation", "image")
+    assert est.cameras == ("top", "left_wrist")
+    renamed = CriticProgress(est.critic, signal_key=("obs", "pixels"))
+    assert renamed.signal_key == ("obs", "pixels") and CriticProgress.signal_key == ("observation", "image")
+
+
+def test_failure_demonstrator_picks_its_fault_from_the_reset_seed():
+    from rts_torchrl.critic.data import ScriptedFailureTransferCube, failure_plan
+    from rts_torchrl.envs import AlohaBimanualEnv, Demonstrator
+    from rts_torchrl.envs.scripted import ScriptedTransferCube
+
+    env = AlohaBimanualEnv("transfer_cube", action_mode="ee", cameras=())
+    env.set_seed(1)
+    td = env.reset()
+    demo = ScriptedFailureTransferCube()
+    assert isinstance(demo, Demonstrator)
+    with pytest.raises(ValueError, match="seed"):
+        demo.reset(td)
+    demo.reset(td, seed=1)
+    assert demo.fault == failure_plan(1) and demo.fault["mode"] == "drop"
+    plain = ScriptedTransferCube(gain=0.0, rot_gain=0.0)
+    plain.reset(td)
+    faulty = ScriptedFailureTransferCube(gain=0.0, rot_gain=0.0)
+    faulty.reset(td, seed=1)
+    t = demo.fault["t_drop"]
+    planned = ScriptedTransferCube.actions(td["observation", "env_state"])
+    # same plan up to the drop, then the right gripper opens
+    for k in range(t):
+        assert torch.equal(faulty(None), planned[k])
+    rest = torch.stack([faulty(None) for _ in range(t, 400)])
+    assert bool((rest[8:, 13] == 1.0).all()) and not torch.equal(rest[:, 13], planned[t:, 13])

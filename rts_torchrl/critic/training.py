@@ -13,11 +13,11 @@ two consecutive frames have the same robot state), so there is no static segment
 relabel.
 
 Optionally (``failures=DIR``), scripted failure episodes
-(:func:`~rts_torchrl.policies.critic_data.record_failure_demos`: a missed grasp or a
+(:func:`~rts_torchrl.critic.data.record_failure_demos`: a missed grasp or a
 dropped cube) join the batches with probability ``failure_fraction``; their frames carry
-the progress of :func:`~rts_torchrl.policies.critic_data.failure_progress` (it stops rising
+the progress of :func:`~rts_torchrl.critic.data.failure_progress` (it stops rising
 once the episode has left the successful path) and their pairs the labels of
-:func:`~rts_torchrl.policies.critic_data.progress_pair_labels`. Without them, a critic
+:func:`~rts_torchrl.critic.data.progress_pair_labels`. Without them, a critic
 trained on successes only follows the arms and accepts empty-handed handovers
 (``docs/critic.md``).
 
@@ -29,8 +29,6 @@ steps each), or, with probability ``far_fraction``, uniform over the whole episo
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -41,26 +39,37 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from rts_torchrl._io import atomic_write_json
+from rts_torchrl.critic.data import T_CLOSE, T_REF, failure_progress, progress_pair_labels
+from rts_torchrl.critic.model import PairwiseProgressCritic, PairwiseProgressCriticConfig
+from rts_torchrl.critic.progress import CriticProgress
 from rts_torchrl.functional import vlac_pair_labels
-from rts_torchrl.policies.critic import (
-    CriticProgress,
-    PairwiseProgressCritic,
-    PairwiseProgressCriticConfig,
-)
-from rts_torchrl.policies.critic_data import failure_progress, progress_pair_labels
 
 __all__ = [
-    "CriticTrainConfig",
+    "TrainCriticConfig",
     "DemoFrames",
     "sample_pairs",
+    "critic_loss",
+    "demo_calibration",
     "train_progress_critic",
-    "add_critic_parser",
 ]
 
 
 @dataclass
-class CriticTrainConfig:
-    """Settings of :func:`train_progress_critic` (``rts train-critic``)."""
+class TrainCriticConfig:
+    """``rts train-critic``: settings of :func:`train_progress_critic`.
+
+    ``__post_init__`` raises a ``ValueError`` naming a bad field; ``failures`` and
+    ``cameras`` also take comma-separated strings.
+
+    Examples:
+        >>> TrainCriticConfig(cameras="top,left_wrist", failures="a,b").failures
+        ['a', 'b']
+        >>> TrainCriticConfig(steps=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: TrainCriticConfig.steps must be >= 1, got 0.
+    """
 
     data: str = "demos/transfer_cube_ee"
     #: optional datasets of scripted failures (record_failure_demos), a list or "DIR,DIR"
@@ -92,17 +101,28 @@ class CriticTrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "near_gap", "log_every", "save_every", "eval_every"):
+        for name in ("data", "out"):
+            if not str(getattr(self, name)):
+                raise ValueError(f"TrainCriticConfig.{name} must name a path, got ''.")
+        for name in ("steps", "batch_size", "near_gap", "log_every", "save_every", "eval_every",
+                     "channels", "feature_dim", "hidden_dim"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"CriticTrainConfig.{name} must be >= 1, got {getattr(self, name)!r}.")
+                raise ValueError(f"TrainCriticConfig.{name} must be >= 1, got {getattr(self, name)!r}.")
         for name in ("far_fraction", "end_fraction", "static_fraction", "reverse_fraction",
                      "failure_fraction"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
-                raise ValueError(f"CriticTrainConfig.{name} must be in [0, 1], got {getattr(self, name)!r}.")
+                raise ValueError(f"TrainCriticConfig.{name} must be in [0, 1], got {getattr(self, name)!r}.")
         if self.end_fraction + self.static_fraction > 1.0:
-            raise ValueError("CriticTrainConfig: end_fraction + static_fraction must be <= 1.")
+            raise ValueError("TrainCriticConfig: end_fraction + static_fraction must be <= 1.")
         if self.val_episodes < 0 or self.val_failures < 0 or self.shift_pixels < 0:
-            raise ValueError("CriticTrainConfig: val_episodes, val_failures and shift_pixels must be >= 0.")
+            raise ValueError("TrainCriticConfig: val_episodes, val_failures and shift_pixels must be >= 0.")
+        if not float(self.lr) > 0.0 or float(self.weight_decay) < 0.0:
+            raise ValueError(
+                f"TrainCriticConfig.lr must be > 0 and weight_decay >= 0, got lr={self.lr!r}, "
+                f"weight_decay={self.weight_decay!r}."
+            )
+        if self.max_episodes is not None and int(self.max_episodes) < 1:
+            raise ValueError(f"TrainCriticConfig.max_episodes must be None or >= 1, got {self.max_episodes!r}.")
         if self.failures is None:
             self.failures = []
         if isinstance(self.failures, str):
@@ -111,7 +131,16 @@ class CriticTrainConfig:
         if isinstance(self.cameras, str):
             self.cameras = [c for c in self.cameras.split(",") if c]
         self.cameras = list(self.cameras)
-        self.downsample = [int(d) for d in self.downsample]
+        if not self.cameras:
+            raise ValueError("TrainCriticConfig.cameras must name at least one camera, got [].")
+        if isinstance(self.downsample, str):
+            self.downsample = [d for d in self.downsample.split(",") if d.strip()]
+        try:
+            self.downsample = [int(d) for d in self.downsample]
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"TrainCriticConfig.downsample must be integers (one per camera), got {self.downsample!r}."
+            ) from None
 
 
 class DemoFrames:
@@ -158,7 +187,7 @@ class DemoFrames:
             elif str(info["seed"]) in plans:
                 progress.append(failure_progress(
                     plans[str(info["seed"])], info["length"],
-                    t_ref=dataset.manifest.get("t_ref", 220), t_close=dataset.manifest.get("t_close", 135)))
+                    t_ref=dataset.manifest.get("t_ref", T_REF), t_close=dataset.manifest.get("t_close", T_CLOSE)))
             else:
                 raise ValueError(
                     f"DemoFrames: episode with seed {info['seed']} of {dataset.path} failed and has no "
@@ -192,7 +221,7 @@ class DemoFrames:
 
 
 def sample_pairs(
-    demos: DemoFrames, batch: int, cfg: CriticTrainConfig, generator: torch.Generator
+    demos: DemoFrames, batch: int, cfg: TrainCriticConfig, generator: torch.Generator
 ) -> dict[str, Tensor]:
     """Draws ``batch`` labelled pairs: global frame indices ``first`` / ``second``, ``label``
     (``[-100, 100]``), ``static`` (a frame against itself, augmented independently) and
@@ -284,9 +313,9 @@ def demo_calibration(critic: PairwiseProgressCritic, demos: DemoFrames, every: i
             "failures": len(success) - sum(success)}
 
 
-def train_progress_critic(cfg: CriticTrainConfig | None = None, *, progress: bool = True,
+def train_progress_critic(cfg: TrainCriticConfig | None = None, *, progress: bool = True,
                           **overrides) -> dict[str, Any]:
-    """Trains a :class:`~rts_torchrl.policies.critic.PairwiseProgressCritic` on ``cfg.data``.
+    """Trains a :class:`~rts_torchrl.critic.PairwiseProgressCritic` on ``cfg.data``.
 
     Episodes ``0 .. E - val_episodes - 1`` train, the last ``val_episodes`` validate (loss on
     a fixed set of pairs, and the completion score of each whole held-out episode); the same
@@ -296,7 +325,7 @@ def train_progress_critic(cfg: CriticTrainConfig | None = None, *, progress: boo
     checkpoint (and a ``.json`` summary beside it) is written to ``cfg.out``.
 
     Args:
-        cfg (CriticTrainConfig, optional): settings; keyword ``overrides`` replace fields.
+        cfg (TrainCriticConfig, optional): settings; keyword ``overrides`` replace fields.
 
     Keyword Args:
         progress (bool, optional): show a tqdm bar. Defaults to ``True``.
@@ -308,7 +337,7 @@ def train_progress_critic(cfg: CriticTrainConfig | None = None, *, progress: boo
 
     from rts_torchrl.envs.demos import DemoDataset
 
-    cfg = CriticTrainConfig(**{**(asdict(cfg) if cfg is not None else {}), **overrides})
+    cfg = TrainCriticConfig(**{**(asdict(cfg) if cfg is not None else {}), **overrides})
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     dataset = DemoDataset(cfg.data)
@@ -411,133 +440,5 @@ def train_progress_critic(cfg: CriticTrainConfig | None = None, *, progress: boo
                "final_val_loss": final_val, "train_frames": int(train.lengths.sum()),
                "train_failure_episodes": len(fail_train_seeds), "val_demo_calibration": calibration}
     critic.save(out, extra={**extra(done, minutes), "summary": summary})
-    out.with_suffix(".json").write_text(json.dumps({**summary, "config": asdict(cfg), "log": log}, indent=2))
+    atomic_write_json(out.with_suffix(".json"), {**summary, "config": asdict(cfg), "log": log})
     return summary
-
-
-# ----------------------------------------------------------------------------- CLI
-def _train_critic(args: argparse.Namespace) -> int:
-    """``rts train-critic``: trains the pairwise progress critic on a demo dataset."""
-    fields = {
-        "data": args.data, "failures": args.failures, "failure_fraction": args.failure_fraction,
-        "out": args.out, "steps": args.steps, "max_minutes": args.max_minutes,
-        "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
-        "cameras": [c for c in args.cameras.split(",") if c],
-        "downsample": [int(d) for d in args.downsample.split(",") if d],
-    }
-    try:
-        cfg = CriticTrainConfig(**fields)
-        summary = train_progress_critic(cfg)
-    except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"rts train-critic: {err}") from None
-    cal = summary["val_demo_calibration"]
-    held_out = (f"held-out demos accepted {cal['accepted']}/{cal['episodes']}, held-out scripted "
-                f"failures accepted {cal['failures_accepted']}/{cal['failures']}" if cal else "no held-out episodes")
-    print(f"trained {summary['steps']} steps in {summary['minutes']:.1f} min; loss (EMA) "
-          f"{summary['final_loss_ema']:.4f}, validation {summary['final_val_loss']:.4f}; {held_out}; "
-          f"checkpoint {summary['checkpoint']}")
-    return 0
-
-
-def _eval_critic(args: argparse.Namespace) -> int:
-    """``rts eval-critic``: the critic as a success discriminator on recorded rollouts."""
-    from rts_torchrl.envs.shifts import shift_arguments
-    from rts_torchrl.policies.critic_eval import (
-        discriminator_metrics,
-        discriminator_scores,
-        load_rollouts,
-        record_rollouts,
-    )
-
-    rollouts = Path(args.rollouts)
-    if not (rollouts / "rollouts.pt").exists() and not rollouts.is_file():
-        if args.policy is None:
-            raise SystemExit(
-                f"rts eval-critic: {rollouts} holds no recording; pass --policy CHECKPOINT to record "
-                "held-out rollouts of the frozen policy there first."
-            )
-        critic = PairwiseProgressCritic.load(args.critic)
-        record_rollouts(args.policy, rollouts, seeds=range(args.seed, args.seed + args.episodes),
-                        cameras=critic.config.cameras, shift=shift_arguments(args.shift))
-    try:
-        estimator = CriticProgress.from_checkpoint(args.critic)
-        record = load_rollouts(rollouts)
-    except ValueError as err:
-        raise SystemExit(f"rts eval-critic: {err}") from None
-    res = discriminator_scores(record, estimator, interval=args.interval, eta=args.eta)
-    metrics = discriminator_metrics(res["accepted"], res["success"])
-    print(f"{len(res['success'])} episodes ({int(res['success'].sum())} successes), interval "
-          f"{args.interval}, eta {args.eta}: accuracy {metrics['accuracy']:.3f}, precision "
-          f"{metrics['precision']:.3f}, recall {metrics['recall']:.3f}, F1 {metrics['f1']:.3f}")
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(
-            {"metrics": metrics, "score": res["score"].tolist(), "success": res["success"].tolist(),
-             "interval": args.interval, "eta": args.eta, "critic": args.critic,
-             "rollouts": str(rollouts)}, indent=2))
-    return 0
-
-
-def _critic_failures(args: argparse.Namespace) -> int:
-    """``rts critic-failures``: records scripted failure episodes for the critic's training."""
-    from rts_torchrl.policies.critic_data import record_failure_demos
-
-    try:
-        manifest = record_failure_demos(args.out, args.episodes, seed=args.seed,
-                                        max_steps=args.max_steps, wander=args.wander,
-                                        overwrite=args.overwrite)
-    except FileExistsError as err:
-        raise SystemExit(str(err)) from None
-    failed = manifest["num_episodes"] - manifest["successes"]
-    print(f"stored {manifest['num_episodes']} scripted-failure episodes ({failed} failed, "
-          f"{manifest['num_steps']} steps) in {args.out}")
-    return 0
-
-
-def add_critic_parser(subparsers) -> None:
-    """Adds ``train-critic``, ``eval-critic`` and ``critic-failures`` to ``rts``'s subparsers.
-
-    Examples:
-        >>> import argparse
-        >>> parser = argparse.ArgumentParser(prog="rts")
-        >>> add_critic_parser(parser.add_subparsers(dest="command"))
-        >>> args = parser.parse_args(["train-critic", "--data", "demos/x", "--steps", "10"])
-        >>> args.func.__name__, args.steps, args.cameras
-        ('_train_critic', 10, 'top,left_wrist,right_wrist')
-    """
-    defaults = CriticTrainConfig()
-    train = subparsers.add_parser("train-critic", help="train the pairwise progress critic on demos")
-    train.add_argument("--data", default=defaults.data, help="demo dataset directory")
-    train.add_argument("--failures", default="",
-                       help="comma-separated datasets of scripted failures (record_failure_demos)")
-    train.add_argument("--failure-fraction", type=float, default=defaults.failure_fraction)
-    train.add_argument("--out", default=defaults.out, help="checkpoint path")
-    train.add_argument("--cameras", default=",".join(defaults.cameras), help="comma-separated")
-    train.add_argument("--downsample", default=",".join(map(str, defaults.downsample)),
-                       help="per-camera pooling factors, e.g. 1,2,2")
-    train.add_argument("--steps", type=int, default=defaults.steps)
-    train.add_argument("--max-minutes", type=float, default=defaults.max_minutes)
-    train.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    train.add_argument("--lr", type=float, default=defaults.lr)
-    train.add_argument("--seed", type=int, default=defaults.seed)
-    train.set_defaults(func=_train_critic)
-    ev = subparsers.add_parser("eval-critic", help="the progress critic as a success discriminator")
-    ev.add_argument("--critic", default=defaults.out, help="critic checkpoint")
-    ev.add_argument("--rollouts", required=True, help="recording directory (outputs/critic_rollouts/...)")
-    ev.add_argument("--policy", default=None, help="frozen policy checkpoint, to record missing rollouts")
-    ev.add_argument("--seed", type=int, default=20_000, help="first seed when recording")
-    ev.add_argument("--episodes", type=int, default=50, help="episodes when recording")
-    ev.add_argument("--shift", action="append", default=None, help="NAME=MAGNITUDE when recording")
-    ev.add_argument("--interval", type=int, default=1, help="Delta, decisions between evaluations")
-    ev.add_argument("--eta", type=float, default=0.95)
-    ev.add_argument("--out", default=None, help="write scores and metrics as JSON")
-    ev.set_defaults(func=_eval_critic)
-    fail = subparsers.add_parser("critic-failures",
-                                 help="record scripted failure episodes (critic training data)")
-    fail.add_argument("--out", required=True, help="dataset directory")
-    fail.add_argument("--episodes", type=int, default=40)
-    fail.add_argument("--seed", type=int, default=1000)
-    fail.add_argument("--max-steps", type=int, default=330)
-    fail.add_argument("--wander", action="store_true", help="random arm excursions after the fault")
-    fail.add_argument("--overwrite", action="store_true")
-    fail.set_defaults(func=_critic_failures)

@@ -7,7 +7,8 @@ the handover motions empty-handed, which such a critic scores as a success (meas
 ``docs/critic.md``). These failure episodes give the critic the counter-examples: the
 scripted transfer-cube demonstrator (:class:`~rts_torchrl.envs.scripted.ScriptedTransferCube`)
 with one deliberate fault per episode, chosen from the episode's seed
-(:func:`failure_demonstrator`, recorded by :func:`record_failure_demos`):
+(:class:`ScriptedFailureTransferCube`, a :class:`~rts_torchrl.envs.Demonstrator` reset with
+``reset(td, seed=seed)``; recorded by :func:`record_failure_demos`):
 
 * ``"miss"``: the plan is made for a cube displaced by 3-6 cm, so the right gripper closes
   on air and the arms then hand over nothing;
@@ -34,13 +35,19 @@ from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torch import Tensor
+
+from rts_torchrl.envs.scripted import ScriptedTransferCube
 
 __all__ = [
     "FAILURE_MODES",
+    "T_CLOSE",
+    "T_REF",
     "failure_plan",
     "failure_progress",
     "progress_pair_labels",
+    "ScriptedFailureTransferCube",
     "failure_demonstrator",
     "record_failure_demos",
 ]
@@ -139,48 +146,51 @@ def progress_pair_labels(p_first: Tensor, p_second: Tensor) -> Tensor:
     return (100.0 * (p_second - p_first) / room).clamp(-100.0, 100.0)
 
 
-def _make_failure_class():
-    from rts_torchrl.envs.scripted import ScriptedTransferCube
+class ScriptedFailureTransferCube(ScriptedTransferCube):
+    """The scripted transfer-cube demonstrator with the fault :func:`failure_plan` picks from
+    the episode's seed.
 
-    class ScriptedFailureTransferCube(ScriptedTransferCube):
-        """The scripted transfer-cube demonstrator with the fault :func:`failure_plan` picks.
+    A :class:`~rts_torchrl.envs.Demonstrator`: ``reset(td, seed=seed)`` (the seed given to
+    ``env.set_seed`` before the reset; ``record_demos`` passes it) plans the faulty episode.
 
-        Call ``begin(seed)`` before each episode's ``reset`` (``record_demos`` does).
-        """
+    Args:
+        *args, **kwargs: those of :class:`~rts_torchrl.envs.scripted.ScriptedTransferCube`.
 
-        def __init__(self, *args, **kwargs) -> None:
-            super().__init__(*args, **kwargs)
-            self.fault = failure_plan(0)
-            self.wander = False
+    Keyword Args:
+        wander (bool, optional): add the random excursions of :func:`failure_plan` after the
+            fault. Defaults to ``False``.
+    """
 
-        def begin(self, seed: int) -> None:
-            self.fault = failure_plan(seed, wander=self.wander)
+    def __init__(self, *args, wander: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.wander = bool(wander)
+        self.fault: dict[str, Any] | None = None
 
-        def reset(self, td) -> None:
-            env_state = td.get(("observation", "env_state")).detach().cpu().double().numpy().copy()
-            believed = env_state.copy()
-            believed[:2] += np.asarray(self.fault["offset"])
-            self.waypoints = self.plan(believed)
-            actions = self.actions(believed, self.horizon)
-            if self.fault["mode"] == "drop":
-                t = int(self.fault["t_drop"])
-                ramp = torch.linspace(0.0, 1.0, 8)
-                actions[t : t + 8, 13] = ramp[: max(0, min(8, len(actions) - t))]
-                actions[t + 8 :, 13] = 1.0
-            if self.fault.get("wander"):
-                _wander(actions, int(self.fault["wander"]["start"]), int(self.fault["wander"]["seed"]))
-            self._start(actions)
+    def reset(self, td: TensorDictBase, *, seed: int | None = None) -> None:
+        if seed is None:
+            raise ValueError(
+                "ScriptedFailureTransferCube: reset(td, seed=seed) needs the episode's seed, which "
+                "picks the fault (failure_plan(seed))."
+            )
+        self.fault = failure_plan(int(seed), wander=self.wander)
+        env_state = td.get(("observation", "env_state")).detach().cpu().double().numpy().copy()
+        believed = env_state.copy()
+        believed[:2] += np.asarray(self.fault["offset"])
+        self.waypoints = self.plan(believed)
+        actions = self.actions(believed, self.horizon)
+        if self.fault["mode"] == "drop":
+            t = int(self.fault["t_drop"])
+            ramp = torch.linspace(0.0, 1.0, 8)
+            actions[t : t + 8, 13] = ramp[: max(0, min(8, len(actions) - t))]
+            actions[t + 8 :, 13] = 1.0
+        if self.fault.get("wander"):
+            _wander(actions, int(self.fault["wander"]["start"]), int(self.fault["wander"]["seed"]))
+        self._start(actions)
 
-    return ScriptedFailureTransferCube
 
-
-def failure_demonstrator(**kwargs):
-    """A ``ScriptedFailureTransferCube``: the scripted transfer-cube demonstrator
-    (:class:`~rts_torchrl.envs.scripted.ScriptedTransferCube`, same ``kwargs``) with the
-    fault :func:`failure_plan` picks from the seed given to ``begin(seed)`` before each
-    ``reset`` (``record_demos`` calls it). Built on call, so that importing this module does
-    not import the simulator."""
-    return _make_failure_class()(**kwargs)
+def failure_demonstrator(**kwargs) -> ScriptedFailureTransferCube:
+    """``ScriptedFailureTransferCube(**kwargs)`` (kept as the function callers used)."""
+    return ScriptedFailureTransferCube(**kwargs)
 
 
 def record_failure_demos(
@@ -211,8 +221,7 @@ def record_failure_demos(
         return AlohaBimanualEnv("transfer_cube", action_mode="ee", cameras=tuple(cameras),
                                 image_size=tuple(image_size), max_steps=max_steps)
 
-    demonstrator = failure_demonstrator()
-    demonstrator.wander = bool(wander)
+    demonstrator = ScriptedFailureTransferCube(wander=wander)
     return record_demos(make_env, demonstrator, episodes, out, seed=seed, keep_failures=True,
                         overwrite=overwrite, progress=progress,
                         metadata={"failure_plans": plans, "t_ref": T_REF, "t_close": T_CLOSE})
