@@ -137,14 +137,25 @@ def quat_mul(a: Tensor, b: Tensor) -> Tensor:
         >>> quat_to_rotvec(quat_mul(qz, qz)).round(decimals=4)  # two quarter turns about z
         tensor([0.0000, 0.0000, 3.1416])
     """
-    w1, x1, y1, z1 = a.unbind(-1)
-    w2, x2, y2, z2 = b.unbind(-1)
-    return torch.stack([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ], -1)
+    # One small matmul instead of 28 elementwise ops: (a * b)_k = sum_ij T[i, j, k] a_i b_j.
+    table = _QUAT_MUL_TABLE.to(dtype=torch.promote_types(a.dtype, b.dtype), device=a.device)
+    return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2) @ table
+
+
+def _hamilton_table() -> Tensor:
+    table = torch.zeros(4, 4, 4, dtype=torch.float64)
+    for k, terms in enumerate((
+        ((0, 0, 1), (1, 1, -1), (2, 2, -1), (3, 3, -1)),  # w1 w2 - x1 x2 - y1 y2 - z1 z2
+        ((0, 1, 1), (1, 0, 1), (2, 3, 1), (3, 2, -1)),  # w1 x2 + x1 w2 + y1 z2 - z1 y2
+        ((0, 2, 1), (1, 3, -1), (2, 0, 1), (3, 1, 1)),  # w1 y2 - x1 z2 + y1 w2 + z1 x2
+        ((0, 3, 1), (1, 2, 1), (2, 1, -1), (3, 0, 1)),  # w1 z2 + x1 y2 - y1 x2 + z1 w2
+    )):
+        for i, j, sign in terms:
+            table[i, j, k] = sign
+    return table.reshape(16, 4)
+
+
+_QUAT_MUL_TABLE = _hamilton_table()
 
 
 def _quat_log(q: Tensor) -> Tensor:
