@@ -69,16 +69,17 @@ def fmt(x: float) -> str:
 
 def get_rollouts(setting: str, shift, args, cameras) -> tuple[dict, float | None]:
     directory = Path(args.rollouts_dir) / setting
-    seeds = list(range(args.seed, args.seed + args.episodes))
     if (directory / "rollouts.pt").exists() and not args.record:
         record = load_rollouts(directory)
-        same = record["seeds"].tolist() == seeds and all(c in record["cameras"] for c in cameras)
+        same = (record["meta"].get("seed") == args.seed
+                and record["success"].numel() == args.episodes
+                and all(c in record["cameras"] for c in cameras))
         if same and record["meta"].get("shift") == shift:
             return record, None
         print(f"{directory}: seeds/cameras/shift differ from the request; recording again")
     start = time.perf_counter()
-    record_rollouts(args.policy, directory, seeds=seeds, cameras=cameras, shift=shift,
-                    execute=args.execute)
+    record_rollouts(args.policy, directory, seed=args.seed, episodes=args.episodes,
+                    cameras=cameras, shift=shift, execute=args.execute)
     return load_rollouts(directory), time.perf_counter() - start
 
 
@@ -188,7 +189,7 @@ def main() -> int:
                 points[name] = m
                 results[name] = {"metrics": m, "score": res["score"].tolist(),
                                  "success": res["success"].tolist(),
-                                 "seeds": record["seeds"].tolist(),
+                                 "seed": record["meta"].get("seed"),
                                  "max_stage": record["max_stage"].tolist(),
                                  "record_minutes": float(record["meta"].get("minutes", float("nan")))}
     ablation_rows = []

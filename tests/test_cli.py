@@ -21,6 +21,7 @@ def test_unknown_sampler_fails_before_running_and_lists_valid_names(tmp_path, ca
 def test_unknown_setting_is_rejected(tmp_path):
     with pytest.raises(SystemExit, match="unknown settings"):
         main(["toy", "+warp=1", f"out_dir={tmp_path}"])
+    assert not any(tmp_path.iterdir())
 
 
 def test_toy_job_end_to_end(tmp_path, capsys):
@@ -31,11 +32,13 @@ def test_toy_job_end_to_end(tmp_path, capsys):
     with open(out / "episodes.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 8  # 4 base + 4 RtS episodes
-    for arm, key in (("base", "base_success"), ("rts", "rts_success")):
+    for arm in ("base", "rts"):
         successes = [int(r["success"]) for r in rows if r["arm"] == arm]
-        assert result[key] == pytest.approx(sum(successes) / 4)
-    # paired on the same seeds
-    assert [r["seed"] for r in rows if r["arm"] == "base"] == [r["seed"] for r in rows if r["arm"] == "rts"]
+        assert result["summary"][arm]["success_rate"] == pytest.approx(sum(successes) / 4)
+    # paired on the same seeded episodes (the env's seeded stream, as rts deploy)
+    assert [r["env_episode"] for r in rows if r["arm"] == "base"] == ["0", "1", "2", "3"]
+    assert result["summary"]["paired"]["pairs"] == 4
+    assert result["summary"]["paired"]["same_initial_states"] is True
     assert result["policy_unchanged"] is True
     printed = capsys.readouterr().out
     assert "paired diff" in printed
@@ -44,8 +47,8 @@ def test_toy_job_end_to_end(tmp_path, capsys):
 def test_memory_inspect(tmp_path, capsys):
     memory = SuccessMemory(3, 2, 1, capacity=10, directory=tmp_path / "mem")
     memory.extend(torch.randn(4, 3), torch.zeros(4, 2, 1), episode=torch.tensor([0, 0, 1, 1]))
-    assert main(["memory", "inspect", str(tmp_path / "mem")]) == 0
+    assert main(["memory", "inspect", f"dir={tmp_path / 'mem'}"]) == 0
     stats = json.loads(capsys.readouterr().out)
     assert stats["size"] == 4 and stats["capacity"] == 10
     with pytest.raises(SystemExit, match="no success memory"):
-        main(["memory", "inspect", str(tmp_path)])
+        main(["memory", "inspect", f"dir={tmp_path}"])

@@ -119,13 +119,12 @@ def run_train_critic(cfg: TrainCriticConfig, *, progress: bool = True) -> dict[s
     return train_progress_critic(cfg, progress=progress)
 
 
-def run_eval_critic(cfg: EvalCriticConfig, *, run_episode=None) -> dict[str, Any]:
+def run_eval_critic(cfg: EvalCriticConfig) -> dict[str, Any]:
     """``rts eval-critic``: scores every recorded episode with the critic and compares the
     accepted ones (``P >= eta``) with the true success labels.
 
-    Keyword Args:
-        run_episode (callable, optional): the episode loop used when a recording must be
-            made first (see :func:`~rts_torchrl.critic.evaluation.record_rollouts`).
+    A missing recording is made first with
+    :func:`~rts_torchrl.critic.evaluation.record_rollouts`.
 
     Returns:
         ``{"metrics", "score", "success", "interval", "eta", "critic", "rollouts"}``, also
@@ -154,9 +153,9 @@ def run_eval_critic(cfg: EvalCriticConfig, *, run_episode=None) -> dict[str, Any
                 "to record held-out rollouts of the frozen policy there first."
             )
         critic = PairwiseProgressCritic.load(cfg.critic)
-        record_rollouts(cfg.policy, rollouts, seeds=range(cfg.seed, cfg.seed + cfg.episodes),
+        record_rollouts(cfg.policy, rollouts, seed=cfg.seed, episodes=cfg.episodes,
                         task=cfg.task, cameras=critic.config.cameras, shift=cfg.shift,
-                        progress=cfg.progress, run_episode=run_episode)
+                        progress=cfg.progress)
     estimator = CriticProgress.from_checkpoint(cfg.critic)
     record = load_rollouts(rollouts)
     res = discriminator_scores(record, estimator, interval=cfg.interval, eta=cfg.eta)

@@ -1,7 +1,7 @@
 """Held-out rollouts of the frozen policy, and the progress critic as a success discriminator.
 
 :func:`record_rollouts` runs a frozen :class:`~rts_torchrl.policies.ReferenceVLA` with its base
-sampler (as ``rts evaluate`` does: same env, same per-seed noise) and keeps the frames
+sampler (the episodes of ``rts evaluate`` for the same seed: same runner, same seeding) and keeps the frames
 at every decision step plus the environment's success label. :func:`discriminator_scores`
 calibrates each recorded episode with a progress estimator (the paper's accumulation and
 progress peak), and :func:`discriminator_metrics` / :func:`precision_recall_curve` compare the
@@ -14,7 +14,8 @@ reads)::
      "cameras": [...], "frames": {camera: uint8 [N, 3, H, W]},
      "offsets": int64 [E + 1],      # episode e owns frames offsets[e]:offsets[e + 1]
      "stages": int64 [N],           # env stage observed with each frame
-     "seeds": int64 [E], "success": bool [E], "max_stage": int64 [E], "steps": int64 [E],
+     "episodes": int64 [E],         # episode index within the seeded run (meta["seed"])
+     "success": bool [E], "max_stage": int64 [E], "steps": int64 [E],
      "meta": {...}}
 
 Frame ``n`` of an episode is the observation after ``n`` decisions (frame 0: after reset), so an
@@ -24,16 +25,17 @@ episode of ``T`` decisions has ``T + 1`` frames, the signal length
 
 from __future__ import annotations
 
+import io
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from rts_torchrl._io import atomic_write_json
+from rts_torchrl._io import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "ROLLOUTS_FORMAT",
@@ -45,65 +47,37 @@ __all__ = [
     "precision_recall_curve",
 ]
 
-ROLLOUTS_FORMAT = "rts_torchrl.CriticRollouts/1"
-
-
-class _FrameRecorder:
-    """Wraps an env and keeps the requested camera frames of every reset / step."""
-
-    def __init__(self, env, cameras: Sequence[str]) -> None:
-        self._env = env
-        self._cameras = tuple(cameras)
-        self.frames: list[dict[str, Tensor]] = []
-        self.stages: list[int] = []
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._env, name)
-
-    def _keep(self, obs) -> None:
-        self.frames.append({c: obs.get(("observation", "image", c)).clone() for c in self._cameras})
-        self.stages.append(int(obs.get("stage")))
-
-    def set_seed(self, seed: int):
-        return self._env.set_seed(seed)
-
-    def reset(self, *args, **kwargs):
-        td = self._env.reset(*args, **kwargs)
-        self.frames, self.stages = [], []
-        self._keep(td)
-        return td
-
-    def step(self, tensordict):
-        out = self._env.step(tensordict)
-        self._keep(out.get("next"))
-        return out
+ROLLOUTS_FORMAT = "rts_torchrl.CriticRollouts/2"
 
 
 def record_rollouts(
     checkpoint: str | os.PathLike,
     out: str | os.PathLike,
     *,
-    seeds: Sequence[int],
+    seed: int,
+    episodes: int,
     task: str = "transfer_cube",
     action_mode: str = "ee",
     cameras: Sequence[str] = ("top",),
     execute: int = 10,
     shift: Any = None,
+    max_steps: int = 400,
     progress: bool = True,
-    run_episode: Callable | None = None,
 ) -> dict[str, Any]:
-    """Runs the frozen policy (base sampler) on ``seeds`` and records frames + success labels.
+    """Runs the frozen policy (base sampler) for ``episodes`` episodes and records frames +
+    success labels.
 
-    The episode loop is ``run_episode(env, policy, seed, execute=execute)`` (returning an
-    object with ``success``, ``max_stage`` and ``steps``) on an env wrapper that keeps the
-    frames, so the actions are those of ``rts evaluate`` for the same seeds.
+    The episodes are those of ``rts evaluate seed=SEED`` (and of ``rts deploy``'s base arm):
+    the same runner and seeding; an :class:`~rts_torchrl.envs.EpisodeFrames` transform on the
+    env keeps the frames.
 
     Args:
         checkpoint: a :class:`~rts_torchrl.policies.ReferenceVLA` checkpoint.
         out: directory; ``out/rollouts.pt`` and ``out/rollouts.json`` (summary) are written.
 
     Keyword Args:
-        seeds (sequence of int): one episode per seed (layout seed and sampler-noise seed).
+        seed (int): the env / sampler-noise seed of the run.
+        episodes (int): episodes to record.
         task (str, optional): ALOHA task. Defaults to ``"transfer_cube"``.
         action_mode (str, optional): ``"ee"`` or ``"joint"``. Defaults to ``"ee"``.
         cameras (sequence of str, optional): cameras to record; the policy's cameras are
@@ -112,76 +86,62 @@ def record_rollouts(
         shift (optional): deployment shift, anything
             :func:`~rts_torchrl.envs.resolve_shift` takes (``{"layout": 0.3}``,
             ``"default"``, ...). Defaults to none.
+        max_steps (int, optional): control steps per episode. Defaults to ``400``.
         progress (bool, optional): show a tqdm bar. Defaults to ``True``.
-        run_episode (callable, optional): the episode loop. Defaults to the deployment's
-            (see the TODO below).
 
     Returns:
         the summary written to ``out/rollouts.json``.
     """
     from tqdm import tqdm
 
-    from rts_torchrl.envs import AlohaBimanualEnv, resolve_shift
-    from rts_torchrl.memory import SuccessMemory
-    from rts_torchrl.modules import RetrievalKeyEncoder, RetrieveThenSteerPolicy
+    from rts_torchrl.deploy.config import DeployConfig, EnvConfig
+    from rts_torchrl.deploy.deployment import run_arm
+    from rts_torchrl.envs import EpisodeFrames
     from rts_torchrl.policies.reference import ReferenceVLA
 
-    if run_episode is None:
-        # TODO(issue 9): the lead ports this call site to the collector-based runner
-        # (rts_torchrl.envs.runner); until then the deployment's per-episode loop runs it.
-        from rts_torchrl.deploy.episodes import run_episode
-
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ValueError("record_rollouts: seeds must name at least one episode.")
+    if int(episodes) < 1:
+        raise ValueError(f"record_rollouts: episodes must be >= 1, got {episodes!r}.")
     policy = ReferenceVLA.load(checkpoint)
-    cfg = policy.config
-    shift = resolve_shift(task, shift)
-    render = tuple(dict.fromkeys((*cfg.cameras, *cameras)))
-    env = AlohaBimanualEnv(task, action_mode=action_mode, cameras=render,
-                           image_size=cfg.image_size, actions_per_step=execute, shift=shift)
-    recorder = _FrameRecorder(env, cameras)
-    key_dim = RetrievalKeyEncoder.key_dim(policy.token_shape)
-    base = RetrieveThenSteerPolicy(policy, SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim),
-                                   sampler="flow_euler" if cfg.kind == "flow" else "ddim")
-    frames: dict[str, list[Tensor]] = {c: [] for c in cameras}
-    stages: list[int] = []
-    offsets, success, max_stage, steps = [0], [], [], []
+    env = EnvConfig(task=task, action_mode=action_mode, shift=shift, max_steps=max_steps)
+    cfg = DeployConfig(episodes=int(episodes), seed=int(seed), execute=execute, arms=["base"],
+                       env=env, logger="", progress=False)
+    capture = EpisodeFrames(cameras)
+    render = tuple(dict.fromkeys((*policy.config.cameras, *cameras)))
     start = time.time()
+    bar = tqdm(total=int(episodes), disable=not progress,
+               desc=f"rollouts {env.resolved_shift() or 'nominal'}")
     with torch.no_grad():
-        for seed in tqdm(seeds, disable=not progress, desc=f"rollouts {shift or 'nominal'}"):
-            result = run_episode(recorder, base, seed, execute=execute)
-            for c in cameras:
-                frames[c].extend(f[c] for f in recorder.frames)
-            stages.extend(recorder.stages)
-            offsets.append(offsets[-1] + len(recorder.frames))
-            success.append(result.success)
-            max_stage.append(result.max_stage)
-            steps.append(result.steps)
-    env.close()
+        records, _ = run_arm(cfg, policy, "base", bar=bar, transforms=[capture], cameras=render)
+    bar.close()
+    # EpisodeFrames keeps every finished episode; the records are the first `episodes`
+    by_order = capture.episodes[: len(records)]
+    offsets = [0]
+    for ep in by_order:
+        offsets.append(offsets[-1] + ep["stages"].numel())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"checkpoint": str(checkpoint), "task": task, "action_mode": action_mode,
-            "execute": execute, "shift": shift, "image_size": list(cfg.image_size),
-            "minutes": (time.time() - start) / 60}
+            "execute": execute, "shift": env.resolved_shift(), "seed": int(seed),
+            "image_size": list(policy.config.image_size), "minutes": (time.time() - start) / 60}
     record = {
         "format": ROLLOUTS_FORMAT,
         "cameras": list(cameras),
-        "frames": {c: torch.stack(v) for c, v in frames.items()},
+        "frames": {c: torch.cat([ep["frames"][c] for ep in by_order]) for c in cameras},
         "offsets": torch.tensor(offsets, dtype=torch.int64),
-        "stages": torch.tensor(stages, dtype=torch.int64),
-        "seeds": torch.tensor(seeds, dtype=torch.int64),
-        "success": torch.tensor(success, dtype=torch.bool),
-        "max_stage": torch.tensor(max_stage, dtype=torch.int64),
-        "steps": torch.tensor(steps, dtype=torch.int64),
+        "stages": torch.cat([ep["stages"] for ep in by_order]),
+        "episodes": torch.tensor([r.env_episode for r in records], dtype=torch.int64),
+        "success": torch.tensor([r.success for r in records], dtype=torch.bool),
+        "max_stage": torch.tensor([r.max_stage for r in records], dtype=torch.int64),
+        "steps": torch.tensor([r.control_steps for r in records], dtype=torch.int64),
         "meta": meta,
     }
-    tmp = out / "rollouts.pt.tmp"
-    torch.save(record, tmp)
-    os.replace(tmp, out / "rollouts.pt")
-    summary = {**meta, "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]],
-               "successes": int(sum(success)), "success_rate": sum(success) / len(seeds),
-               "frames": offsets[-1], "cameras": list(cameras)}
+    buffer = io.BytesIO()
+    torch.save(record, buffer)
+    atomic_write_bytes(out / "rollouts.pt", buffer.getvalue())
+    successes = int(record["success"].sum())
+    summary = {**meta, "episodes": len(records), "successes": successes,
+               "success_rate": successes / len(records), "frames": offsets[-1],
+               "cameras": list(cameras)}
     atomic_write_json(out / "rollouts.json", summary)
     return summary
 

@@ -9,6 +9,7 @@ pairwise (same seed, same episode index, same initial state). Results are cached
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import statistics
 import time
@@ -18,10 +19,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.collectors import paired_comparison
 
-from rts_torchrl.deploy.deployment import DeployConfig, run_arm, validate_config
-from rts_torchrl.deploy.runner import EpisodeRecord
+from rts_torchrl._io import atomic_write_json
+from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint
+from rts_torchrl.deploy.deployment import config_json, run_arm
+from rts_torchrl.deploy.plots import plot_study
+from rts_torchrl.deploy.summary import paired_difference
+from rts_torchrl.envs.episodes import EpisodeRecord
 
 __all__ = ["STUDIES", "study_variants", "run_ablation", "ablation_table", "plot_study"]
 
@@ -111,11 +115,9 @@ def _run_cached(path: Path, cfg: DeployConfig, frozen, arm: str, bar) -> tuple[l
         return [EpisodeRecord(**r) for r in data["records"]], data["info"]
     records, info = run_arm(cfg, frozen, arm, bar=bar)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"config": json.loads(json.dumps(asdict(cfg), default=str)),
-                               "info": json.loads(json.dumps(info, default=str)),
-                               "records": [asdict(r) for r in records]}))
-    tmp.replace(path)
+    atomic_write_json(path, {"config": config_json(cfg),
+                             "info": json.loads(json.dumps(info, default=str)),
+                             "records": [asdict(r) for r in records]}, indent=None)
     return records, info
 
 
@@ -145,7 +147,6 @@ def run_ablation(
     """
     from tqdm import tqdm
 
-    from rts_torchrl.deploy.deployment import _resolve_checkpoint
     from rts_torchrl.policies import ReferenceVLA
 
     out = Path(out_dir)
@@ -160,9 +161,8 @@ def run_ablation(
                 cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
                 plan.append((study, name, seed, cfg, arm, out / "runs" / _run_id(cfg, arm)
                              / f"seed{seed}.json"))
-    for *_, cfg, _, _ in plan:
-        validate_config(cfg)  # every variant is checked before anything runs
-    frozen = ReferenceVLA.load(str(_resolve_checkpoint(plan[0][3].checkpoint)))
+    # every variant was validated when its config was built above, before anything runs
+    frozen = ReferenceVLA.load(str(resolve_checkpoint(plan[0][3].checkpoint)))
     episodes = plan[0][3].episodes
     unique = {p[5] for p in plan if p[4] != "base"}
     bar = tqdm(total=(len(unique) + len(seeds)) * episodes, disable=not progress,
@@ -197,31 +197,30 @@ def run_ablation(
 def _summarize_variant(runs: Mapping[int, list], base: Mapping[int, list]) -> dict[str, Any]:
     per_seed = {seed: sum(r.success for r in recs) / len(recs) for seed, recs in runs.items()}
     rates = list(per_seed.values())
-    pairs_v, pairs_b, lat_v, lat_b = [], [], [], []
-    for seed, recs in runs.items():
-        by_key = {(r.env, r.env_episode): r for r in base[seed]}
-        for r in recs:
-            b = by_key.get((r.env, r.env_episode))
-            if b is not None:
-                pairs_v.append(float(r.success))
-                pairs_b.append(float(b.success))
-        lat_v.append(statistics.mean(r.latency_s for r in recs))
-        lat_b.append(statistics.mean(r.latency_s for r in base[seed]))
-    cmp = paired_comparison(torch.tensor(pairs_v), torch.tensor(pairs_b),
-                            generator=torch.Generator().manual_seed(0))
+    lat_v = [statistics.mean(r.latency_s for r in recs) for recs in runs.values()]
+    lat_b = [statistics.mean(r.latency_s for r in base[seed]) for seed in runs]
+    # pairs are (seed, env, env_episode): one seed's episode k is paired with its own base
+    steered = [_seeded(r, seed) for seed, recs in runs.items() for r in recs]
+    frozen = [_seeded(r, seed) for seed in runs for r in base[seed]]
+    cmp = paired_difference(steered, frozen, torch.Generator().manual_seed(0))
     allrecs = [r for recs in runs.values() for r in recs]
     return {
         "success_per_seed": per_seed,
         "success_mean": statistics.mean(rates),
         "success_std": statistics.stdev(rates) if len(rates) > 1 else 0.0,
-        "paired_difference": float(cmp["estimate"]),
-        "paired_ci": [float(cmp["ci_low"]), float(cmp["ci_high"])],
-        "pairs": len(pairs_v),
+        "paired_difference": cmp["difference"],
+        "paired_ci": cmp["ci"],
+        "pairs": cmp["pairs"],
         "prior_fraction": statistics.mean(r.prior_fraction for r in allrecs),
         "mean_t0": statistics.mean(r.mean_t0 for r in allrecs),
         "latency_ratio": statistics.mean(lat_v) / statistics.mean(lat_b),
         "final_memory_size": statistics.mean(recs[-1].memory_size for recs in runs.values()),
     }
+
+
+def _seeded(rec: EpisodeRecord, seed: int) -> EpisodeRecord:
+    """``rec`` with its environment index made unique per seed (for pairing across seeds)."""
+    return dataclasses.replace(rec, env=(seed, rec.env))
 
 
 def ablation_table(study: str, summary: Mapping[str, Mapping[str, Any]]) -> str:
@@ -238,26 +237,3 @@ def ablation_table(study: str, summary: Mapping[str, Mapping[str, Any]]) -> str:
             f"{s['prior_fraction']:.2f} | {s['mean_t0']:.2f} | {s['final_memory_size']:.0f} |"
         )
     return "\n".join(lines)
-
-
-def plot_study(study: str, summary: Mapping[str, Mapping[str, Any]], path: str | Path) -> None:
-    """Bar chart of one study: success per variant, mean and std over seeds, base marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(summary)
-    means = [summary[n]["success_mean"] for n in names]
-    stds = [summary[n]["success_std"] for n in names]
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.8 * len(names) + 1.5), 3.2), dpi=110)
-    colors = ["#999999" if summary[n]["prior_fraction"] == 0 else "#3b75af" for n in names]
-    ax.bar(range(len(names)), means, yerr=stds, color=colors, capsize=3)
-    ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=7)
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1)
-    ax.set_title(f"{study} (mean ± std over seeds)", fontsize=9)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)

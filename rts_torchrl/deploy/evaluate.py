@@ -1,4 +1,9 @@
-"""Success rate of a frozen policy (base sampler) in nominal and shifted settings."""
+"""Success rate of a frozen policy with its base sampler (``rts evaluate``, in-training evaluation).
+
+The episodes are those of ``rts deploy``'s base arm: the same runner, the same env seeding
+and the same sampler-noise seeding, so ``rts evaluate seed=S episodes=N`` reproduces the
+first ``N`` base-arm episodes of ``rts deploy seed=S`` (single env, same ``execute``).
+"""
 
 from __future__ import annotations
 
@@ -7,27 +12,15 @@ from dataclasses import asdict
 
 import torch
 
-from rts_torchrl.deploy.episodes import run_episode, success_rate
-from rts_torchrl.memory import SuccessMemory
-from rts_torchrl.modules import RetrieveThenSteerPolicy
-
-__all__ = ["evaluate_checkpoint", "evaluate_policy", "DEFAULT_SHIFTS"]
-
-#: the default deployment shift of each task (fixed for a whole deployment): the object
-#: layout narrowed to a local region covering 30% of the training range per axis. Camera
-#: offsets of 0.1 (5 mm, 1 deg) and actuation biases of 1 cm already take the shipped
-#: transfer-cube policy to 0/30 (docs/policy.md), so they are not the default.
-DEFAULT_SHIFTS = {
-    "transfer_cube": {"layout": 0.3},
-    "insertion": {"layout": 0.3},
-}
+__all__ = ["evaluate_checkpoint", "evaluate_policy"]
 
 
 def evaluate_checkpoint(checkpoint: str, **kwargs) -> dict:
     """Loads ``checkpoint`` and runs :func:`evaluate_policy` on it."""
+    from rts_torchrl.deploy.config import resolve_checkpoint
     from rts_torchrl.policies import ReferenceVLA
 
-    result = evaluate_policy(ReferenceVLA.load(checkpoint), **kwargs)
+    result = evaluate_policy(ReferenceVLA.load(str(resolve_checkpoint(checkpoint))), **kwargs)
     return {"checkpoint": str(checkpoint), **result}
 
 
@@ -39,37 +32,49 @@ def evaluate_policy(
     episodes: int = 50,
     seed: int = 10_000,
     execute: int = 10,
-    shift=None,
+    shift="none",
+    shift_seed: int = 0,
+    max_steps: int = 400,
     progress: bool = True,
 ) -> dict:
-    """Runs a frozen :class:`ReferenceVLA` with its base sampler for ``episodes`` seeded episodes.
+    """Runs a frozen :class:`ReferenceVLA` with its base sampler for ``episodes`` episodes.
 
-    Episode ``i`` uses layout seed ``seed + i``. Returns the success rate, the distribution of
-    the highest stage reached and the per-episode results.
+    Args:
+        policy: the frozen policy (a :class:`~rts_torchrl.policies.ReferenceVLA`).
+
+    Keyword Args:
+        task, action_mode, shift, shift_seed, max_steps: the env (``shift`` as in
+            :class:`~rts_torchrl.deploy.config.EnvConfig`: ``"none"``, ``"default"`` or a mapping).
+        episodes (int): episodes to run. seed (int): the env / noise seed.
+        execute (int): chunk actions executed per decision.
+
+    Returns:
+        the success rate, the distribution of the highest stage reached and the per-episode
+        records.
     """
     from tqdm import tqdm
 
-    from rts_torchrl.deploy.deployment import reference_key_dim
-    from rts_torchrl.envs import AlohaBimanualEnv
+    from rts_torchrl.deploy.config import DeployConfig, EnvConfig
+    from rts_torchrl.deploy.deployment import run_arm
 
-    cfg = policy.config
-    env = AlohaBimanualEnv(task, action_mode=action_mode, cameras=cfg.cameras,
-                           image_size=cfg.image_size, actions_per_step=execute, shift=shift)
-    base = RetrieveThenSteerPolicy(policy, SuccessMemory(reference_key_dim(cfg), cfg.chunk_size,
-                                                         cfg.action_dim),
-                                   sampler="flow_euler" if cfg.kind == "flow" else "ddim")
-    results = []
+    env = EnvConfig(task=task, action_mode=action_mode, shift=shift, shift_seed=shift_seed,
+                    max_steps=max_steps)
+    cfg = DeployConfig(episodes=episodes, seed=seed, execute=execute, arms=["base"], env=env,
+                       logger="", progress=False)
+    bar = tqdm(total=episodes, disable=not progress, desc=f"eval {env.resolved_shift() or 'nominal'}")
     with torch.no_grad():
-        for i in tqdm(range(episodes), disable=not progress, desc=f"eval {shift or 'nominal'}"):
-            results.append(run_episode(env, base, seed + i, execute=execute))
-    env.close()
+        records, _ = run_arm(cfg, policy, "base", bar=bar)
+    bar.close()
+    from rts_torchrl.envs import get_task
+
+    stages = get_task(task).num_stages
     return {
         "task": task,
-        "shift": shift,
-        "episodes": episodes,
-        "seeds": [seed, seed + episodes - 1],
-        "success_rate": success_rate(results),
-        "mean_max_stage": statistics.mean(r.max_stage for r in results),
-        "stage_counts": {s: sum(r.max_stage == s for r in results) for s in range(5)},
-        "results": [asdict(r) for r in results],
+        "shift": env.resolved_shift(),
+        "episodes": len(records),
+        "seed": seed,
+        "success_rate": sum(r.success for r in records) / len(records),
+        "mean_max_stage": statistics.mean(r.max_stage for r in records),
+        "stage_counts": {s: sum(r.max_stage == s for r in records) for s in range(stages + 1)},
+        "results": [asdict(r) for r in records],
     }

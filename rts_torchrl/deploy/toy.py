@@ -6,25 +6,33 @@ its state. Briefly trained, its chunks scatter around the target: it succeeds in
 the episodes. Base and RtS then run on the same sequence of seeds; RtS stores its own
 successful chunks and steers later decisions with them.
 
-This is the package's smoke-sized main job until the ALOHA deployment lands.
+Episodes run through the same runner as ``rts deploy`` (:func:`rts_torchrl.envs.run_episodes`):
+the chunk is executed open loop by TorchRL's :class:`~torchrl.envs.MultiAction`, successes
+are committed by the :class:`~rts_torchrl.envs.SuccessMemoryWriter`. A smoke-sized job.
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import torch
-from torchrl.collectors import paired_comparison
+from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import FlowMatchingPolicy
 
-from rts_torchrl.keys import ACTION_CHUNK_KEY, KEY_KEY
+from rts_torchrl.deploy.actor import ChunkExecutionActor
+from rts_torchrl.deploy.summary import summarize
+from rts_torchrl.deploy.summary import summary_table as deploy_summary_table
+from rts_torchrl.envs.episodes import EpisodeStatistics
+from rts_torchrl.envs.runner import run_episodes
+from rts_torchrl.envs.transforms import SuccessMemoryWriter
 from rts_torchrl.memory import EnvStageProgress, SuccessMemory
 from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
+from rts_torchrl.modules.samplers import make_sampler
 from rts_torchrl.policies import FlowMatchingPolicyAdapter, parameter_hash
 
-__all__ = ["ToyConfig", "train_toy_flow_policy", "run_toy_episode", "run_toy_deployment", "summary_table"]
+__all__ = ["ToyConfig", "train_toy_flow_policy", "make_toy_env", "run_toy_deployment", "summary_table"]
 
 
 @dataclass
@@ -41,13 +49,27 @@ class ToyConfig:
     train_steps: int = 250
     hidden: int = 64
     num_steps: int = 10
-    sampler: str = "prior_guided_flow"
+    sampler: dict[str, Any] = field(default_factory=lambda: {"name": "prior_guided_flow"})
     k: int = 10
     gamma_sim: float = 0.999
     s_scale: float = 0.001
     tau: float = 0.05
     t_min: float = 0.3
     eta: float = 0.95
+    out_dir: str = "outputs/toy"
+
+    def __post_init__(self) -> None:
+        from rts_torchrl.deploy.config import _check_range, _check_sampler
+
+        owner = "rts toy"
+        self.sampler = dict(self.sampler)
+        _check_sampler(owner, self.sampler.get("name"))
+        for name in ("episodes", "action_dim", "chunk_size", "decisions", "success_steps",
+                     "train_steps", "hidden", "num_steps", "k"):
+            _check_range(owner, name, getattr(self, name), 1)
+        _check_range(owner, "success_tol", self.success_tol, 0.0, 0.5)
+        _check_range(owner, "eta", self.eta, 0.0, 1.0)
+        _check_range(owner, "t_min", self.t_min, 0.0, 1.0)
 
 
 def _oracle_batch(cfg: ToyConfig, n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,47 +112,21 @@ def train_toy_flow_policy(cfg: ToyConfig) -> FlowMatchingPolicy:
     return actor
 
 
-def run_toy_episode(env: ToyVLAEnv, policy: RetrieveThenSteerPolicy, cfg: ToyConfig, seed: int,
-                    memory: SuccessMemory | None) -> dict:
-    """One episode of chunked execution; records decisions into ``memory`` and commits."""
-    env.set_seed(seed)
-    td = env.reset()
-    gen = torch.Generator().manual_seed(seed + 7919)
-    success, signal, t0s, priors, latency = False, [0.0], [], [], []
-    for _ in range(cfg.decisions):
-        td.set(("rts", "noise"), torch.randn(cfg.chunk_size, cfg.action_dim, generator=gen))
-        start = time.perf_counter()
-        td = policy(td)
-        latency.append(time.perf_counter() - start)
-        t0s.append(float(td["rts", "t0"]))
-        priors.append(bool(td["rts", "has_prior"]))
-        if memory is not None:
-            memory.record_decision(td[KEY_KEY])
-        chunk = td[ACTION_CHUNK_KEY]
-        for h in range(cfg.chunk_size):
-            td["action"] = chunk[h]
-            td = env.step(td)
-            if memory is not None:
-                memory.record_action(chunk[h])
-            nxt = td["next"]
-            success = success or bool(nxt["success"])
-            td = nxt.clone()
-            if success:
-                break
-        signal.append(float(success))
-        if success:
-            break
-    if memory is not None:
-        memory.commit(0, torch.tensor(signal))
-    return {"success": success, "mean_t0": sum(t0s) / len(t0s),
-            "prior_fraction": sum(priors) / len(priors), "latency": sum(latency) / len(latency)}
+def make_toy_env(cfg: ToyConfig, transforms=()) -> TransformedEnv:
+    """ToyVLAEnv stepping one chunk per TorchRL step (:class:`~torchrl.envs.MultiAction`),
+    for at most ``decisions`` chunks (:class:`~torchrl.envs.StepCounter` counts the actions)."""
+    env = ToyVLAEnv(action_dim=cfg.action_dim, state_dim=2 * cfg.action_dim,
+                    success_steps=cfg.success_steps, success_tol=cfg.success_tol, seed=cfg.seed)
+    limit = StepCounter(max_steps=cfg.decisions * cfg.chunk_size)
+    return TransformedEnv(env, Compose(limit, MultiAction(), *transforms))
 
 
 def run_toy_deployment(cfg: ToyConfig, progress: bool = True) -> dict:
-    """Base vs RtS over the same seeds; returns per-episode records and the summary."""
+    """Base vs RtS on the same seeded episodes; returns per-episode records and the summary."""
     from tqdm import tqdm
 
     actor = train_toy_flow_policy(cfg)
+
     # Retrieval features: the target part of the state plus a constant, so that cosine
     # similarity separates targets of different magnitude along the same direction.
     def tokens(obs: torch.Tensor) -> torch.Tensor:
@@ -139,62 +135,51 @@ def run_toy_deployment(cfg: ToyConfig, progress: bool = True) -> dict:
 
     frozen = FlowMatchingPolicyAdapter(actor, cfg.chunk_size, cfg.action_dim, token_fn=tokens)
     frozen_hash = parameter_hash(frozen)
-    env = ToyVLAEnv(action_dim=cfg.action_dim, state_dim=2 * cfg.action_dim,
-                    success_steps=cfg.success_steps, success_tol=cfg.success_tol, seed=cfg.seed)
-    memory = SuccessMemory(cfg.action_dim + 1, cfg.chunk_size, cfg.action_dim,
-                           estimator=EnvStageProgress(num_stages=1), eta=cfg.eta)
+    key_dim = cfg.action_dim + 1
+    memory = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim,
+                           estimator=EnvStageProgress(1, signal_key="success"), eta=cfg.eta)
     guidance = AdaptiveGuidance(s_ref=cfg.gamma_sim, s_scale=cfg.s_scale, t_min=cfg.t_min)
-    base = RetrieveThenSteerPolicy(frozen, SuccessMemory(cfg.action_dim + 1, cfg.chunk_size,
-                                   cfg.action_dim), sampler="flow_euler")
-    rts = RetrieveThenSteerPolicy(frozen, memory, sampler=cfg.sampler, k=cfg.k,
-                                  gamma_sim=cfg.gamma_sim, tau=cfg.tau, guidance=guidance)
-    seeds = [cfg.seed * 100_000 + i for i in range(cfg.episodes)]
-    records = {"base": [], "rts": []}
+    sampler_kwargs = {k: v for k, v in cfg.sampler.items() if k != "name"}
+    arms = {
+        "base": RetrieveThenSteerPolicy(
+            frozen, SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim), sampler="flow_euler",
+            generator=torch.Generator().manual_seed(cfg.seed)),
+        "rts": RetrieveThenSteerPolicy(
+            frozen, memory, sampler=make_sampler(cfg.sampler["name"], kind="flow", **sampler_kwargs),
+            k=cfg.k, gamma_sim=cfg.gamma_sim, tau=cfg.tau, guidance=guidance,
+            generator=torch.Generator().manual_seed(cfg.seed)),
+    }
     bar = tqdm(total=2 * cfg.episodes, disable=not progress, desc="toy deploy")
-    for name, pol, mem in (("base", base, None), ("rts", rts, memory)):
-        for s in seeds:
-            rec = run_toy_episode(env, pol, cfg, s, mem)
-            rec["memory_size"] = len(memory) if mem is not None else 0
-            records[name].append(rec)
-            ok = [r["success"] for r in records[name]]
-            bar.set_postfix({name: f"{sum(ok) / len(ok):.2f}", "memory": len(memory)})
-            bar.update()
+    records = {}
+    for name, policy in arms.items():
+        stats = EpisodeStatistics(num_stages=1, arm=name, actions_per_step=cfg.chunk_size,
+                                  on_episode=lambda rec: bar.update())
+        stats.set_keys(stage="success", env_state=("observation", "state"))
+        transforms = []
+        if name == "rts":
+            def on_commit(b, result, stats=stats):
+                stats.note_commit(b, written=result.written, score=result.score,
+                                  memory_size=len(memory))
+
+            transforms.append(SuccessMemoryWriter(memory, on_commit=on_commit))
+        env = make_toy_env(cfg, transforms)
+        records[name] = run_episodes(env, ChunkExecutionActor(policy, cfg.chunk_size),
+                                     episodes_per_env=cfg.episodes, seed=cfg.seed,
+                                     statistics=stats).records
     bar.close()
-    b = torch.tensor([float(r["success"]) for r in records["base"]])
-    r = torch.tensor([float(x["success"]) for x in records["rts"]])
-    cmp = paired_comparison(r, b, generator=torch.Generator().manual_seed(cfg.seed))
-    lat_b = sum(x["latency"] for x in records["base"]) / cfg.episodes
-    lat_r = sum(x["latency"] for x in records["rts"]) / cfg.episodes
+    summary = summarize(records, seed=cfg.seed)
     return {
-        "config": cfg.__dict__,
-        "seeds": seeds,
-        "base_success": float(b.mean()),
-        "rts_success": float(r.mean()),
-        "paired_difference": float(cmp["estimate"]),
-        "paired_ci": [float(cmp["ci_low"]), float(cmp["ci_high"])],
-        "probability_of_improvement": float(cmp["probability_of_improvement"]),
-        "rts_prior_fraction": sum(x["prior_fraction"] for x in records["rts"]) / cfg.episodes,
-        "rts_mean_t0": sum(x["mean_t0"] for x in records["rts"]) / cfg.episodes,
-        "latency_ratio": lat_r / lat_b,
+        "config": asdict(cfg),
+        "summary": summary,
         "memory": memory.stats(),
         "policy_unchanged": parameter_hash(frozen) == frozen_hash,
-        "episodes": records,
+        "records": records,
     }
 
 
 def summary_table(result: dict) -> str:
     """A printable table of the toy deployment's result."""
-    lo, hi = result["paired_ci"]
-    rows = [
-        ("base success", f"{result['base_success']:.3f}"),
-        ("RtS success", f"{result['rts_success']:.3f}"),
-        ("paired diff (RtS - base)", f"{result['paired_difference']:+.3f}  95% CI [{lo:+.3f}, {hi:+.3f}]"),
-        ("P(improvement)", f"{result['probability_of_improvement']:.3f}"),
-        ("decisions with a prior", f"{result['rts_prior_fraction']:.3f}"),
-        ("mean t0 (RtS)", f"{result['rts_mean_t0']:.3f}"),
-        ("decision latency RtS / base", f"{result['latency_ratio']:.2f}x"),
+    return deploy_summary_table(result["summary"], extra=[
         ("memory entries", str(result["memory"]["size"])),
         ("frozen policy unchanged", str(result["policy_unchanged"])),
-    ]
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
+    ])

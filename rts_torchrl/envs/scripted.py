@@ -656,38 +656,32 @@ class EpisodeResult:
 def run_episode(env, policy: _Policy, *, seed: int | None = None) -> EpisodeResult:
     """Runs one episode of ``policy`` in ``env`` (seeded with ``env.set_seed(seed)`` first).
 
-    The episode ends when the env says done (success with ``terminate_on_success`` or
-    ``max_steps``). Steps to success count control steps.
+    The episode runs through the package's one episode loop,
+    :func:`~rts_torchrl.envs.run_episodes` (a TorchRL Collector), with the demonstrator as a
+    :class:`~rts_torchrl.envs.DemonstratorActor`. It ends when the env says done (success
+    with ``terminate_on_success`` or ``max_steps``). Steps to success count control steps.
     """
-    if seed is not None:
-        env.set_seed(int(seed))
-    td = env.reset()
-    policy.reset(td)
-    env_state = td.get(("observation", "env_state")).clone()
-    states, actions = [], []
-    best, success_step, control_steps = 0, None, 0
+    from rts_torchrl.envs.runner import DemonstratorActor, run_episodes
+
+    keep = ["action", ("observation", "env_state"), ("next", "observation", "state"),
+            ("next", "success"), ("next", "executed_actions")]
+    run = run_episodes(env, DemonstratorActor(policy, seed=seed), episodes_per_env=1, seed=seed,
+                       num_stages=env.num_stages, keep=keep)
+    (rec,), (steps,) = run.records, run.rollouts
     n = getattr(env, "actions_per_step", 1)
-    while True:
-        action = policy(td)
-        td.set("action", action)
-        td = env.step(td).get("next")
-        executed = td.get("executed_actions", None)
-        control_steps += n if executed is None else int(executed.reshape(-1)[0])
-        actions.append(action.clone())
-        states.append(td.get(("observation", "state")).clone())
-        stage = int(td.get("stage").item())
-        best = max(best, stage)
-        if success_step is None and bool(td.get("success").item()):
-            success_step = control_steps
-        if bool(td.get("done").item()):
-            break
+    executed = steps.get(("next", "executed_actions"), None)
+    counts = (torch.full((steps.shape[0],), n) if executed is None
+              else executed.reshape(steps.shape[0]))
+    done_at = counts.cumsum(0)
+    success = steps.get(("next", "success")).reshape(-1)
+    first = success.nonzero()
     return EpisodeResult(
-        success=success_step is not None,
-        steps=success_step if success_step is not None else control_steps,
-        stage=best,
-        env_state=env_state,
-        states=torch.stack(states),
-        actions=torch.stack(actions),
+        success=bool(first.numel()),
+        steps=int(done_at[first[0, 0]]) if first.numel() else rec.control_steps,
+        stage=rec.max_stage,
+        env_state=steps.get(("observation", "env_state"))[0].clone(),
+        states=steps.get(("next", "observation", "state")),
+        actions=steps.get("action"),
     )
 
 

@@ -41,18 +41,18 @@ def test_ablation_runs_pairs_and_caches(tmp_path):
 
 def test_cli_writes_tables_and_rejects_unknown_names(tmp_path, capsys):
     out = tmp_path / "abl"
-    main(["ablate", "--study", "component", "--variant", "full RtS", "--seeds", "5",
-          "--episodes", "1", "--out", str(out), "env.max_steps=10", "logger="])
+    main(["ablate", "study=[component]", 'variant=["full RtS"]', "seeds=[5]", "episodes=1",
+          f"out_dir={out}", "env.max_steps=10", "logger="])
     assert "### component" in (out / "tables_component.md").read_text()
     assert (out / "plot_component_component.png").stat().st_size > 1000
     # tables from the cache alone: nothing runs, the cached variant is reported
-    main(["ablate", "--study", "component", "--seeds", "5,7", "--episodes", "1", "--out",
-          str(out), "--cached-only", "--name", "cached", "env.max_steps=10", "logger="])
+    main(["ablate", "study=[component]", "seeds=[5,7]", "episodes=1", f"out_dir={out}",
+          "cached_only=true", "name=cached", "env.max_steps=10", "logger="])
     cached = json.loads((out / "ablation_cached.json").read_text())["summary"]["component"]
     assert set(cached) == {"base", "full RtS"} and cached["full RtS"]["pairs"] == 1
     assert json.loads((out / "ablation_component.json").read_text())["seeds"] == [5]
     with pytest.raises(SystemExit, match="valid studies"):
-        main(["ablate", "--study", "everything", "--out", str(out)])
+        main(["ablate", "study=[everything]", f"out_dir={out}"])
     with pytest.raises(ValueError, match="valid studies"):
         study_variants("nope")
     assert {"component", "memory", "t0", "capacity", "sensitivity"} <= set(STUDIES)

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from rts_torchrl.cli import main
-from rts_torchrl.deploy.deployment import DeployConfig, run_deployment, validate_config
+from rts_torchrl.deploy.config import DeployConfig
+from rts_torchrl.deploy.deployment import run_deployment
 from rts_torchrl.memory import SuccessMemory
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,36 +57,6 @@ def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
     assert frames.shape[-3:] == (3, 96, 128) and frames.dtype == torch.uint8
 
 
-@pytest.mark.parametrize(
-    "override, message",
-    [
-        ("sampler.name=bogus", "valid samplers"),
-        ("env.task=stack_blocks", "valid tasks"),
-        ("env.shift={fog:0.5}", "valid shifts"),
-        ("memory.estimator=magic", "valid"),
-        ("arms=[base,oracle]", "arms must be"),
-    ],
-)
-def test_bad_config_fails_before_running(tmp_path, override, message):
-    with pytest.raises(SystemExit, match=message):
-        main(["deploy", f"out_dir={tmp_path / 'out'}", override])
-    assert not (tmp_path / "out").exists()
-
-
-def test_unknown_sampler_group_lists_the_valid_names(tmp_path):
-    with pytest.raises(SystemExit, match="valid sampler: .*prior_guided_flow"):
-        main(["deploy", "sampler=bogus"])
-
-
-def test_from_dict_rejects_unknown_settings():
-    with pytest.raises(ValueError, match="unknown settings"):
-        DeployConfig.from_dict({"episodez": 3})
-    with pytest.raises(ValueError, match="unknown rts settings"):
-        DeployConfig.from_dict({"rts": {"K": 3}})
-    with pytest.raises(FileNotFoundError):
-        validate_config(DeployConfig(checkpoint="nowhere.pt"))
-
-
 def _wait_for_commits(directory: Path, n: int, proc, timeout=240.0) -> int:
     start = time.time()
     while time.time() - start < timeout:
@@ -102,7 +72,7 @@ def _wait_for_commits(directory: Path, n: int, proc, timeout=240.0) -> int:
 
 
 def _deploy_cmd(memory_dir, out_dir, episodes):
-    return [sys.executable, "-m", "rts_torchrl.cli", "deploy", "--memory", str(memory_dir),
+    return [sys.executable, "-m", "rts_torchrl.cli", "deploy", f"memory.dir={memory_dir}",
             f"out_dir={out_dir}", f"episodes={episodes}", "arms=[rts]", "memory=unverified",
             "env.max_steps=20", "progress=false"]
 
@@ -119,7 +89,7 @@ def test_interrupted_deploy_keeps_committed_episodes_and_continues(tmp_path, sig
     assert proc.returncode == (130 if sig == signal.SIGINT else -signal.SIGKILL)
     meta = json.loads((memory_dir / "memory.json").read_text())
     committed = meta["counters"]["committed"]
-    memory = SuccessMemory(meta["key_dim"], meta["horizon"], meta["action_dim"], directory=memory_dir)
+    memory = SuccessMemory.open(memory_dir)
     # every committed episode (2 decisions each at 20 steps / 10 per decision) is there
     assert committed >= 2 and len(memory) == 2 * committed
     assert torch.isfinite(memory.keys()).all()
@@ -134,8 +104,9 @@ def test_interrupted_deploy_keeps_committed_episodes_and_continues(tmp_path, sig
 
 
 def test_critic_memory_loads_the_critic_once_and_renders_its_cameras(tmp_path):
-    from rts_torchrl.deploy.deployment import env_cameras, make_memory
-    from rts_torchrl.policies import CriticProgress, ReferenceVLA
+    from rts_torchrl.critic import CriticProgress
+    from rts_torchrl.deploy.build import env_cameras, make_memory
+    from rts_torchrl.policies import ReferenceVLA
 
     cfg = config(tmp_path, episodes=1, arms=["rts"], memory={"estimator": "critic",
                  "critic": "checkpoints/transfer_cube_critic.pt"})
@@ -150,3 +121,91 @@ def test_critic_memory_loads_the_critic_once_and_renders_its_cameras(tmp_path):
     # (the stage estimator only gives multiples of 0.25), so nothing was written
     assert 0.0 < rec.score < 0.95 and rec.score % 0.25 != 0
     assert not rec.committed and rec.memory_size == 0
+
+
+def test_rts_evaluate_sees_the_episodes_of_the_deploy_base_arm(tmp_path):
+    """One runner, one seeding: same seed -> same initial states (and, with the same noise
+    seeding, the same base-policy episodes) in ``rts evaluate`` and ``rts deploy``."""
+    from rts_torchrl.cli import main
+
+    out = tmp_path / "eval.json"
+    common = ["seed=4321", "episodes=3", "env.max_steps=30"]
+    assert main(["evaluate", *common, "env.shift=default", f"out={out}", "progress=false"]) == 0
+    evaluated = json.loads(out.read_text())["results"]
+    result = run_deployment(config(tmp_path, seed=4321, episodes=3, arms=["base"],
+                                   env={"max_steps": 30}, logger=""))
+    deployed = result["records"]["base"]
+    assert [r["initial_state"] for r in evaluated] == [r.initial_state for r in deployed]
+    for e, d in zip(evaluated, deployed):
+        assert (e["success"], e["max_stage"], e["control_steps"], e["decisions"]) == (
+            d.success, d.max_stage, d.control_steps, d.decisions)
+    assert len({tuple(r["initial_state"]) for r in evaluated}) == 3
+
+
+def _small_rts(verify=True, max_steps=20, execute=5):
+    from rts_torchrl.deploy.actor import ChunkExecutionActor
+    from rts_torchrl.envs import AlohaBimanualEnv, SuccessMemoryWriter
+    from rts_torchrl.modules import RetrieveThenSteerPolicy
+    from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig
+
+    torch.manual_seed(0)
+    policy = ReferenceVLA(ReferenceVLAConfig(image_size=(32, 32), chunk_size=8, d_model=32,
+                                             num_heads=2, channels=8))
+    memory = SuccessMemory(8, 8, 14, verify=verify)
+    rts = RetrieveThenSteerPolicy(policy, memory, sampler="flow_euler",
+                                  generator=torch.Generator().manual_seed(3))
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(
+        AlohaBimanualEnv("transfer_cube", action_mode="ee", cameras=("top",), image_size=(32, 32),
+                         max_steps=max_steps, actions_per_step=execute),
+        SuccessMemoryWriter(memory))
+    return env, ChunkExecutionActor(rts, execute), memory
+
+
+def test_failed_episode_is_not_written_and_unverified_windows_are_the_executed_actions():
+    from rts_torchrl.envs import run_episodes
+
+    env, actor, memory = _small_rts()
+    (rec,) = run_episodes(env, actor, episodes_per_env=1, seed=1, num_stages=4).records
+    assert not rec.success and rec.control_steps == 20 and rec.decisions == 4
+    assert len(memory) == 0 and memory.stats()["episodes_rejected"] == 1
+    env, actor, memory = _small_rts(verify=False)
+    run = run_episodes(env, actor, episodes_per_env=1, seed=1, num_stages=4, keep=["action"])
+    assert len(memory) == run.records[0].decisions == 4
+    entries = memory.chronological()
+    actions = entries["actions"]  # [4, H=8, 14]
+    # decision n starts at control step 5n: its window is what was executed from there on
+    executed = run.rollouts[0]["action"].reshape(-1, 14)  # [20, 14]
+    assert torch.equal(actions[0, :8], executed[:8]) and torch.equal(actions[2, :8], executed[10:18])
+    # the last window runs past the episode end: padded with the final action and flagged
+    assert entries["pad_mask"][3].tolist() == [False] * 5 + [True] * 3
+    assert torch.equal(actions[3, 5], actions[3, 4])
+
+
+def test_a_deployment_with_every_rts_key_renamed(tmp_path):
+    """Renames travel: the actor's keys (and through it every RtS stage's) move to another
+    namespace; the memory writer and the episode statistics read them from the actor."""
+    from dataclasses import fields as dc_fields
+
+    from rts_torchrl.deploy.actor import ChunkExecutionActor
+    from rts_torchrl.deploy.deployment import run_arm
+    from rts_torchrl.policies import ReferenceVLA
+
+    cfg = config(tmp_path, episodes=3, arms=["rts"], env={"max_steps": 30},
+                 memory={"verify": False, "truncate": False},
+                 rts={"gamma_sim": -1.0, "s_scale": 0.01})
+    frozen = ReferenceVLA.load(ROOT / cfg.checkpoint)
+    names = [f.name for f in dc_fields(ChunkExecutionActor._AcceptedKeys)]
+    # "action" is the env's own input key; every other key is renamed
+    rename = {n: ("mine", n) for n in names if n != "action"
+              and getattr(ChunkExecutionActor._AcceptedKeys, n, None) is not None}
+    assert {"key", "t0", "has_prior", "latency", "prior", "sims", "action_chunk"} <= set(rename)
+    records, info = run_arm(cfg, frozen, "rts", rename=rename)
+    # 3 decisions per episode, every one committed by the writer from ("mine", "key")
+    assert [r.memory_size for r in records] == [3, 6, 9] and all(r.committed for r in records)
+    # decisions after the first episode were steered (open gate): read from ("mine", ...)
+    assert records[0].prior_fraction == 0.0 and records[0].mean_t0 == 1.0
+    assert records[1].prior_fraction == 1.0 and records[2].mean_t0 < 1.0
+    assert all(r.latency_s > 0 for r in records)
+    assert info["memory"]["size"] == 9

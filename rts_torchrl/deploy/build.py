@@ -1,0 +1,133 @@
+"""Builders: the env, memory and policies a :class:`DeployConfig` describes.
+
+Facts come from the layer that knows them: the task's stages, action layout and default
+shift from the env task registry, the key size from the key encoder and the policy's token
+shape, each progress estimator's signal key from the estimator.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from rts_torchrl.deploy.config import DeployConfig, EnvConfig, MemoryConfig, resolve_checkpoint
+
+__all__ = [
+    "make_shifts",
+    "make_estimator",
+    "make_memory",
+    "make_env",
+    "make_layout",
+    "make_policy",
+    "env_cameras",
+    "key_dim_of",
+    "base_sampler_name",
+]
+
+
+def make_shifts(env: EnvConfig):
+    """The seeded :class:`~rts_torchrl.envs.DeploymentShift` tuple of ``env``."""
+    from rts_torchrl.envs import make_shifts as _make
+
+    return _make(env.task, env.shift, seed=int(env.shift_seed))
+
+
+def key_dim_of(policy) -> int:
+    """Size of the retrieval keys of ``policy`` (its token shape under the key encoder)."""
+    from rts_torchrl.modules import RetrievalKeyEncoder
+
+    return RetrievalKeyEncoder.key_dim(policy.token_shape)
+
+
+def base_sampler_name(cfg: DeployConfig, policy) -> str:
+    """The base sampler of an arm: the config's, or the policy kind's own."""
+    return cfg.base_sampler or ("flow_euler" if policy.kind == "flow" else "ddim")
+
+
+def make_estimator(cfg: MemoryConfig, task: str):
+    """The progress estimator ``cfg.estimator`` names, for ``task``."""
+    from rts_torchrl.envs import get_task
+    from rts_torchrl.memory import EnvStageProgress
+
+    if cfg.estimator == "stage":
+        return EnvStageProgress(get_task(task).num_stages, signal_key="stage")
+    if cfg.estimator == "success":
+        return EnvStageProgress(1, signal_key="success")
+    from rts_torchrl.critic import CriticProgress
+
+    return CriticProgress.from_checkpoint(str(resolve_checkpoint(cfg.critic)))
+
+
+def env_cameras(policy, memory=None) -> tuple[str, ...]:
+    """Cameras the env renders: the policy's, plus those the memory's estimator reads."""
+    cams = list(policy.config.cameras)
+    extra = getattr(getattr(memory, "estimator", None), "cameras", ())
+    cams += [c for c in extra if c not in cams]
+    return tuple(cams)
+
+
+def make_memory(cfg: DeployConfig, policy, num_envs: int):
+    """The success memory ``cfg.memory`` describes (its estimator built once)."""
+    from rts_torchrl.memory import SuccessMemory
+
+    m = cfg.memory
+    return SuccessMemory(
+        key_dim_of(policy), policy.chunk_size, policy.action_dim,
+        capacity=m.capacity, directory=m.dir, num_envs=num_envs,
+        estimator=make_estimator(m, cfg.env.task), interval=m.interval, eta=m.eta,
+        verify=m.verify, truncate=m.truncate,
+    )
+
+
+def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None):
+    """The (batched) deployment env, with ``transforms`` on the batch (in this process)."""
+    from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
+
+    from rts_torchrl.envs import AlohaBimanualEnv
+
+    shift = make_shifts(cfg.env)
+    cameras = tuple(policy.config.cameras) if cameras is None else tuple(cameras)
+    image_size = policy.config.image_size
+
+    def make_one():
+        return AlohaBimanualEnv(cfg.env.task, action_mode=cfg.env.action_mode, cameras=cameras,
+                                image_size=image_size, max_steps=cfg.env.max_steps,
+                                actions_per_step=cfg.execute, shift=shift)
+
+    if cfg.env.num_envs == 1:
+        env = make_one()
+    elif cfg.env.parallel:
+        env = ParallelEnv(cfg.env.num_envs, make_one, mp_start_method="fork")
+    else:
+        env = SerialEnv(cfg.env.num_envs, make_one)
+    transforms = [t for t in transforms if t is not None]
+    return TransformedEnv(env, Compose(*transforms)) if transforms else env
+
+
+def make_layout(env: EnvConfig):
+    """The :class:`~rts_torchrl.modules.ActionLayout` of the task's action mode."""
+    from rts_torchrl.envs import get_task
+    from rts_torchrl.modules import ActionLayout
+
+    return ActionLayout(**get_task(env.task).action_layout(env.action_mode))
+
+
+def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
+    """The arm's policy: the frozen base sampler, or RtS with ``cfg``'s settings."""
+    from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
+    from rts_torchrl.modules.samplers import make_sampler
+
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    if arm == "base":
+        return RetrieveThenSteerPolicy(frozen, memory, sampler=base_sampler_name(cfg, frozen),
+                                       generator=gen)
+    r = cfg.rts
+    kwargs = {k: v for k, v in cfg.sampler.items() if k != "name"}
+    sampler = make_sampler(cfg.sampler["name"], kind=frozen.kind, **kwargs)
+    gamma_sim = -1.0 if r.gamma_sim is None else float(r.gamma_sim)
+    guidance = AdaptiveGuidance(s_ref=gamma_sim, s_scale=r.s_scale or 5e-4, alpha=r.alpha,
+                                beta=r.beta, gamma=r.gamma, t_min=r.t_min, fixed_t0=r.fixed_t0)
+    return RetrieveThenSteerPolicy(
+        frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
+        gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
+        generator=gen,
+    )

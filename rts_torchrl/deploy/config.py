@@ -1,0 +1,330 @@
+"""The schema of ``rts deploy`` / ``rts ablate`` / ``rts evaluate``: dataclasses validated on
+construction.
+
+These dataclasses are the only place the defaults are written: the CLI registers them with
+Hydra's ConfigStore (``configs/deploy.yaml`` holds only the defaults list that picks the
+``sampler`` and ``memory`` groups), and building one from Python or from a Hydra composition
+runs the same ``__post_init__`` checks, so a bad name or value fails before anything runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ARMS",
+    "ESTIMATORS",
+    "LOGGERS",
+    "EnvConfig",
+    "MemoryConfig",
+    "RtSConfig",
+    "DeployConfig",
+    "AblateConfig",
+    "EvaluateConfig",
+    "resolve_checkpoint",
+]
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+#: what an arm may be: the frozen base sampler, or a steered policy
+ARMS = ("base", "rts")
+#: progress estimators a memory config may name
+ESTIMATORS = ("stage", "success", "critic")
+#: TorchRL loggers ``rts deploy`` can write through ('' = none)
+LOGGERS = ("csv", "tensorboard", "wandb", "")
+
+
+def _fail(owner: str, message: str) -> None:
+    raise ValueError(f"{owner}: {message}")
+
+
+def _check_range(owner: str, name: str, value, low=None, high=None, *, optional=False) -> None:
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(owner, f"{name} must be a number, got {value!r}.")
+    if (low is not None and value < low) or (high is not None and value > high):
+        bounds = f"in [{low}, {high}]" if low is not None and high is not None else (
+            f">= {low}" if low is not None else f"<= {high}")
+        _fail(owner, f"{name} must be {bounds}, got {value!r}.")
+
+
+def resolve_checkpoint(path: str) -> Path:
+    """``path`` as given when it exists (or is absolute), else relative to the repository."""
+    p = Path(path)
+    if p.exists() or p.is_absolute():
+        return p
+    in_repo = REPO_ROOT / p
+    return in_repo if in_repo.exists() else p
+
+
+@dataclass
+class EnvConfig:
+    """The deployment environment.
+
+    Attributes:
+        task: a task of the registry (:data:`rts_torchrl.envs.TASKS`).
+        action_mode: ``"ee"`` or ``"joint"``.
+        shift: ``"default"`` (the task's default deployment shift), ``"none"`` or a mapping
+            name -> magnitude such as ``{layout: 0.3}``.
+        shift_seed: seed of the shift's random parts (e.g. the narrowed layout region).
+        max_steps: control steps per episode.
+        num_envs: environments of the batch; ``parallel`` runs them in ParallelEnv workers.
+    """
+
+    task: str = "transfer_cube"
+    action_mode: str = "ee"
+    shift: Any = "default"
+    shift_seed: int = 0
+    max_steps: int = 400
+    num_envs: int = 1
+    parallel: bool = False
+
+    def __post_init__(self) -> None:
+        from rts_torchrl.envs import get_task, resolve_shift
+
+        owner = "env"
+        get_task(self.task).check_action_mode(self.action_mode)  # both list the valid names
+        resolve_shift(self.task, self.shift)  # raises listing the valid shifts
+        _check_range(owner, "max_steps", self.max_steps, 1)
+        _check_range(owner, "num_envs", self.num_envs, 1)
+
+    def resolved_shift(self) -> dict[str, float] | None:
+        """The shift mapping (``"default"`` resolved by the task registry), or ``None``."""
+        from rts_torchrl.envs import resolve_shift
+
+        return resolve_shift(self.task, self.shift)
+
+
+@dataclass
+class MemoryConfig:
+    """How the success memory is built (the ``memory`` config group holds variants).
+
+    Attributes:
+        capacity: entries kept (FIFO eviction); ``None`` is unlimited.
+        interval: progress evaluation interval Delta, in decision steps.
+        eta: completion threshold on the 0..1 score P.
+        verify / truncate: keep only episodes with P >= eta / only their prefix up to the
+            progress peak.
+        estimator: ``stage`` (env stage signal), ``success`` (env success label) or
+            ``critic`` (the learned progress critic at ``critic``).
+        dir: persist (and continue) the memory in this directory.
+    """
+
+    capacity: int | None = None
+    interval: int = 1
+    eta: float = 0.95
+    verify: bool = True
+    truncate: bool = True
+    estimator: str = "stage"
+    critic: str | None = None
+    dir: str | None = None
+
+    def __post_init__(self) -> None:
+        owner = "memory"
+        _check_range(owner, "capacity", self.capacity, 0, optional=True)
+        _check_range(owner, "interval", self.interval, 1)
+        _check_range(owner, "eta", self.eta, 0.0, 1.0)
+        if self.estimator not in ESTIMATORS:
+            _fail(owner, f"unknown estimator {self.estimator!r}; valid: {list(ESTIMATORS)}.")
+        if self.estimator == "critic":
+            if not self.critic:
+                _fail(owner, "estimator=critic needs memory.critic=<checkpoint>.")
+            if not resolve_checkpoint(self.critic).exists():
+                raise FileNotFoundError(f"memory: critic checkpoint {self.critic} not found.")
+        if self.dir is not None and Path(self.dir).exists() and not Path(self.dir).is_dir():
+            _fail(owner, f"dir {self.dir!r} exists and is not a directory.")
+
+
+@dataclass
+class RtSConfig:
+    """Retrieval, filtering, aggregation and guidance settings (the paper's symbols).
+
+    Attributes:
+        k: retrieval size K. tau: aggregation temperature. use_dtw / kappa: the DTW
+            consistency filter and its MAD multiplier.
+        t_min, alpha, beta, gamma: the confidence schedule; ``fixed_t0`` a constant t0.
+        gamma_sim: a fixed similarity gate; ``None`` calibrates it online from the memory
+            (``gate_quantile``, every ``recalibrate_every`` accepted episodes).
+        s_scale: a fixed similarity scale; ``None`` calibrates it.
+    """
+
+    k: int = 10
+    tau: float = 0.05
+    use_dtw: bool = True
+    kappa: float = 2.0
+    t_min: float = 0.3
+    alpha: float = 1.0
+    beta: float = 0.05
+    gamma: float = 2.0
+    fixed_t0: float | None = None
+    gamma_sim: float | None = None
+    s_scale: float | None = None
+    gate_quantile: float = 0.25
+    recalibrate_every: int = 5
+
+    def __post_init__(self) -> None:
+        owner = "rts"
+        _check_range(owner, "k", self.k, 1)
+        if self.tau <= 0:
+            _fail(owner, f"tau must be > 0, got {self.tau!r}.")
+        _check_range(owner, "kappa", self.kappa, 0.0)
+        _check_range(owner, "t_min", self.t_min, 0.0, 1.0)
+        _check_range(owner, "alpha", self.alpha)
+        _check_range(owner, "beta", self.beta)
+        _check_range(owner, "gamma", self.gamma)
+        _check_range(owner, "fixed_t0", self.fixed_t0, 0.0, 1.0, optional=True)
+        _check_range(owner, "gamma_sim", self.gamma_sim, -1.0, 1.0, optional=True)
+        if self.s_scale is not None and not self.s_scale > 0:
+            _fail(owner, f"s_scale must be > 0 or null, got {self.s_scale!r}.")
+        _check_range(owner, "gate_quantile", self.gate_quantile, 0.0, 1.0)
+        _check_range(owner, "recalibrate_every", self.recalibrate_every, 1)
+
+
+def _check_sampler(owner: str, name: str | None, what: str = "sampler") -> None:
+    from rts_torchrl.modules.samplers import SAMPLERS
+
+    if name is not None and name not in SAMPLERS:
+        _fail(owner, f"unknown {what} {name!r}; valid samplers: {sorted(SAMPLERS)}.")
+
+
+@dataclass
+class DeployConfig:
+    """Everything ``rts deploy`` runs.
+
+    Examples:
+        >>> cfg = DeployConfig(episodes=4)
+        >>> cfg.env.task, cfg.env.resolved_shift(), cfg.sampler["name"]
+        ('transfer_cube', {'layout': 0.3}, 'prior_guided_flow')
+        >>> DeployConfig(episodes=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: rts deploy: episodes must be >= 1, got 0.
+    """
+
+    checkpoint: str = "checkpoints/transfer_cube_ee_flow.pt"
+    episodes: int = 60
+    seed: int = 10_000
+    execute: int = 10
+    arms: list[str] = field(default_factory=lambda: list(ARMS))
+    sampler: dict[str, Any] = field(default_factory=lambda: {"name": "prior_guided_flow"})
+    base_sampler: str | None = None  #: defaults to the policy kind's base sampler
+    env: EnvConfig = field(default_factory=EnvConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    rts: RtSConfig = field(default_factory=RtSConfig)
+    logger: str = "csv"
+    video: bool = False
+    progress: bool = True
+    out_dir: str = "outputs/deploy"
+
+    _owner = "rts deploy"
+
+    def __post_init__(self) -> None:
+        owner = self._owner
+        for name, cls in (("env", EnvConfig), ("memory", MemoryConfig), ("rts", RtSConfig)):
+            value = getattr(self, name)
+            if isinstance(value, Mapping):
+                setattr(self, name, _build(cls, value, f"{owner}: {name}"))
+        self.arms = list(self.arms)
+        self.sampler = dict(self.sampler)
+        _check_range(owner, "episodes", self.episodes, 1)
+        _check_range(owner, "execute", self.execute, 1)
+        _check_sampler(owner, self.sampler.get("name"))
+        _check_sampler(owner, self.base_sampler, "base_sampler")
+        bad = sorted(set(self.arms) - set(ARMS))
+        if bad or not self.arms:
+            _fail(owner, f"arms must be a non-empty subset of {list(ARMS)}, got {self.arms}.")
+        if self.logger not in LOGGERS:
+            _fail(owner, f"logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
+        if self.video and not self.logger:
+            _fail(owner, "video=true writes through a logger; set logger=csv (or another).")
+        if not resolve_checkpoint(self.checkpoint).exists():
+            raise FileNotFoundError(f"{owner}: checkpoint {self.checkpoint} not found.")
+        out = Path(self.out_dir)
+        for parent in (out, *out.parents):
+            if parent.exists():
+                if not parent.is_dir():
+                    _fail(owner, f"out_dir {self.out_dir!r} lies under {str(parent)!r}, which is a file.")
+                break
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any]):
+        """Builds a config from a plain mapping; unknown settings fail with the valid ones."""
+        return _build(cls, raw, cls._owner)
+
+
+@dataclass
+class AblateConfig(DeployConfig):
+    """``rts ablate``: the deployment settings every variant starts from, plus the studies.
+
+    Attributes:
+        study: studies to run (default: all of :data:`rts_torchrl.deploy.ablation.STUDIES`).
+        variant: run only these variants of the studies (default: all).
+        seeds: deployment seeds (each a different sequence of layouts).
+        name: name of the tables (default: the studies joined by ``_``).
+        cached_only: run nothing; tables from the runs already cached under ``out_dir``.
+    """
+
+    episodes: int = 40
+    out_dir: str = "outputs/ablate"
+    study: list[str] = field(default_factory=list)
+    variant: list[str] = field(default_factory=list)
+    seeds: list[int] = field(default_factory=lambda: [10_000, 20_000, 30_000])
+    name: str | None = None
+    cached_only: bool = False
+
+    _owner = "rts ablate"
+
+    def __post_init__(self) -> None:
+        from rts_torchrl.deploy.ablation import STUDIES
+
+        super().__post_init__()
+        self.study, self.variant, self.seeds = list(self.study), list(self.variant), list(self.seeds)
+        bad = sorted(set(self.study) - set(STUDIES))
+        if bad:
+            _fail(self._owner, f"unknown studies {bad}; valid studies: {sorted(STUDIES)}.")
+        if not self.seeds:
+            _fail(self._owner, "seeds needs at least one seed, e.g. seeds=[10000,20000].")
+
+    def deploy_config(self) -> dict[str, Any]:
+        """The deployment part of this config, as a mapping for :func:`run_ablation`."""
+        from dataclasses import asdict
+
+        names = {f.name for f in fields(DeployConfig)}
+        return {k: v for k, v in asdict(self).items() if k in names}
+
+
+@dataclass
+class EvaluateConfig:
+    """``rts evaluate``: success rate of a checkpoint with its base sampler.
+
+    Episodes run through the same runner and seeding as ``rts deploy``: ``seed=S`` sees the
+    initial states of ``rts deploy seed=S``'s base arm.
+    """
+
+    checkpoint: str = "checkpoints/transfer_cube_ee_flow.pt"
+    episodes: int = 50
+    seed: int = 10_000
+    execute: int = 10
+    env: EnvConfig = field(default_factory=lambda: EnvConfig(shift="none"))
+    out: str | None = None  #: write the per-episode results as JSON
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        owner = "rts evaluate"
+        if isinstance(self.env, Mapping):
+            self.env = _build(EnvConfig, self.env, f"{owner}: env")
+        _check_range(owner, "episodes", self.episodes, 1)
+        _check_range(owner, "execute", self.execute, 1)
+        if not resolve_checkpoint(self.checkpoint).exists():
+            raise FileNotFoundError(f"{owner}: checkpoint {self.checkpoint} not found.")
+
+
+def _build(cls, raw: Mapping[str, Any], owner: str):
+    valid = {f.name for f in fields(cls)}
+    unknown = sorted(set(raw) - valid)
+    if unknown:
+        raise ValueError(f"{owner}: unknown settings {unknown}; valid: {sorted(valid)}.")
+    return cls(**dict(raw))

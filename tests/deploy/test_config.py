@@ -1,0 +1,95 @@
+"""One schema per command: dataclasses validated on construction, Hydra overrides, one-line errors."""
+
+from dataclasses import asdict
+
+import pytest
+
+from rts_torchrl.cli import build_config, load_config, main
+from rts_torchrl.deploy.config import AblateConfig, DeployConfig, EnvConfig, MemoryConfig, RtSConfig
+
+
+def test_yaml_holds_no_second_copy_of_the_defaults():
+    # the composed default config is the dataclass's defaults, group by group
+    assert load_config("deploy", []) == asdict(DeployConfig())
+    cfg = build_config("deploy", [])
+    assert isinstance(cfg, DeployConfig) and isinstance(cfg.memory, MemoryConfig)
+    assert cfg == DeployConfig()
+    abl = build_config("ablate", ["study=[component]", "seeds=[5,6]"])
+    assert isinstance(abl, AblateConfig) and abl.study == ["component"] and abl.seeds == [5, 6]
+    assert abl.episodes == 40 and abl.deploy_config()["episodes"] == 40
+
+
+def test_groups_and_overrides_compose_onto_the_schema():
+    cfg = build_config("deploy", ["sampler=output_interpolation", "sampler.lam=0.3",
+                                  "memory=unverified", "env.shift={layout:0.1}", "rts.k=5"])
+    assert cfg.sampler == {"name": "output_interpolation", "lam": 0.3}
+    assert (cfg.memory.verify, cfg.memory.truncate, cfg.memory.estimator) == (False, False, "stage")
+    assert cfg.env.resolved_shift() == {"layout": 0.1} and cfg.rts.k == 5
+    assert build_config("deploy", ["env.shift=none"]).env.resolved_shift() is None
+    toy = build_config("toy", ["sampler=output_interpolation", "sampler.lam=0.25"])
+    assert toy.sampler == {"name": "output_interpolation", "lam": 0.25}  # rts toy keeps them
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: DeployConfig(episodes=0), "episodes must be >= 1, got 0"),
+        (lambda: DeployConfig(execute=0), "execute must be >= 1"),
+        (lambda: DeployConfig(arms=["base", "oracle"]), "arms must be"),
+        (lambda: DeployConfig(sampler={"name": "bogus"}), "valid samplers"),
+        (lambda: DeployConfig(logger="stdout"), "logger must be one of"),
+        (lambda: RtSConfig(k=0), "k must be >= 1"),
+        (lambda: RtSConfig(fixed_t0=1.5), r"fixed_t0 must be in \[0.0, 1.0\]"),
+        (lambda: RtSConfig(tau=0.0), "tau must be > 0"),
+        (lambda: MemoryConfig(eta=2), r"eta must be in \[0.0, 1.0\]"),
+        (lambda: MemoryConfig(estimator="magic"), "valid"),
+        (lambda: MemoryConfig(estimator="critic"), "needs memory.critic"),
+        (lambda: EnvConfig(task="stack_blocks"), "stack_blocks"),
+        (lambda: EnvConfig(shift={"fog": 0.5}), "fog"),
+        (lambda: EnvConfig(num_envs=0), "num_envs must be >= 1"),
+        (lambda: DeployConfig.from_dict({"rts": {"K": 3}}), "unknown settings"),
+        (lambda: DeployConfig.from_dict({"episodez": 3}), "unknown settings"),
+    ],
+)
+def test_bad_values_fail_on_construction(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_missing_files_and_out_dir_under_a_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere.pt"):
+        DeployConfig(checkpoint="nowhere.pt")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="which is a file"):
+        DeployConfig(out_dir=str(tmp_path / "file" / "out"))
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["deploy", "episodes=abc"], "episodes"),
+        (["deploy", "episodes=1.5"], "episodes"),
+        (["deploy", "execute=0"], "execute must be >= 1"),
+        (["deploy", "memory.eta=2"], "eta must be in"),
+        (["deploy", "rts.k=0"], "k must be >= 1"),
+        (["deploy", "sampler=bogus"], "valid sampler: .*prior_guided_flow"),
+        (["deploy", "sampler.name=bogus"], "valid samplers"),
+        (["deploy", "env.task=stack_blocks"], "stack_blocks"),
+        (["deploy", "bogus=1"], "valid settings"),
+        (["deploy", "--memory", "x"], "key=value"),
+        (["evaluate", "episodes=0"], "episodes must be >= 1"),
+        (["evaluate", "env.shift={fog:1}"], "fog"),
+        (["ablate", "study=[everything]"], "valid studies"),
+        (["ablate", "seeds=[]"], "at least one seed"),
+        (["memory", "inspect"], "dir=PATH"),
+        (["memory", "inspect", "somewhere"], "key=value"),
+        (["toy", "+warp=1"], "valid settings"),
+    ],
+)
+def test_cli_bad_input_is_one_line_before_anything_runs(tmp_path, argv, message):
+    with pytest.raises(SystemExit, match=message) as err:
+        main([*argv, f"out_dir={tmp_path / 'out'}"] if argv[0] in ("deploy", "ablate") else argv)
+    text = str(err.value)
+    assert text.startswith(f"rts {' '.join(argv[:2]) if argv[0] == 'memory' else argv[0]}: ")
+    assert "\n" not in text and "Traceback" not in text
+    assert not (tmp_path / "out").exists()
