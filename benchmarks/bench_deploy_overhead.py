@@ -27,7 +27,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
 
-from rts_torchrl.deploy.actor import OnlineSimilarityCalibration  # noqa: E402
 from rts_torchrl.deploy.deployment import (  # noqa: E402
     DeployConfig,
     _resolve_checkpoint,
@@ -36,7 +35,10 @@ from rts_torchrl.deploy.deployment import (  # noqa: E402
     make_policy,
     run_arm,
 )
-from rts_torchrl.modules import AdaptiveGuidance  # noqa: E402
+from rts_torchrl.modules import (
+    AdaptiveGuidance,  # noqa: E402
+    OnlineSimilarityCalibration,  # noqa: E402
+)
 from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 

@@ -39,15 +39,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch  # noqa: E402
 from _report import REPO_ROOT, format_table, machine_info, write_section  # noqa: E402
 
-from rts_torchrl.memory import EnvStageProgress, SuccessMemory, calibrate_episode  # noqa: E402
-from rts_torchrl.policies.critic import CriticProgress, PairwiseProgressCritic  # noqa: E402
-from rts_torchrl.policies.critic_eval import (  # noqa: E402
+from rts_torchrl.critic import CriticProgress, PairwiseProgressCritic  # noqa: E402
+from rts_torchrl.critic.evaluation import (  # noqa: E402
     discriminator_metrics,
     discriminator_scores,
     load_rollouts,
     precision_recall_curve,
     record_rollouts,
 )
+from rts_torchrl.memory import EnvStageProgress, SuccessMemory, calibrate_episode  # noqa: E402
 
 REPORT = "docs/critic.md"
 TITLE = "Progress critic as a success discriminator"
@@ -56,7 +56,7 @@ PAPER = {"accuracy": 0.676, "precision": 0.970, "recall": 0.678, "f1": 0.798}
 DEFAULT_INTERVAL = inspect.signature(SuccessMemory).parameters["interval"].default
 _FILE_HEADER = """# Learned progress critic
 
-The VLAC-style pairwise progress critic of `rts_torchrl.policies.critic`, trained on the
+The VLAC-style pairwise progress critic of `rts_torchrl.critic`, trained on the
 scripted demonstrations and evaluated as the success discriminator of the success memory.
 The section below is produced by the command named in it, run from the repository root;
 re-running it replaces the section in place.

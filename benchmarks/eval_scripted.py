@@ -39,9 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import REPO_ROOT, command_line, format_table, machine_info, write_section  # noqa: E402
 
-from rts_torchrl.envs import TASKS, AlohaBimanualEnv  # noqa: E402
+from rts_torchrl.envs import TASKS, AlohaBimanualEnv, get_task  # noqa: E402
 from rts_torchrl.envs.scripted import (  # noqa: E402
-    SCRIPTED_POLICIES,
     JointReplay,
     record_joint_trajectory,
     run_episode,
@@ -81,7 +80,7 @@ def evaluate(task: str, seeds: list[int], actions_per_step: int) -> dict[str, Ta
     tallies = {"ee": Tally(), "joint replay": Tally(), "joint replay, plain": Tally()}
     for seed in seeds:
         start = time.perf_counter()
-        res = run_episode(ee_env, SCRIPTED_POLICIES[task](actions_per_step=n), seed=seed)
+        res = run_episode(ee_env, get_task(task).demonstrator(actions_per_step=n), seed=seed)
         tallies["ee"].add(seed, res.success, res.steps, time.perf_counter() - start)
         start = time.perf_counter()
         demo = record_joint_trajectory(task, seed)

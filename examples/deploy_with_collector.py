@@ -13,11 +13,15 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
-from rts_torchrl.deploy.actor import ChunkExecutionActor, OnlineSimilarityCalibration
-from rts_torchrl.deploy.deployment import reference_key_dim
-from rts_torchrl.envs import AlohaBimanualEnv, SuccessMemoryWriter
+from rts_torchrl.envs import AlohaBimanualEnv, SuccessMemoryWriter, get_task
 from rts_torchrl.memory import SuccessMemory
-from rts_torchrl.modules import ActionLayout, RetrieveThenSteerPolicy
+from rts_torchrl.modules import (
+    ActionLayout,
+    ChunkExecutionActor,
+    OnlineSimilarityCalibration,
+    RetrievalKeyEncoder,
+    RetrieveThenSteerPolicy,
+)
 from rts_torchrl.policies import ReferenceVLA, parameter_hash
 
 parser = argparse.ArgumentParser()
@@ -29,9 +33,10 @@ args = parser.parse_args()
 frozen = ReferenceVLA.load("checkpoints/transfer_cube_ee_flow.pt")
 before = parameter_hash(frozen)
 cfg = frozen.config
-memory = SuccessMemory(reference_key_dim(cfg), cfg.chunk_size, cfg.action_dim,
+key_dim = RetrievalKeyEncoder.key_dim(frozen.token_shape)    # pooled tokens of its cameras
+memory = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim,
                        directory=args.memory)                 # oracle stage progress, eta 0.95
-layout = ActionLayout(14, rotations=[3, 10], grippers=[6, 13], gripper_low=0.0, gripper_high=1.0)
+layout = ActionLayout(**get_task("transfer_cube").action_layout("ee"))  # rotations, grippers
 rts = RetrieveThenSteerPolicy(frozen, memory, layout=layout, sampler="prior_guided_flow",
                               generator=torch.Generator().manual_seed(0))
 gate = OnlineSimilarityCalibration(rts)                       # closed until 2 episodes are in

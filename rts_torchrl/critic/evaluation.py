@@ -92,27 +92,44 @@ def record_rollouts(
     Returns:
         the summary written to ``out/rollouts.json``.
     """
+    from torchrl.envs import TransformedEnv
     from tqdm import tqdm
 
-    from rts_torchrl.deploy.config import DeployConfig, EnvConfig
-    from rts_torchrl.deploy.deployment import run_arm
-    from rts_torchrl.envs import EpisodeFrames
+    from rts_torchrl.envs import AlohaBimanualEnv, EpisodeFrames, resolve_shift, run_episodes
+    from rts_torchrl.memory import SuccessMemory
+    from rts_torchrl.modules import (
+        ChunkExecutionActor,
+        RetrievalKeyEncoder,
+        RetrieveThenSteerPolicy,
+    )
     from rts_torchrl.policies.reference import ReferenceVLA
 
     if int(episodes) < 1:
         raise ValueError(f"record_rollouts: episodes must be >= 1, got {episodes!r}.")
     policy = ReferenceVLA.load(checkpoint)
-    env = EnvConfig(task=task, action_mode=action_mode, shift=shift, max_steps=max_steps)
-    cfg = DeployConfig(episodes=int(episodes), seed=int(seed), execute=execute, arms=["base"],
-                       env=env, logger="", progress=False)
+    cfg = policy.config
+    shift = resolve_shift(task, shift)
+    render = tuple(dict.fromkeys((*cfg.cameras, *cameras)))
     capture = EpisodeFrames(cameras)
-    render = tuple(dict.fromkeys((*policy.config.cameras, *cameras)))
+    env = TransformedEnv(
+        AlohaBimanualEnv(task, action_mode=action_mode, cameras=render, image_size=cfg.image_size,
+                         max_steps=max_steps, actions_per_step=execute, shift=shift),
+        capture)
+    # the base arm of rts deploy: an empty memory, the policy kind's base sampler, the
+    # sampler noise seeded with the run's seed
+    memory = SuccessMemory(RetrievalKeyEncoder.key_dim(policy.token_shape), cfg.chunk_size,
+                           cfg.action_dim)
+    base = RetrieveThenSteerPolicy(policy, memory,
+                                   sampler="flow_euler" if cfg.kind == "flow" else "ddim",
+                                   generator=torch.Generator().manual_seed(int(seed)))
     start = time.time()
-    bar = tqdm(total=int(episodes), disable=not progress,
-               desc=f"rollouts {env.resolved_shift() or 'nominal'}")
+    bar = tqdm(total=int(episodes), disable=not progress, desc=f"rollouts {shift or 'nominal'}")
     with torch.no_grad():
-        records, _ = run_arm(cfg, policy, "base", bar=bar, transforms=[capture], cameras=render)
+        records = run_episodes(env, ChunkExecutionActor(base, execute), episodes_per_env=int(episodes),
+                               seed=int(seed), num_stages=env.base_env.num_stages,
+                               on_episode=lambda rec: bar.update()).records
     bar.close()
+    env.close()
     # EpisodeFrames keeps every finished episode; the records are the first `episodes`
     by_order = capture.episodes[: len(records)]
     offsets = [0]
@@ -121,8 +138,8 @@ def record_rollouts(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"checkpoint": str(checkpoint), "task": task, "action_mode": action_mode,
-            "execute": execute, "shift": env.resolved_shift(), "seed": int(seed),
-            "image_size": list(policy.config.image_size), "minutes": (time.time() - start) / 60}
+            "execute": execute, "shift": shift, "seed": int(seed),
+            "image_size": list(cfg.image_size), "minutes": (time.time() - start) / 60}
     record = {
         "format": ROLLOUTS_FORMAT,
         "cameras": list(cameras),

@@ -23,6 +23,7 @@ exactly the negative change and a static pair (identical frames) exactly ``0``.
 
 from __future__ import annotations
 
+import io
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -253,10 +254,11 @@ class PairwiseProgressCritic(nn.Module):
 
     def save(self, path: str | os.PathLike, extra: dict | None = None) -> None:
         """Writes the checkpoint atomically (temporary file, then rename)."""
-        path = str(path)
-        tmp = path + ".tmp"
-        torch.save(self.checkpoint(extra), tmp)
-        os.replace(tmp, path)
+        from rts_torchrl._io import atomic_write_bytes
+
+        buffer = io.BytesIO()
+        torch.save(self.checkpoint(extra), buffer)
+        atomic_write_bytes(path, buffer.getvalue())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PairwiseProgressCritic:

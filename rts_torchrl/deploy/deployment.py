@@ -15,12 +15,12 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-from rts_torchrl.deploy.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 from rts_torchrl.deploy.build import env_cameras, key_dim_of, make_env, make_memory, make_policy
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint
 from rts_torchrl.deploy.plots import plot_cumulative_success
 from rts_torchrl.deploy.summary import summarize
 from rts_torchrl.envs.episodes import EpisodeRecord, EpisodeStatistics
+from rts_torchrl.modules.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 
 __all__ = ["run_arm", "run_deployment", "episodes_per_env", "config_json"]
 

@@ -21,7 +21,6 @@ from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import FlowMatchingPolicy
 
-from rts_torchrl.deploy.actor import ChunkExecutionActor
 from rts_torchrl.deploy.summary import summarize
 from rts_torchrl.deploy.summary import summary_table as deploy_summary_table
 from rts_torchrl.envs.episodes import EpisodeStatistics
@@ -29,6 +28,7 @@ from rts_torchrl.envs.runner import run_episodes
 from rts_torchrl.envs.transforms import SuccessMemoryWriter
 from rts_torchrl.memory import EnvStageProgress, SuccessMemory
 from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
+from rts_torchrl.modules.actor import ChunkExecutionActor
 from rts_torchrl.modules.samplers import make_sampler
 from rts_torchrl.policies import FlowMatchingPolicyAdapter, parameter_hash
 

@@ -624,16 +624,6 @@ class ScriptedInsertion(ScriptedEEPolicy):
         return left, right
 
 
-def __getattr__(name: str):
-    # TODO(issue 9): remove once callers moved (benchmarks/eval_scripted.py); the registry
-    # (rts_torchrl.envs.tasks, TaskSpec.demonstrator) names each task's demonstrator.
-    if name == "SCRIPTED_POLICIES":
-        from rts_torchrl.envs.tasks import TASKS
-
-        return {task: spec.demonstrator for task, spec in TASKS.items()}
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 # ---------------------------------------------------------------------- episodes
 @dataclass
 class EpisodeResult:

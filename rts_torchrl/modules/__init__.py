@@ -1,5 +1,6 @@
 """TensorDict modules of Retrieve-then-Steer."""
 
+from rts_torchrl.modules.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
 from rts_torchrl.modules.guidance import AdaptiveGuidance
@@ -28,6 +29,8 @@ __all__ = [
     "EliteAggregator",
     "AdaptiveGuidance",
     "RetrieveThenSteerPolicy",
+    "ChunkExecutionActor",
+    "OnlineSimilarityCalibration",
     "Sampler",
     "FlowEulerSampler",
     "PriorGuidedFlowSampler",

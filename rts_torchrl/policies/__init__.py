@@ -29,11 +29,6 @@ _LAZY = {
     "LeRobotDiffusionAdapter": "rts_torchrl.policies.lerobot_adapters",
     "import_lerobot": "rts_torchrl.policies._lerobot_import",
     "torchvision_placeholder": "rts_torchrl.policies._lerobot_import",
-    # TODO(issue 9): remove once callers moved (tests/envs/test_transforms.py); the critic
-    # is in rts_torchrl.critic (a layer above policies, hence imported lazily here).
-    "CriticProgress": "rts_torchrl.critic",
-    "PairwiseProgressCritic": "rts_torchrl.critic",
-    "PairwiseProgressCriticConfig": "rts_torchrl.critic",
 }
 
 

@@ -8,6 +8,7 @@ context tokens and predict the flow velocity (or the diffusion noise).
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -278,12 +279,11 @@ class ReferenceVLA(GenerativePolicy):
 
     def save(self, path, extra: dict | None = None) -> None:
         """Writes the checkpoint atomically (temporary file, then rename)."""
-        import os
+        from rts_torchrl._io import atomic_write_bytes
 
-        path = str(path)
-        tmp = path + ".tmp"
-        torch.save(self.checkpoint(extra), tmp)
-        os.replace(tmp, path)
+        buffer = io.BytesIO()
+        torch.save(self.checkpoint(extra), buffer)
+        atomic_write_bytes(path, buffer.getvalue())
 
     @classmethod
     def load(cls, path) -> ReferenceVLA:

@@ -384,7 +384,7 @@ def test_discriminator_on_a_recording_and_the_cli(tmp_path, monkeypatch):
     frames = frames.view(-1, 1, 1, 1).expand(-1, 3, 32, 32).contiguous()
     record = {"format": ROLLOUTS_FORMAT, "cameras": ["top"], "frames": {"top": frames},
               "offsets": torch.tensor([0, 3, 7, 9]), "stages": torch.zeros(9, dtype=torch.int64),
-              "seeds": torch.tensor([1, 2, 3]), "success": torch.tensor([True, False, False]),
+              "episodes": torch.tensor([0, 1, 2]), "success": torch.tensor([True, False, False]),
               "max_stage": torch.tensor([4, 0, 0]), "steps": torch.tensor([20, 30, 10]),
               "meta": {"shift": None}}
     torch.save(record, tmp_path / "rollouts.pt")
@@ -392,7 +392,7 @@ def test_discriminator_on_a_recording_and_the_cli(tmp_path, monkeypatch):
     res = discriminator_scores(loaded, CriticProgress(Fixed(tiny_config())), interval=1)
     assert res["accepted"].tolist() == [True, False, True]
     torch.save({"format": "other"}, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="is not a rts_torchrl.CriticRollouts/1 recording"):
+    with pytest.raises(ValueError, match=f"is not a {ROLLOUTS_FORMAT} recording"):
         load_rollouts(tmp_path / "bad.pt")
 
     ckpt = tmp_path / "critic.pt"

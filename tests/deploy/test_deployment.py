@@ -143,9 +143,9 @@ def test_rts_evaluate_sees_the_episodes_of_the_deploy_base_arm(tmp_path):
 
 
 def _small_rts(verify=True, max_steps=20, execute=5):
-    from rts_torchrl.deploy.actor import ChunkExecutionActor
     from rts_torchrl.envs import AlohaBimanualEnv, SuccessMemoryWriter
     from rts_torchrl.modules import RetrieveThenSteerPolicy
+    from rts_torchrl.modules.actor import ChunkExecutionActor
     from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig
 
     torch.manual_seed(0)
@@ -188,8 +188,8 @@ def test_a_deployment_with_every_rts_key_renamed(tmp_path):
     namespace; the memory writer and the episode statistics read them from the actor."""
     from dataclasses import fields as dc_fields
 
-    from rts_torchrl.deploy.actor import ChunkExecutionActor
     from rts_torchrl.deploy.deployment import run_arm
+    from rts_torchrl.modules.actor import ChunkExecutionActor
     from rts_torchrl.policies import ReferenceVLA
 
     cfg = config(tmp_path, episodes=3, arms=["rts"], env={"max_steps": 30},

@@ -237,9 +237,9 @@ def test_writer_with_the_shipped_critic_accepts_a_scripted_success_from_frames()
     """Real env frames -> the learned critic at interval 10 -> the success is committed."""
     from pathlib import Path
 
+    from rts_torchrl.critic import CriticProgress, PairwiseProgressCritic
     from rts_torchrl.envs import AlohaBimanualEnv
     from rts_torchrl.envs.demos import make_demonstrator
-    from rts_torchrl.policies import CriticProgress, PairwiseProgressCritic
 
     root = Path(__file__).resolve().parents[2]
     critic = PairwiseProgressCritic.load(root / "checkpoints" / "transfer_cube_critic.pt")

@@ -10,10 +10,11 @@ from torchrl.envs import MultiAction, TransformedEnv
 from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import FlowMatchingPolicy
 
-from rts_torchrl.deploy.actor import LATENCY_KEY, ChunkExecutionActor
+from rts_torchrl.keys import LATENCY_KEY
 from rts_torchrl.keys import LATENCY_KEY as SCHEMA_LATENCY_KEY
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules import RetrieveThenSteerPolicy
+from rts_torchrl.modules.actor import ChunkExecutionActor
 from rts_torchrl.policies import FlowMatchingPolicyAdapter
 
 OBS, H, A = 5, 4, 2

@@ -14,12 +14,9 @@ from tensordict.utils import NestedKey
 
 from rts_torchrl.keys import LATENCY_KEY, rename_keys
 from rts_torchrl.memory import calibrate_similarity
-from rts_torchrl.modules import RetrieveThenSteerPolicy
+from rts_torchrl.modules.policy import RetrieveThenSteerPolicy
 
-__all__ = ["ChunkExecutionActor", "LATENCY_KEY", "OnlineSimilarityCalibration"]
-
-# LATENCY_KEY lives in rts_torchrl.keys; imported above and re-exported here.
-# TODO(issue 9): remove once callers moved
+__all__ = ["ChunkExecutionActor", "OnlineSimilarityCalibration"]
 
 
 class ChunkExecutionActor(TensorDictModuleBase):
