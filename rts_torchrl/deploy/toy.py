@@ -57,6 +57,7 @@ class ToyConfig:
     t_min: float = 0.3
     eta: float = 0.95
     out_dir: str = "outputs/toy"
+    progress: bool = True
 
     def __post_init__(self) -> None:
         from rts_torchrl.deploy.config import _check_range, _check_sampler
@@ -121,7 +122,7 @@ def make_toy_env(cfg: ToyConfig, transforms=()) -> TransformedEnv:
     return TransformedEnv(env, Compose(limit, MultiAction(), *transforms))
 
 
-def run_toy_deployment(cfg: ToyConfig, progress: bool = True) -> dict:
+def run_toy_deployment(cfg: ToyConfig) -> dict:
     """Base vs RtS on the same seeded episodes; returns per-episode records and the summary."""
     from tqdm import tqdm
 
@@ -149,7 +150,7 @@ def run_toy_deployment(cfg: ToyConfig, progress: bool = True) -> dict:
             k=cfg.k, gamma_sim=cfg.gamma_sim, tau=cfg.tau, guidance=guidance,
             generator=torch.Generator().manual_seed(cfg.seed)),
     }
-    bar = tqdm(total=2 * cfg.episodes, disable=not progress, desc="toy deploy")
+    bar = tqdm(total=2 * cfg.episodes, disable=not cfg.progress, desc="toy deploy")
     records = {}
     for name, policy in arms.items():
         stats = EpisodeStatistics(num_stages=1, arm=name, actions_per_step=cfg.chunk_size,

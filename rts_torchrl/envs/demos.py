@@ -265,7 +265,7 @@ class DemosConfig:
     episodes: int = 50
     out: str = "demos/transfer_cube"
     action_mode: str = "ee"
-    cameras: list[str] = field(default_factory=lambda: ["top"])
+    cameras: list[str] = field(default_factory=lambda: ["top", "left_wrist", "right_wrist"])
     image_size: list[int] = field(default_factory=lambda: [96, 128])
     max_steps: int = 400
     shift: Any = "none"

@@ -193,7 +193,6 @@ class OnlineSimilarityCalibration:
         self.s_scale = s_scale
         self.history: list[dict] = []
         self._accepted = 0
-        self._written = policy.memory.stats()["entries_written"]
         self.policy.retriever.gamma_sim = self.CLOSED
         self.update()
 
@@ -212,10 +211,10 @@ class OnlineSimilarityCalibration:
                              "s_scale": self.policy.guidance.params["s_scale"]})
         return True
 
-    def __call__(self, env_index: int, calibration) -> None:
-        written = self.policy.memory.stats()["entries_written"]
-        grew, self._written = written > self._written, written
-        if not grew:
+    def __call__(self, env_index: int, result) -> None:
+        """The writer's ``on_commit``: ``result`` is the memory's
+        :class:`~rts_torchrl.memory.CommitResult`; episodes that wrote nothing are skipped."""
+        if not result.written:
             return
         self._accepted += 1
         if len(self.history) == 0 or self._accepted % self.every == 0:
