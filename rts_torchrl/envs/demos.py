@@ -10,20 +10,28 @@ A row holds ``observation`` (``image/<camera>`` uint8 ``[3, H, W]``, ``state``),
 Episodes are written whole: the steps go into the storage first and the manifest (rewritten
 atomically) is what makes them part of the dataset, so an interrupted run never leaves a
 half-written episode; rows past the manifest's count are ignored on reading.
+
+Reading never unpickles: :func:`load_memmap_tensors` maps the ``*.memmap`` files from the
+JSON ``meta.json`` files itself (``TensorDict.load_memmap`` would load a planted
+``other.pickle`` or a non-tensor entry with pickle), and refuses a storage directory that
+holds anything else.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, RoundRobinWriter
 
 from rts_torchrl._io import atomic_write_json
@@ -33,6 +41,7 @@ __all__ = [
     "Demonstrator",
     "record_demos",
     "DemoDataset",
+    "load_memmap_tensors",
     "as_policy",
     "make_demonstrator",
     "DemosConfig",
@@ -186,11 +195,146 @@ def record_demos(
     return manifest
 
 
+#: dtypes a demo storage may hold (what ``record_demos`` writes, and the other plain ones)
+_DTYPES = {str(d): d for d in (torch.float16, torch.bfloat16, torch.float32, torch.float64,
+                               torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64,
+                               torch.bool)}
+_KEY = re.compile(r"[A-Za-z0-9_]+")
+#: the non-entry fields of a plain TensorDict's meta.json
+_META_FIELDS = {"shape", "device", "_type", "_class", "_format_version"}
+_PLAIN = ("tensordict:TensorDict", "<class 'tensordict._td.TensorDict'>")
+
+
+def load_memmap_tensors(directory: str | os.PathLike, *, owner: str = "load_memmap_tensors",
+                        extra_files: tuple[str, ...] = ()) -> TensorDict:
+    """Maps a TensorDict memmap directory (``TensorDict.memmap``, ``LazyMemmapStorage.dumps``)
+    read-only, without unpickling anything.
+
+    Only what a plain TensorDict of tensors writes is read: ``meta.json`` (JSON), one
+    ``<key>.memmap`` file per tensor (dtype and shape from ``meta.json``, mapped with
+    :meth:`~tensordict.MemoryMappedTensor.from_filename` in copy-on-write mode) and one
+    sub-directory per nested TensorDict. A directory that holds anything else (an
+    ``other.pickle``, a non-tensor or tensorclass entry, an unknown file, a file of the wrong
+    size, a key that is not a plain name) is refused, naming the file.
+
+    Args:
+        directory: the memmap directory.
+
+    Keyword Args:
+        owner (str): who is reading (named in the errors).
+        extra_files (tuple of str): other file names allowed (never read) at the top level,
+            e.g. ``("storage_metadata.json",)`` beside a ``LazyMemmapStorage``'s tensors.
+
+    Raises:
+        ValueError: the directory holds something a plain memmap of tensors never has, or a
+            tensor file does not match its metadata.
+
+    Examples:
+        >>> import tempfile
+        >>> path = tempfile.mkdtemp()
+        >>> _ = TensorDict({"a": torch.arange(3), "n": {"b": torch.ones(3, 2)}}, [3]).memmap(path)
+        >>> td = load_memmap_tensors(path)
+        >>> td["a"].tolist(), td["n", "b"].shape
+        ([0, 1, 2], torch.Size([3, 2]))
+    """
+    return _load_tensors(Path(directory), owner, set(extra_files), depth=0)
+
+
+def _refuse(owner: str, path: Path, why: str) -> None:
+    raise ValueError(
+        f"{owner}: refusing {path}: {why}. A demo storage holds only meta.json, <key>.memmap "
+        f"files and nested directories (nothing is unpickled); remove what you did not write "
+        f"or record the dataset again with `rts demos`."
+    )
+
+
+def _load_tensors(directory: Path, owner: str, extra: set[str], depth: int) -> TensorDict:
+    if depth > 16:
+        _refuse(owner, directory, "nested too deep")
+    meta_path = directory / "meta.json"
+    if not meta_path.is_file():
+        _refuse(owner, directory, "no meta.json")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        _refuse(owner, meta_path, f"unreadable JSON ({type(err).__name__})")
+    if not isinstance(meta, dict) or meta.get("_class", meta.get("_type")) not in _PLAIN:
+        _refuse(owner, meta_path, "not the metadata of a plain TensorDict "
+                f"(type {meta.get('_type') if isinstance(meta, dict) else meta!r})")
+    shape = meta.get("shape")
+    if not isinstance(shape, list) or not all(isinstance(d, int) and d >= 0 for d in shape):
+        _refuse(owner, meta_path, f"bad batch shape {shape!r}")
+    expected = {"meta.json"} | (extra if depth == 0 else set())
+    leaves: dict[str, Any] = {}
+    for key, entry in meta.items():
+        if not isinstance(entry, dict):
+            if key not in _META_FIELDS:
+                _refuse(owner, meta_path, f"unknown field {key!r}")
+            continue
+        if not _KEY.fullmatch(key):
+            _refuse(owner, meta_path, f"key {key!r} is not a plain name")
+        if "type" in entry:
+            if entry["type"] != "TensorDict":
+                _refuse(owner, meta_path, f"entry {key!r} is a {entry['type']!r}, not a tensor")
+            expected.add(key)
+            leaves[key] = _load_tensors(directory / key, owner, extra, depth + 1)
+            continue
+        dtype, dims = entry.get("dtype"), entry.get("shape")
+        if dtype not in _DTYPES or entry.get("is_nested", False):
+            _refuse(owner, meta_path, f"entry {key!r} has dtype {dtype!r} (valid: {sorted(_DTYPES)})")
+        if not isinstance(dims, list) or not all(isinstance(d, int) and d >= 0 for d in dims):
+            _refuse(owner, meta_path, f"entry {key!r} has a bad shape {dims!r}")
+        file = directory / f"{key}.memmap"
+        expected.add(file.name)
+        nbytes = math.prod(dims) * _DTYPES[dtype].itemsize
+        size = file.stat().st_size if file.is_file() else None
+        if nbytes == 0 and size is None:
+            leaves[key] = torch.empty(dims, dtype=_DTYPES[dtype])
+            continue
+        if size != nbytes:
+            _refuse(owner, file, f"{'missing' if size is None else f'{size} bytes'}, its "
+                                 f"metadata says {nbytes} bytes ({dtype} {dims})")
+        leaves[key] = MemoryMappedTensor.from_filename(file, _DTYPES[dtype], dims, mode="r")
+    unknown = sorted(p.name for p in directory.iterdir() if p.name not in expected)
+    if unknown:
+        _refuse(owner, directory / unknown[0], f"unexpected {'entries' if len(unknown) > 1 else 'entry'} "
+                                               f"{unknown}")
+    try:
+        return TensorDict(leaves, batch_size=shape)
+    except (RuntimeError, ValueError) as err:
+        _refuse(owner, meta_path, f"entries do not match the batch shape {shape} ({err})")
+
+
+def _check_manifest(manifest: Any, path: Path) -> None:
+    owner = "DemoDataset"
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{owner}: {path} is not a JSON object.")
+    n, episodes = manifest.get("num_steps"), manifest.get("episodes")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"{owner}: {path}: num_steps must be an integer >= 0, got {n!r}.")
+    if not isinstance(episodes, list) or manifest.get("num_episodes") != len(episodes):
+        raise ValueError(f"{owner}: {path}: 'episodes' must list num_episodes episodes.")
+    for i, e in enumerate(episodes):
+        ok = isinstance(e, dict) and all(
+            isinstance(e.get(k), int) and not isinstance(e.get(k), bool) for k in ("start", "length"))
+        if not ok or e["start"] < 0 or e["length"] < 1 or e["start"] + e["length"] > n:
+            raise ValueError(f"{owner}: {path}: episode {i} ({e!r}) does not lie in the "
+                             f"{n} committed steps.")
+
+
 class DemoDataset:
     """Reads a dataset written by :func:`record_demos` (only what the manifest commits).
 
+    Nothing is unpickled: the storage is mapped by :func:`load_memmap_tensors`, which
+    refuses files a demo storage never holds (a planted ``other.pickle``, say); other files
+    beside ``manifest.json`` and ``storage/`` are never read (a warning names them).
+
     Args:
         path: the dataset directory.
+
+    Raises:
+        FileNotFoundError: ``path`` holds no ``manifest.json``.
+        ValueError: a malformed manifest, or a storage that does not match it.
 
     Examples:
         >>> # dataset = DemoDataset("demos/transfer_cube"); dataset.episode(0)["action"].shape
@@ -199,16 +343,29 @@ class DemoDataset:
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
         manifest = self.path / _MANIFEST
-        if not manifest.exists():
-            raise FileNotFoundError(f"DemoDataset: {self.path} holds no manifest.json; record it with `rts demos`.")
-        self.manifest = json.loads(manifest.read_text())
+        if not manifest.is_file():
+            raise FileNotFoundError(
+                f"DemoDataset: {self.path} holds no manifest.json (not a demo dataset); "
+                "record one with `rts demos`.")
+        try:
+            self.manifest = json.loads(manifest.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"DemoDataset: {manifest} is not valid JSON ({err}).") from None
+        _check_manifest(self.manifest, manifest)
+        ignored = sorted(p.name for p in self.path.iterdir() if p.name not in (_MANIFEST, "storage")
+                         and not (p.name.startswith(f".{_MANIFEST}.") and p.name.endswith(".tmp")))
+        if ignored:
+            warnings.warn(f"DemoDataset: ignoring {ignored} in {self.path} (never read).",
+                          stacklevel=2)
         n = self.manifest["num_steps"]
         self._data = None
         if n:
-            data = TensorDict.load_memmap(self.path / "storage")
-            if data.shape[0] < n:
+            data = load_memmap_tensors(self.path / "storage", owner="DemoDataset",
+                                       extra_files=("storage_metadata.json",))
+            if data.batch_dims != 1 or data.shape[0] < n:
                 raise ValueError(
-                    f"DemoDataset: the manifest lists {n} steps but the storage holds {data.shape[0]}."
+                    f"DemoDataset: the manifest lists {n} steps but the storage holds "
+                    f"{data.shape[0] if data.batch_dims else 0}."
                 )
             self._data = data[:n]
 
@@ -306,7 +463,10 @@ class DemosConfig:
         except (TypeError, ValueError) as err:
             raise ValueError(f"DemosConfig.shift: {err}") from None
         self.episodes, self.max_steps = int(self.episodes), int(self.max_steps)
-        self.seed, self.shift_seed = int(self.seed), int(self.shift_seed)
+        for name in ("seed", "shift_seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**31:
+                raise ValueError(f"DemosConfig.{name} must be an integer in [0, 2**31 - 1], got {value!r}.")
 
 
 def run_demos(cfg: DemosConfig, *, progress: bool = True) -> dict[str, Any]:

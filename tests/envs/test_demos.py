@@ -109,3 +109,137 @@ def test_run_demos_records_the_registered_demonstrator(tmp_path):
     assert json.loads((tmp_path / "d" / "manifest.json").read_text()) == manifest
     with pytest.raises(FileExistsError, match="overwrite=true"):
         run_demos(cfg, progress=False)
+
+
+# --------------------------------------------------------------------------- no code from data
+class _RunsCode:
+    """Unpickling this runs ``os.system("touch MARKER")``."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _pickle(marker) -> bytes:
+    import pickle
+
+    return pickle.dumps({"x": _RunsCode(marker)})
+
+
+def _non_tensor_meta() -> str:
+    return json.dumps({"_type": "<class 'tensordict.tensorclass.NonTensorData'>",
+                       "_class": "tensordict:NonTensorData", "_format_version": 1})
+
+
+def _plant_other_pickle(storage, marker):
+    (storage / "other.pickle").write_bytes(_pickle(marker))
+
+
+def _plant_nested_other_pickle(storage, marker):
+    (storage / "observation" / "other.pickle").write_bytes(_pickle(marker))
+
+
+def _plant_non_tensor_root(storage, marker):
+    # the storage's own meta.json claims a non-tensor class: tensordict unpickles other.pickle
+    (storage / "meta.json").write_text(_non_tensor_meta())
+    (storage / "other.pickle").write_bytes(_pickle(marker))
+
+
+def _plant_non_tensor_entry(storage, marker):
+    # a new entry whose directory is a pickled NonTensorData
+    meta = json.loads((storage / "meta.json").read_text())
+    meta["payload"] = {"type": "NonTensorData"}
+    (storage / "meta.json").write_text(json.dumps(meta))
+    (storage / "payload").mkdir()
+    (storage / "payload" / "meta.json").write_text(_non_tensor_meta())
+    (storage / "payload" / "other.pickle").write_bytes(_pickle(marker))
+
+
+def _plant_pickle_as_memmap(storage, marker):
+    # a pickle in place of a tensor file: the wrong size, never unpickled either way
+    (storage / "action.memmap").write_bytes(_pickle(marker))
+
+
+PLANTS = [_plant_other_pickle, _plant_nested_other_pickle, _plant_non_tensor_root,
+          _plant_non_tensor_entry, _plant_pickle_as_memmap]
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("recorded") / "demos"
+    record_demos(make_env, HoldPose(), 2, out, seed=5, keep_failures=True, progress=False)
+    return out
+
+
+def test_the_planted_pickle_is_live_for_tensordicts_own_loader(recorded, tmp_path):
+    """The threat is real: ``TensorDict.load_memmap``'s default unpickles a planted file."""
+    import contextlib
+    import shutil
+    import warnings
+
+    from tensordict import TensorDict
+
+    data = tmp_path / "d"
+    shutil.copytree(recorded, data)
+    marker = tmp_path / "MARKER"
+    _plant_non_tensor_root(data / "storage", marker)
+    with warnings.catch_warnings(), contextlib.suppress(ValueError):
+        warnings.simplefilter("ignore")
+        TensorDict.load_memmap(data / "storage")  # unpickles, then fails on the payload
+    assert marker.exists()
+
+
+@pytest.mark.parametrize("plant", PLANTS, ids=[p.__name__[7:] for p in PLANTS])
+def test_a_planted_pickle_never_runs_and_the_dataset_is_refused(recorded, tmp_path, plant):
+    import shutil
+
+    from rts_torchrl.cli import main
+
+    data = tmp_path / "d"
+    shutil.copytree(recorded, data)
+    marker = tmp_path / "MARKER"
+    plant(data / "storage", marker)
+    with pytest.raises(ValueError, match="DemoDataset: refusing .*nothing is unpickled"):
+        DemoDataset(data)
+    # `rts train data=DIR` reads it the same way: one line, nothing written
+    with pytest.raises(SystemExit, match="^rts train: DemoDataset: refusing") as err:
+        main(["train", f"data={data}", f"out={tmp_path / 'out' / 'p.pt'}", "steps=1"])
+    assert "\n" not in str(err.value)
+    assert not marker.exists() and not (tmp_path / "out").exists()
+
+
+def test_unknown_files_beside_the_storage_are_ignored_with_a_warning(recorded, tmp_path):
+    import shutil
+
+    data = tmp_path / "d"
+    shutil.copytree(recorded, data)
+    marker = tmp_path / "MARKER"
+    (data / "extra.pkl").write_bytes(_pickle(marker))
+    with pytest.warns(UserWarning, match=r"ignoring \['extra.pkl'\]"):
+        dataset = DemoDataset(data)
+    assert len(dataset) == 24 and not marker.exists()
+
+
+def test_damaged_storage_and_manifest_are_refused(recorded, tmp_path):
+    import shutil
+
+    data = tmp_path / "d"
+    shutil.copytree(recorded, data)
+    with open(data / "storage" / "observation" / "state.memmap", "r+b") as f:
+        f.truncate(10)
+    with pytest.raises(ValueError, match=r"state.memmap: 10 bytes, its metadata says"):
+        DemoDataset(data)
+    shutil.rmtree(data)
+    shutil.copytree(recorded, data)
+    manifest = json.loads((data / "manifest.json").read_text())
+    manifest["episodes"][1]["length"] = 99
+    (data / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="episode 1 .* does not lie in the 24 committed steps"):
+        DemoDataset(data)
+    (data / "manifest.json").write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        DemoDataset(data)
