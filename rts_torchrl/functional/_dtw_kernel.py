@@ -1,75 +1,312 @@
 """Loader for the compiled DTW recursion, with a pure-torch wavefront fallback.
 
-The compiled kernel is built once by :func:`torch.utils.cpp_extension.load` (it needs
-a C++ compiler and ``ninja``) and cached by torch. Set ``RTS_TORCHRL_PURE_TORCH_DTW=1``
-to force the pure-torch path.
+The kernel (``csrc/dtw.cpp``) is a plain C ABI, without torch or Python headers: the
+system C++ compiler builds it in about a second on first use and it is loaded with
+:mod:`ctypes`. The build can never leave a stale lock or a half-written library behind,
+and never waits on another process:
+
+- the compiler writes into a private temporary directory inside the cache directory,
+  under a time limit; the finished library is fsynced and moved into place with one
+  atomic :func:`os.replace`. A kill at any instant leaves either no library (the next
+  process builds it) or a complete one; no lock file is taken, so none can go stale.
+  Two processes building at once both finish and the second rename wins (same bytes).
+- the file name is a hash of everything the library depends on or was made for: the
+  source, the compiler and its flags, this CPU's features (``-march=native``), the
+  platform, the Python version/ABI and the torch version/build. Two checkouts or
+  virtual environments sharing the cache therefore never overwrite each other's kernel.
+- a loaded library must report the expected ABI version and reproduce the pure-torch
+  recursion on a small self-test; otherwise it is rebuilt once, and if that fails too,
+  DTW runs on the pure-torch recursion with a :class:`RuntimeWarning`.
+
+Environment variables:
+
+- ``RTS_DTW_CACHE_DIR``: where built kernels are kept. Defaults to
+  ``$XDG_CACHE_HOME/rts_torchrl/dtw`` (``~/.cache/rts_torchrl/dtw``).
+- ``RTS_DTW_BUILD_TIMEOUT``: seconds the compiler may run before it is killed and the
+  pure-torch recursion is used. Defaults to ``120``.
+- ``CXX``: the C++ compiler. Defaults to ``c++``.
+- ``RTS_TORCHRL_PURE_TORCH_DTW=1``: never build or load the kernel.
+
+Build ahead of time (an image, an install step) with
+``python -c "from rts_torchrl.functional._dtw_kernel import kernel_info; print(kernel_info())"``.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import json
 import os
 import platform
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import threading
+import time
 import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
-_KERNEL = None
-_KERNEL_FAILED = False
+__all__ = ["kernel_available", "kernel_info", "cache_key", "dtw_pairs", "dtw_pairs_torch"]
+
+SOURCE = Path(__file__).with_name("csrc") / "dtw.cpp"
+ABI_VERSION = 1
+FLAGS = ("-O3", "-march=native", "-pthread", "-shared", "-fPIC", "-std=c++17")
+DEFAULT_BUILD_TIMEOUT = 120.0
+# A private build directory older than this belongs to a killed build (a live one is
+# bounded by the build timeout) and is removed by the next build.
+_STALE_BUILD_S = 3600.0
+
+_LOCK = threading.Lock()
+_STATE: dict = {"loaded": False, "lib": None, "info": None}
 
 
+# ---------------------------------------------------------------------- key and paths
 def _cpu_features() -> str:
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith(("flags", "Features")):
-                    return line
+                    return line.strip()
     except OSError:
         pass
     return platform.processor()
 
 
-def _load_kernel():
-    global _KERNEL, _KERNEL_FAILED
-    if _KERNEL is not None or _KERNEL_FAILED:
-        return _KERNEL
-    if os.environ.get("RTS_TORCHRL_PURE_TORCH_DTW", "0") == "1":
-        _KERNEL_FAILED = True
-        return None
-    try:
-        from torch.utils.cpp_extension import load
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CXX", "c++"))
 
-        source = Path(__file__).with_name("csrc") / "dtw.cpp"
-        flags = ["-O3", "-march=native", "-fopenmp"]
-        # The build is cached by name: key it on the source and on this CPU's features,
-        # since -march=native code must not be reused on a different processor.
-        tag = hashlib.sha1(source.read_bytes() + _cpu_features().encode()).hexdigest()[:10]
-        _KERNEL = load(
-            name=f"rts_torchrl_dtw_{tag}",
-            sources=[str(source)],
-            extra_cflags=flags,
-            extra_ldflags=["-fopenmp"],
-            verbose=False,
+
+def _key_material() -> dict[str, str]:
+    return {
+        "source_sha256": hashlib.sha256(SOURCE.read_bytes()).hexdigest(),
+        "abi": str(ABI_VERSION),
+        "compiler": str(_compiler()),
+        "flags": " ".join(FLAGS),
+        "cpu": _cpu_features(),
+        "platform": f"{sys.platform} {platform.machine()}",
+        "python": f"{sys.implementation.cache_tag} {sysconfig.get_config_var('SOABI')}",
+        "torch": f"{torch.__version__} {torch.version.git_version}",
+    }
+
+
+def cache_key() -> str:
+    """The kernel's cache key: a hash of the source, compiler and flags, CPU features,
+    platform, Python version/ABI and torch version/build (see the module docstring).
+
+    Examples:
+        >>> len(cache_key())
+        24
+    """
+    blob = json.dumps(_key_material(), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:24]
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("RTS_DTW_CACHE_DIR")
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "rts_torchrl" / "dtw"
+
+
+def _build_timeout() -> float:
+    raw = os.environ.get("RTS_DTW_BUILD_TIMEOUT", str(DEFAULT_BUILD_TIMEOUT))
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise ValueError(
+            f"rts_torchrl DTW kernel: RTS_DTW_BUILD_TIMEOUT must be a positive number of "
+            f"seconds, got {raw!r}."
         )
-    except Exception as err:  # compiler or ninja missing: keep working, slower
-        _KERNEL_FAILED = True
-        warnings.warn(
-            "rts_torchrl: the compiled DTW kernel could not be built "
-            f"({type(err).__name__}: {err}); falling back to the pure-torch recursion. "
-            "Install a C++ compiler and `pip install ninja` for the fast path.",
-            RuntimeWarning,
-            stacklevel=3,
+    return value
+
+
+# ---------------------------------------------------------------------- build and load
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _remove_stale_builds(cache_dir: Path) -> None:
+    now = time.time()
+    for entry in cache_dir.glob(".build-*"):
+        try:
+            if now - entry.stat().st_mtime > _STALE_BUILD_S:
+                shutil.rmtree(entry, ignore_errors=True)
+        except OSError:
+            pass
+
+
+def _compile(out: Path, timeout: float) -> None:
+    compiler = _compiler()
+    if compiler is None:
+        raise RuntimeError(
+            f"no C++ compiler found ({os.environ.get('CXX', 'c++')!r} is not on PATH; install "
+            "g++ or set CXX)"
         )
-    return _KERNEL
+    cmd = [compiler, *FLAGS, str(SOURCE), "-o", str(out)]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(
+            f"the compiler ran past RTS_DTW_BUILD_TIMEOUT={timeout:g} s and was killed"
+        ) from None
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        raise RuntimeError(f"`{' '.join(cmd)}` failed: {' | '.join(tail)}")
+
+
+def _private_dir(cache_dir: Path, stem: str) -> Path | None:
+    """A fresh private build directory inside ``cache_dir``; ``None`` if it is not writable."""
+    try:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        _remove_stale_builds(cache_dir)
+        return Path(tempfile.mkdtemp(prefix=f".build-{stem}-", dir=cache_dir))
+    except OSError:
+        return None
+
+
+def _build_into(build: Path, target: Path, timeout: float) -> ctypes.CDLL:
+    """Compiles in the private directory ``build``, loads and checks the result there (a
+    library that fails its self-test is never published), then renames it to ``target``."""
+    try:
+        out = build / target.name
+        _compile(out, timeout)
+        with open(out, "rb") as f:
+            os.fsync(f.fileno())
+        lib = _open(out)
+        os.replace(out, target)  # the loaded mapping follows the renamed file
+        _fsync_dir(target.parent)
+        return lib
+    finally:
+        shutil.rmtree(build, ignore_errors=True)
+
+
+def _self_test(lib: ctypes.CDLL) -> None:
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(9, 5, 3, generator=gen, dtype=torch.float64)
+    b = torch.randn(9, 7, 3, generator=gen, dtype=torch.float64)
+    ref = dtw_pairs_torch(a, b)
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        got = _call(lib, a.to(dtype), b.to(dtype))
+        if not torch.allclose(got.double(), ref, rtol=tol, atol=tol):
+            raise RuntimeError(f"its self-test disagrees with the pure-torch recursion ({dtype})")
+
+
+def _open(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    lib.rts_dtw_abi_version.restype = ctypes.c_int
+    version = lib.rts_dtw_abi_version()
+    if version != ABI_VERSION:
+        raise RuntimeError(f"{path} has ABI version {version}, expected {ABI_VERSION}")
+    args = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 4 + [ctypes.c_int]
+    for name in ("rts_dtw_pairs_f32", "rts_dtw_pairs_f64"):
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, None
+    _self_test(lib)
+    return lib
+
+
+def _load(info: dict) -> ctypes.CDLL:
+    cache_dir = _cache_dir()
+    target = cache_dir / f"rts_dtw_{info['key']}.so"
+    info["path"] = str(target)
+    timeout = _build_timeout()
+    if target.exists():
+        try:
+            return _open(target)
+        except (OSError, RuntimeError, AttributeError) as err:
+            # damaged or foreign file under our name: rebuild it once
+            info["rebuilt_because"] = f"{type(err).__name__}: {err}"
+    start = time.perf_counter()
+    build = _private_dir(cache_dir, target.stem)
+    if build is None:
+        # the cache directory is not writable: build for this process only
+        info["not_cached_because"] = f"{cache_dir} is not writable"
+        with tempfile.TemporaryDirectory(prefix="rts_dtw_") as private:
+            path = Path(private) / target.name
+            _compile(path, timeout)
+            lib = _open(path)  # the mapping outlives the deleted file
+        info["path"] = None
+        info["build_seconds"] = time.perf_counter() - start
+        return lib
+    lib = _build_into(build, target, timeout)
+    info["build_seconds"] = time.perf_counter() - start
+    return lib
+
+
+def _load_kernel() -> ctypes.CDLL | None:
+    if _STATE["loaded"]:
+        return _STATE["lib"]
+    with _LOCK:
+        if _STATE["loaded"]:
+            return _STATE["lib"]
+        info = {"available": False, "path": None, "cache_dir": str(_cache_dir()),
+                "key": None, "build_seconds": None, "reason": None}
+        lib = None
+        if os.environ.get("RTS_TORCHRL_PURE_TORCH_DTW", "0") == "1":
+            info["reason"] = "RTS_TORCHRL_PURE_TORCH_DTW=1"
+        else:
+            try:
+                info["key"] = cache_key()
+                lib = _load(info)
+            except ValueError:
+                raise
+            except Exception as err:  # no compiler, a build error or timeout: keep working
+                lib = None
+                info["reason"] = f"{type(err).__name__}: {err}"
+                warnings.warn(
+                    "rts_torchrl: the compiled DTW kernel is unavailable "
+                    f"({info['reason']}); DTW runs on the pure-torch recursion (same values, "
+                    "slower). Install a C++ compiler (g++) or set CXX; see "
+                    "rts_torchrl.functional._dtw_kernel for RTS_DTW_CACHE_DIR and "
+                    "RTS_DTW_BUILD_TIMEOUT.",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
+        info["available"] = lib is not None
+        _STATE.update(loaded=True, lib=lib, info=info)
+        return lib
 
 
 def kernel_available() -> bool:
-    """Whether the compiled DTW recursion is in use."""
+    """Whether the compiled DTW recursion is in use (builds or loads it on first call)."""
     return _load_kernel() is not None
 
 
+def kernel_info() -> dict:
+    """What the loader did in this process (builds or loads the kernel on first call).
+
+    Returns:
+        a dict with ``available`` (bool), ``path`` (the cached library, or ``None``),
+        ``cache_dir``, ``key`` (:func:`cache_key`), ``build_seconds`` (``None`` when an
+        existing library was loaded) and ``reason`` (why the pure-torch recursion is used,
+        or ``None``); ``rebuilt_because`` / ``not_cached_because`` when those happened.
+
+    Examples:
+        >>> sorted(kernel_info())[:4]
+        ['available', 'build_seconds', 'cache_dir', 'key']
+    """
+    _load_kernel()
+    return dict(_STATE["info"])
+
+
+# ---------------------------------------------------------------------- the recursion
 def _squared_distances(a: Tensor, b: Tensor) -> Tensor:
     """``||a_i - b_j||^2`` for ``a [..., H, D]`` and ``b [..., W, D]`` -> ``[..., H, W]``.
 
@@ -94,9 +331,36 @@ def dtw_pairs_torch(a: Tensor, b: Tensor) -> Tensor:
     return acc[:, rows, cols].sqrt()
 
 
+def _call(lib: ctypes.CDLL, a: Tensor, b: Tensor) -> Tensor:
+    a, b = a.contiguous(), b.contiguous()
+    pairs, rows, dims = a.shape
+    out = torch.empty(pairs, dtype=a.dtype)
+    if pairs:
+        fn = lib.rts_dtw_pairs_f32 if a.dtype == torch.float32 else lib.rts_dtw_pairs_f64
+        fn(a.data_ptr(), b.data_ptr(), out.data_ptr(), pairs, rows, b.shape[1], dims,
+           torch.get_num_threads())
+    return out
+
+
 def dtw_pairs(a: Tensor, b: Tensor) -> Tensor:
     """DTW distances of ``P`` pairs ``a [P, H, D]``, ``b [P, W, D]`` -> ``[P]``."""
-    kernel = _load_kernel() if a.device.type == "cpu" else None
-    if kernel is not None and a.dtype in (torch.float32, torch.float64):
-        return kernel.dtw_pairs(a, b)
+    if a.ndim != 3 or b.ndim != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[2]:
+        raise ValueError(
+            "dtw_pairs: expected a [P, H, D] and b [P, W, D], got "
+            f"{tuple(a.shape)} and {tuple(b.shape)}."
+        )
+    if a.shape[1] == 0 or b.shape[1] == 0:
+        raise ValueError("dtw_pairs: sequences must hold at least one step.")
+    if a.dtype != b.dtype:
+        dtype = torch.promote_types(a.dtype, b.dtype)
+        a, b = a.to(dtype), b.to(dtype)
+    if (
+        a.device.type == "cpu"
+        and b.device.type == "cpu"
+        and a.dtype in (torch.float32, torch.float64)
+    ):
+        lib = _load_kernel()
+        if lib is not None:
+            return _call(lib, a, b)
     return dtw_pairs_torch(a, b)
+

@@ -1,22 +1,26 @@
 // Multivariate dependent DTW over batches of sequence pairs.
 //
+// A plain C ABI over contiguous float / double buffers, loaded with ctypes: no torch or
+// Python headers, so it compiles in about a second (a torch extension parses ATen and
+// pybind11 for ~30-60 s) and does not depend on the torch or Python ABI.
+//
 // Pairs are processed LANES at a time, one pair per SIMD lane: the min-plus recursion
 // is sequential along a row, so interleaving independent pairs is what lets the
 // compiler vectorise it. The local cost ||a_i - b_j||^2 is computed on the fly one
-// row at a time; memory stays O(W * LANES) per thread. Groups of pairs are spread
-// over threads with at::parallel_for when there are many of them.
-#include <torch/extension.h>
-#include <ATen/Parallel.h>
-
+// row at a time; memory stays O(W * LANES) per thread. Groups of pairs are spread over
+// up to `threads` std::threads (torch.get_num_threads()) only when there are many of them;
+// no OpenMP: built with -fopenmp the same loop ran ~15% slower even on one thread.
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <thread>
 #include <vector>
 
 namespace {
 
 constexpr int64_t LANES = 8;
-// Groups of LANES pairs per thread task: small problems (one decision's K <= 20 candidates,
-// at most 24 groups) stay on the calling thread, which is faster than waking the pool and
+// Groups of LANES pairs per thread: small problems (one decision's K <= 20 candidates,
+// at most 24 groups) stay on the calling thread, which is faster than waking a pool and
 // does not stall when another process holds the cores.
 constexpr int64_t GRAIN = 32;
 
@@ -67,41 +71,54 @@ void dtw_group(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t firs
 }
 
 template <typename scalar_t>
+void dtw_range(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t pairs, int64_t rows,
+               int64_t cols, int64_t dims, int64_t g_begin, int64_t g_end) {
+  std::vector<scalar_t> at(rows * dims * LANES), bt(cols * dims * LANES), cost(cols * LANES),
+      prev(cols * LANES), cur(cols * LANES);
+  for (int64_t g = g_begin; g < g_end; ++g) {
+    const int64_t first = g * LANES;
+    dtw_group<scalar_t>(a, b, out, first, std::min(LANES, pairs - first), rows, cols, dims, at,
+                        bt, cost, prev, cur);
+  }
+}
+
+template <typename scalar_t>
 void dtw_pairs_impl(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t pairs,
-                    int64_t rows, int64_t cols, int64_t dims) {
+                    int64_t rows, int64_t cols, int64_t dims, int threads) {
   const int64_t groups = (pairs + LANES - 1) / LANES;
-  at::parallel_for(0, groups, GRAIN, [&](int64_t begin, int64_t end) {
-    std::vector<scalar_t> at_(rows * dims * LANES), bt(cols * dims * LANES), cost(cols * LANES),
-        prev(cols * LANES), cur(cols * LANES);
-    for (int64_t g = begin; g < end; ++g) {
-      const int64_t first = g * LANES;
-      dtw_group<scalar_t>(a, b, out, first, std::min(LANES, pairs - first), rows, cols, dims,
-                          at_, bt, cost, prev, cur);
-    }
-  });
+  const int64_t workers =
+      std::max<int64_t>(1, std::min<int64_t>(threads, (groups + GRAIN - 1) / GRAIN));
+  if (workers == 1) {
+    dtw_range<scalar_t>(a, b, out, pairs, rows, cols, dims, 0, groups);
+    return;
+  }
+  const int64_t per = (groups + workers - 1) / workers;
+  std::vector<std::thread> pool;
+  for (int64_t w = 1; w < workers; ++w) {
+    pool.emplace_back(dtw_range<scalar_t>, a, b, out, pairs, rows, cols, dims, w * per,
+                      std::min(groups, (w + 1) * per));
+  }
+  dtw_range<scalar_t>(a, b, out, pairs, rows, cols, dims, 0, std::min(groups, per));
+  for (auto& t : pool) t.join();
 }
 
 }  // namespace
 
-torch::Tensor dtw_pairs(torch::Tensor a, torch::Tensor b) {
-  TORCH_CHECK(a.dim() == 3 && b.dim() == 3, "dtw_pairs expects a [P, H, D] and b [P, W, D]");
-  TORCH_CHECK(a.size(0) == b.size(0) && a.size(2) == b.size(2),
-              "dtw_pairs: a and b must share P and D");
-  TORCH_CHECK(a.device().is_cpu() && b.device().is_cpu(), "dtw_pairs runs on CPU tensors only");
-  TORCH_CHECK(a.scalar_type() == b.scalar_type(), "dtw_pairs: a and b must share a dtype");
-  TORCH_CHECK(a.size(1) > 0 && b.size(1) > 0, "dtw_pairs needs non-empty sequences");
-  auto ac = a.contiguous();
-  auto bc = b.contiguous();
-  auto out = torch::empty({ac.size(0)}, ac.options());
-  if (ac.size(0) == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES(ac.scalar_type(), "dtw_pairs", [&] {
-    dtw_pairs_impl<scalar_t>(ac.data_ptr<scalar_t>(), bc.data_ptr<scalar_t>(),
-                             out.data_ptr<scalar_t>(), ac.size(0), ac.size(1), bc.size(1),
-                             ac.size(2));
-  });
-  return out;
+extern "C" {
+
+// Bumped whenever a signature below changes; the loader refuses a library of another version.
+int rts_dtw_abi_version() { return 1; }
+
+// DTW distances of `pairs` pairs: a [pairs, rows, dims], b [pairs, cols, dims] (C-contiguous)
+// -> out [pairs]; rows, cols >= 1. `threads` caps the threads used for big batches.
+void rts_dtw_pairs_f32(const float* a, const float* b, float* out, int64_t pairs, int64_t rows,
+                       int64_t cols, int64_t dims, int threads) {
+  dtw_pairs_impl<float>(a, b, out, pairs, rows, cols, dims, threads);
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("dtw_pairs", &dtw_pairs, "DTW distances of P sequence pairs: [P,H,D], [P,W,D] -> [P]");
+void rts_dtw_pairs_f64(const double* a, const double* b, double* out, int64_t pairs,
+                       int64_t rows, int64_t cols, int64_t dims, int threads) {
+  dtw_pairs_impl<double>(a, b, out, pairs, rows, cols, dims, threads);
 }
+
+}  // extern "C"
