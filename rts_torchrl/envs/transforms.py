@@ -265,20 +265,36 @@ class SuccessMemoryWriter(Transform):
         executed = nxt.get(keys_in.executed, None)
         signal = self._get(td, self.signal_key, "signal")
         mask, keys = decisions
+        final = self._get(nxt, self.signal_key, "signal") if done.any() else None
+        # plan the whole batch, validate every env's values, then record: a bad value of any
+        # env raises before anything of this step is buffered for any env
+        plan = []
         rows = iter(keys) if keys is not None else iter(())
         for b in range(n):
-            if mask[b]:
-                self.memory.record_decision(next(rows), b, signal=signal[b])
-            if not self.memory.buffers[b].num_decisions:
+            key = next(rows) if mask[b] else None
+            if key is None and not self.memory.buffers[b].num_decisions:
                 continue  # the writer joined mid-episode: wait for the next episode
             act = actions[b]
             if act.ndim == 1:
                 act = act.unsqueeze(0)
             count = act.shape[0] if executed is None else int(executed[b].reshape(-1)[0])
-            for a in act[:count]:
+            plan.append((b, key, signal[b] if key is not None else None, act[:count],
+                         final[b] if done[b] else None))
+        for b, key, sig, act, fin in plan:
+            try:
+                self.memory.validate(b, key=key, actions=act, signal=sig, final_signal=fin)
+            except (ValueError, TypeError) as err:
+                raise type(err)(
+                    f"{err} (SuccessMemoryWriter: env {b} of the batched step; nothing of this "
+                    "step was recorded for any env)"
+                ) from None
+        for b, key, sig, act, fin in plan:
+            if key is not None:
+                self.memory.record_decision(key, b, signal=sig)
+            for a in act:
                 self.memory.record_action(a, b)
-            if done[b]:
-                self._finish(b, self._get(nxt, self.signal_key, "signal")[b])
+            if fin is not None:
+                self._finish(b, fin)
         return next_tensordict
 
     def _get(self, td: TensorDictBase, key: NestedKey, what: str):

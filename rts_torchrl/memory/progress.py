@@ -38,6 +38,10 @@ class ProgressEstimator(Protocol):
     evaluation times (a tensor, or a sequence of frames for a learned critic) and returns the
     ``M`` signed progress changes :math:`c_m = \\Phi(o_{\\tau_{m-1}}, o_{\\tau_m})` on the
     ``[-100, 100]`` scale.
+
+    An estimator may also define ``check_signal(value)``, raising ``ValueError`` for a value
+    it cannot score (e.g. a stage outside ``[0, num_stages]``): the memory calls it on every
+    recorded signal, so a bad value stops at the door instead of being clamped silently.
     """
 
     signal_key: NestedKey
@@ -73,6 +77,10 @@ class EnvStageProgress:
         tensor([  0.,  25.,  75., 100., 100.])
         >>> est.signal_key, EnvStageProgress(1, signal_key="success").signal_key
         ('stage', 'success')
+        >>> est.check_signal(torch.tensor(7))
+        Traceback (most recent call last):
+        ...
+        ValueError: EnvStageProgress: stage 7.0 is outside [0, 4] (num_stages=4); ...
     """
 
     def __init__(self, num_stages: int = 4, *, signal_key: NestedKey = "stage") -> None:
@@ -85,6 +93,20 @@ class EnvStageProgress:
             )
         self.num_stages = num_stages
         self.signal_key = signal_key
+
+    def check_signal(self, signal: Any) -> None:
+        """Raises ``ValueError`` unless every stage in ``signal`` is finite and in ``[0, num_stages]``."""
+        stage = torch.as_tensor(signal).detach().to(torch.float64)
+        if not torch.isfinite(stage).all():
+            raise ValueError("EnvStageProgress: the stage signal contains NaN or Inf.")
+        if stage.numel():
+            low, high = float(stage.min()), float(stage.max())
+            if low < 0 or high > self.num_stages:
+                bad = low if low < 0 else high
+                raise ValueError(
+                    f"EnvStageProgress: stage {bad} is outside [0, {self.num_stages}] (num_stages="
+                    f"{self.num_stages}); build the estimator with the task's number of stages."
+                )
 
     def deltas(self, signal: Tensor) -> Tensor:
         stage = torch.as_tensor(signal).to(torch.get_default_dtype())
@@ -148,6 +170,12 @@ class KalmanProgressSmoother:
     def signal_key(self) -> NestedKey:
         """The signal key of the wrapped estimator."""
         return self.estimator.signal_key
+
+    def check_signal(self, signal: Any) -> None:
+        """The wrapped estimator's ``check_signal`` (if it has one)."""
+        check = getattr(self.estimator, "check_signal", None)
+        if check is not None:
+            check(signal)
 
     def deltas(self, signal: Any) -> Tensor:
         import numpy as np

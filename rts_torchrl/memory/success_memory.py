@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
@@ -10,13 +9,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, RoundRobinWriter
+from torchrl.data import LazyTensorStorage, ReplayBuffer, RoundRobinWriter, TensorStorage
 from torchrl.envs.transforms import ActionChunkTransform
 
 from rts_torchrl._io import atomic_write_json
+from rts_torchrl.memory import persistence as files
 from rts_torchrl.memory.progress import (
     EnvStageProgress,
     ProgressCalibration,
@@ -26,12 +27,14 @@ from rts_torchrl.memory.progress import (
 
 __all__ = ["SuccessMemory", "EpisodeBuffer", "CommitResult"]
 
-_META = "memory.json"
+_META = files.META
 # 2: the FIFO position is the memory's own ``rows`` counter plus the writer's state_dict, both
-# in memory.json (1 kept a copy of the writer's private cursor); 1 is migrated on open.
-_FORMAT_VERSION = 2
-_REQUIRED_META = ("format_version", "key_dim", "horizon", "action_dim", "capacity",
-                  "generation", "max_size", "length", "counters", "tasks")
+# in memory.json (1 kept a copy of the writer's private cursor); 1 is migrated on open. Since
+# the crash-safe layout (raw per-field files, commit id, block checksums, undo journal) the
+# files are the ones format 2 always had, so a format-2 directory without checksums is read
+# (sizes checked) and gains them at its next commit.
+_FORMAT_VERSION = files.FORMAT_VERSION
+_CHUNK_ROWS = 65536  # rows copied at a time when a memory is rewritten (bounded extra RAM)
 
 
 @dataclass
@@ -108,12 +111,24 @@ class SuccessMemory:
     progress at that step, the episode's completion score and wall-clock time. Only
     decisions ``t <= tau*`` of episodes with ``P >= eta`` are written.
 
-    Storage is a :class:`~torchrl.data.LazyTensorStorage` in RAM, or a
-    :class:`~torchrl.data.LazyMemmapStorage` under ``directory``; eviction at ``capacity``
-    is FIFO through TorchRL's :class:`~torchrl.data.RoundRobinWriter`. ``capacity=None`` is
-    unlimited: the storage doubles when full. Reopening a directory restores every entry
+    Storage is a :class:`~torchrl.data.LazyTensorStorage` in RAM, or, under ``directory``, a
+    :class:`~torchrl.data.TensorStorage` over raw memory-mapped files (one per entry field);
+    eviction at ``capacity`` is FIFO through TorchRL's :class:`~torchrl.data.RoundRobinWriter`.
+    ``capacity=None`` is unlimited: the storage doubles when full (on disk the files are
+    extended in place, nothing is copied). Reopening a directory restores every entry
     committed there (the dimensions must match); :meth:`open` reopens one from its directory
     alone.
+
+    A persisted memory survives a kill at any instant (see
+    :mod:`rts_torchrl.memory.persistence`): ``memory.json`` is the commit record, written last
+    and atomically, with a checksum per block of rows; rows a commit overwrites (FIFO at
+    capacity) are journaled first and rolled back on reopen if the commit did not finish.
+    Reopening verifies what it serves and refuses a damaged directory with a one-line
+    ``ValueError`` naming the problem and ``rts memory repair dir=DIR`` (:meth:`check`,
+    :meth:`repair`). One writer at a time: the memory holds an OS lock on the directory until
+    :meth:`close` (or garbage collection; it is a context manager); a second writer gets a
+    ``RuntimeError`` naming the holder's PID. ``SuccessMemory.open(dir, read_only=True)``
+    reads without the lock. Nothing in the directory is unpickled.
 
     An episode is recorded decision by decision (:meth:`record_decision` with the key and,
     optionally, the progress signal observed then; :meth:`record_action` for every executed
@@ -140,6 +155,10 @@ class SuccessMemory:
             baseline). Defaults to ``True``.
         truncate (bool, optional): ``False`` keeps the whole accepted episode instead of the
             prefix up to the progress peak. Defaults to ``True``.
+        initial_size (int, optional): rows of an unlimited memory's first storage. Defaults to
+            ``1024``.
+        read_only (bool, optional): serve a persisted memory without the writer lock; every
+            write raises ``RuntimeError``. Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -174,6 +193,7 @@ class SuccessMemory:
         verify: bool = True,
         truncate: bool = True,
         initial_size: int = 1024,
+        read_only: bool = False,
     ) -> None:
         for name, value in (("key_dim", key_dim), ("horizon", horizon), ("action_dim", action_dim),
                             ("num_envs", num_envs), ("interval", interval)):
@@ -202,14 +222,29 @@ class SuccessMemory:
         self._initial_size = max(1, int(initial_size))
         self._chunker = ActionChunkTransform(self.horizon, action_key="actions",
                                              chunk_key="windows", pad_key="pad", done_key=None)
-        meta = None if self.directory is None else self._read_meta(self.directory)
-        if meta is not None:
-            self._restore(meta)
-        else:
-            self._rb = self._make_buffer(self._start_size(), generation=0)
+        self.read_only = bool(read_only)
+        self._lock: files.DirectoryLock | None = None
+        self._closed = False
+        self._arrays: dict[str, np.ndarray] | None = None  # raw files of the served generation
+        self._fields = files.schema(self.key_dim, self.horizon, self.action_dim)
+        self._commit = 0  # commit id recorded in memory.json
+        self._checksums: list[int] = []  # CRC32 per block of rows, as in memory.json
+        self._dirty: set[int] = set()  # blocks written since the last commit record
+        self._journaled = False
+        if self.directory is None:
+            if self.read_only:
+                raise ValueError("SuccessMemory: read_only=True needs the directory to read.")
+            self._rb = self._ram_buffer(self._start_size())
+            return
+        try:
+            self._open_directory()
+        except BaseException:
+            self.close()
+            raise
 
     @classmethod
-    def open(cls, directory: str | os.PathLike, **overrides: Any) -> SuccessMemory:
+    def open(cls, directory: str | os.PathLike, *, read_only: bool = False,
+             **overrides: Any) -> SuccessMemory:
         """Reopens the memory persisted in ``directory`` from what its ``memory.json`` records.
 
         ``key_dim``, ``horizon``, ``action_dim`` and ``capacity`` are read from the
@@ -220,19 +255,24 @@ class SuccessMemory:
             directory (str or Path): a directory a :class:`SuccessMemory` was persisted in.
 
         Keyword Args:
+            read_only (bool, optional): read without taking the writer lock (``rts memory
+                inspect``, another process's memory); writes raise. Defaults to ``False``.
             **overrides: keyword arguments of :class:`SuccessMemory`; a dimension or capacity
                 that differs from the stored one raises ``ValueError``.
 
         Raises:
-            FileNotFoundError: if ``directory`` does not exist or holds no ``memory.json``.
-            ValueError: if its ``memory.json`` is not a success memory's metadata.
+            FileNotFoundError: if ``directory`` does not exist or holds no memory at all.
+            ValueError: if the directory is damaged (the message names the problem and the
+                repair command) or its ``memory.json`` is not a success memory's metadata.
+            RuntimeError: if another writer holds the directory (its PID is named).
 
         Examples:
             >>> import tempfile, torch
             >>> d = tempfile.mkdtemp()
             >>> memory = SuccessMemory(4, 2, 1, capacity=10, directory=d)
             >>> memory.extend(torch.ones(3, 4), torch.zeros(3, 2, 1))
-            >>> again = SuccessMemory.open(d)
+            >>> memory.close()  # release the writer lock (or use ``with SuccessMemory(...)``)
+            >>> again = SuccessMemory.open(d, read_only=True)
             >>> len(again), again.key_dim, again.capacity
             (3, 4, 10)
         """
@@ -241,16 +281,102 @@ class SuccessMemory:
         path = Path(directory)
         if not path.is_dir():
             raise FileNotFoundError(f"SuccessMemory.open: {path} is not a directory.")
-        meta = cls._read_meta(path)
-        if meta is None:
+        meta = files.read_meta(path)
+        if meta is None and not files.storage_generations(path):
             raise FileNotFoundError(
                 f"SuccessMemory.open: {path} holds no success memory (no {_META}); pass the "
                 "directory a deployment persisted its memory in."
             )
+        if meta is None:
+            raise files.damaged(path, f"{_META} is missing but storage files remain")
         kwargs = {name: meta[name] for name in ("key_dim", "horizon", "action_dim", "capacity")}
         kwargs.update(overrides)
         return cls(kwargs.pop("key_dim"), kwargs.pop("horizon"), kwargs.pop("action_dim"),
-                   directory=path, **kwargs)
+                   directory=path, read_only=read_only, **kwargs)
+
+    @staticmethod
+    def check(directory: str | os.PathLike) -> dict[str, Any]:
+        """Reports on a persisted memory without changing it (no lock needed).
+
+        Args:
+            directory (str or Path): the memory's directory.
+
+        Returns:
+            a dict: ``ok`` (the directory would be served as it is), ``entries`` (intact
+            committed entries), ``recorded`` (entries ``memory.json`` records), ``lost``,
+            ``problems`` (one line each) and ``notes`` (e.g. an interrupted commit that a
+            reopen rolls back, ignored foreign files).
+
+        Examples:
+            >>> import tempfile, torch
+            >>> d = tempfile.mkdtemp()
+            >>> with SuccessMemory(4, 2, 1, directory=d) as memory:
+            ...     memory.extend(torch.ones(3, 4), torch.zeros(3, 2, 1))
+            >>> report = SuccessMemory.check(d)
+            >>> report["ok"], report["entries"], report["problems"]
+            (True, 3, [])
+        """
+        return files.check_directory(directory)
+
+    @staticmethod
+    def repair(directory: str | os.PathLike) -> dict[str, Any]:
+        """Salvages the intact committed entries of a damaged directory (takes the lock).
+
+        The entries that verify (whole blocks whose checksums match, rows of files that are
+        still there; with ``memory.json`` lost, the rows of the newest storage generation that
+        hold an entry) are rewritten, oldest first, into a new storage generation with a new
+        ``memory.json``; an interrupted commit is rolled back. Counters keep the committed
+        history (lost entries count as evicted, and in ``counters["lost"]``).
+
+        Args:
+            directory (str or Path): the memory's directory.
+
+        Returns:
+            a dict: ``repaired`` (whether anything was rewritten), ``kept``, ``lost``,
+            ``problems`` found, ``notes``.
+
+        Examples:
+            >>> import pathlib, tempfile, torch
+            >>> d = pathlib.Path(tempfile.mkdtemp())
+            >>> with SuccessMemory(4, 2, 1, capacity=8, directory=d) as memory:
+            ...     memory.extend(torch.ones(3, 4), torch.zeros(3, 2, 1))
+            >>> (d / "memory.json").unlink()  # the commit record is lost
+            >>> report = SuccessMemory.repair(d)
+            >>> report["repaired"], report["kept"], len(SuccessMemory.open(d, read_only=True))
+            (True, 3, 3)
+        """
+        return files.repair_directory(directory)
+
+    def close(self) -> None:
+        """Releases the writer lock; the memory stays readable, writes raise afterwards."""
+        lock, self._lock = getattr(self, "_lock", None), None
+        if lock is not None:
+            lock.release()
+        if getattr(self, "directory", None) is not None:
+            self._closed = True
+
+    def __enter__(self) -> SuccessMemory:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            lock.release()
+
+    def _check_writable(self, what: str) -> None:
+        if self.read_only:
+            raise RuntimeError(
+                f"SuccessMemory.{what}: the memory in {self.directory} was opened read-only; "
+                "open it with SuccessMemory.open(dir) to write."
+            )
+        if self._closed:
+            raise RuntimeError(
+                f"SuccessMemory.{what}: the memory in {self.directory} was closed; reopen it "
+                "with SuccessMemory.open(dir) to write."
+            )
 
     # ------------------------------------------------------------------ storage
     def _start_size(self) -> int:
@@ -259,17 +385,28 @@ class SuccessMemory:
         return max(1, self.capacity)
 
     def _storage_dir(self, generation: int) -> Path:
-        assert self.directory is not None
-        return self.directory / f"storage_{generation}"
+        return files.storage_dir(self.directory, generation)
 
-    def _make_buffer(self, size: int, generation: int) -> ReplayBuffer:
-        if self.directory is None:
-            storage = LazyTensorStorage(size)
-        else:
-            path = self._storage_dir(generation)
-            path.mkdir(parents=True, exist_ok=True)
-            storage = LazyMemmapStorage(size, scratch_dir=path, existsok=True, auto_cleanup=False)
-        return ReplayBuffer(storage=storage, writer=RoundRobinWriter(), batch_size=1)
+    def _layout(self, max_size: int, generation: int) -> dict[str, Any]:
+        return {"format_version": _FORMAT_VERSION, "key_dim": self.key_dim,
+                "horizon": self.horizon, "action_dim": self.action_dim,
+                "capacity": self.capacity, "max_size": max_size, "generation": generation}
+
+    @staticmethod
+    def _ram_buffer(size: int) -> ReplayBuffer:
+        return ReplayBuffer(storage=LazyTensorStorage(size), writer=RoundRobinWriter(), batch_size=1)
+
+    def _file_buffer(self, arrays: dict[str, np.ndarray], size: int) -> ReplayBuffer:
+        """A TorchRL buffer whose storage tensors are the raw files' memory maps."""
+        self._arrays = arrays
+        data = TensorDict({name: torch.from_numpy(arr) for name, arr in arrays.items()},
+                          batch_size=[size])
+        return ReplayBuffer(storage=TensorStorage(data, max_size=size), writer=RoundRobinWriter(),
+                            batch_size=1)
+
+    def _map(self, generation: int, size: int) -> dict[str, np.ndarray]:
+        return files.map_generation(self._storage_dir(generation), self._fields, size,
+                                    writable=not self.read_only)
 
     @property
     def max_size(self) -> int:
@@ -283,29 +420,73 @@ class SuccessMemory:
         """Storage row of the oldest entry once the ring is full (where the next write goes)."""
         return self._rows % self.max_size
 
-    def _replace_buffer(self, size: int, entries: TensorDict | None) -> None:
-        """Moves to a new storage generation of ``size`` rows holding ``entries`` (oldest first)."""
-        old_generation = self._generation
-        self._generation += 1
-        self._rb = self._make_buffer(size, generation=self._generation)
+    def _fill(self, entries: TensorDictBase | None, order: Tensor | None = None) -> None:
+        """Writes ``entries[order]`` (oldest first) into the fresh buffer, a chunk at a time."""
         self._rows = 0
-        if entries is not None and entries.shape[0]:
-            self._rb.extend(entries)
-            self._rows = entries.shape[0]
-        self._flush()
-        if self.directory is not None:
-            shutil.rmtree(self._storage_dir(old_generation), ignore_errors=True)
+        if entries is None:
+            return
+        n = entries.shape[0] if order is None else order.numel()
+        for start in range(0, n, _CHUNK_ROWS):
+            stop = min(n, start + _CHUNK_ROWS)
+            chunk = entries[start:stop] if order is None else entries[order[start:stop]]
+            self._rb.extend(chunk.to_tensordict() if hasattr(chunk, "to_tensordict") else chunk)
+        self._rows = n
+
+    def _replace_buffer(self, size: int, entries: TensorDictBase | None,
+                        order: Tensor | None = None) -> None:
+        """Moves to a new storage of ``size`` rows holding ``entries[order]`` (oldest first).
+
+        On disk it is a new generation of new files, committed by ``memory.json``; the old
+        generation is removed afterwards.
+        """
+        if self.directory is None or self.read_only:
+            self._rb, self._arrays = self._ram_buffer(size), None
+            self._fill(entries, order)
+            return
+        old = self._generation
+        new = max([old, *files.storage_generations(self.directory)]) + 1
+        files.create_generation(self._storage_dir(new), self._fields, size, self._layout(size, new))
+        self._rb = self._file_buffer(self._map(new, size), size)
+        self._fill(entries, order)
+        files.flush(self._arrays)
+        self._generation = new
+        self._checksums = files.block_checksums(self._arrays, len(self))
+        self._dirty.clear()
+        self._commit_record()
+        files.remove_journal(self.directory)
+        shutil.rmtree(self._storage_dir(old), ignore_errors=True)
 
     def _grow(self, needed: int) -> None:
+        """A bigger storage for an unlimited memory; the stored rows stay where they are.
+
+        In RAM they are copied once into the new storage; on disk the new generation's files
+        are hard links of the old ones, extended in place (nothing is copied).
+        """
         size = self.max_size
         while size < needed:
             size *= 2
-        self._replace_buffer(size, self.chronological().clone() if len(self) else None)
+        n = len(self)  # an unlimited memory never wraps: storage order is FIFO order
+        if self.directory is None:
+            old = self._rb
+            self._rb = self._ram_buffer(size)
+            if n:
+                self._rb.extend(old.storage.get(slice(0, n)))
+            return
+        old, new = self._generation, self._generation + 1
+        files.extend_generation(self._storage_dir(old), self._storage_dir(new), self._fields, size,
+                                self._layout(size, new))
+        writer = dict(self._rb.writer.state_dict(), _cursor=self._rows % size)
+        self._rb = self._file_buffer(self._map(new, size), size)
+        self._rb.writer.load_state_dict(writer)
+        self._generation = new
+        self._commit_record()  # the same entries, served from the new generation
+        shutil.rmtree(self._storage_dir(old), ignore_errors=True)
 
     def _write(self, entries: TensorDict) -> tuple[int, int]:
         """Writes ``entries`` through the FIFO writer; returns and counts ``(written, evicted)``.
 
-        ``entries_written - entries_evicted == len(self)`` always holds.
+        ``entries_written - entries_evicted == len(self)`` always holds. On disk, committed
+        rows about to be overwritten are journaled first; :meth:`_flush` commits.
         """
         n = entries.shape[0]
         if n == 0:
@@ -322,6 +503,14 @@ class SuccessMemory:
             if self.capacity is None and len(self) + n > self.max_size:
                 self._grow(len(self) + n)
             evicted += max(0, len(self) + n - self.max_size)
+            positions = (self._rows + np.arange(n)) % self.max_size
+            if self._arrays is not None:
+                overwritten = positions[positions < len(self)]
+                if overwritten.size:
+                    files.write_journal(self.directory, self._commit, self._generation,
+                                        overwritten, self._arrays)
+                    self._journaled = True
+                self._dirty.update((positions // files.BLOCK_ROWS).tolist())
             self._rb.extend(entries)
             self._rows += n
         self._counters["written"] += written
@@ -343,7 +532,72 @@ class SuccessMemory:
                 f"got shape {tuple(key.shape)}."
             )
         self._check_finite("key", key)
-        return torch.nn.functional.normalize(key.detach().float().cpu(), dim=-1)
+        key = key.detach().cpu()
+        # scale by the largest magnitude first: the norm of a finite key of 1e38 overflows
+        # (float32), which would store all zeros
+        scale = key.abs().amax(dim=-1, keepdim=True)
+        key = key / torch.where(scale > 0, scale, torch.ones_like(scale))
+        return torch.nn.functional.normalize(key.float(), dim=-1)
+
+    def _check_signal(self, value: Any, name: str = "signal") -> None:
+        """NaN/Inf in a float signal, and what the estimator's ``check_signal`` refuses."""
+        if isinstance(value, (bool, int, float)):
+            value = torch.tensor(value)
+        if isinstance(value, Tensor) and torch.is_floating_point(value) and not torch.isfinite(value).all():
+            raise ValueError(f"SuccessMemory: {name} contains NaN or Inf; nothing was recorded.")
+        check = getattr(self.estimator, "check_signal", None)
+        if check is not None and value is not None:
+            try:
+                check(value)
+            except ValueError as err:
+                raise ValueError(f"SuccessMemory: {name} refused by the estimator: {err}") from None
+
+    def validate(self, env_index: int = 0, *, key: Tensor | None = None,
+                 actions: Tensor | None = None, signal: Any = None,
+                 final_signal: Any = None) -> None:
+        """Raises what :meth:`record_decision`, :meth:`record_action` or :meth:`commit` would
+        raise for these values, recording nothing.
+
+        :class:`~rts_torchrl.envs.SuccessMemoryWriter` validates every environment of a
+        batched step this way before it records any of them.
+
+        Args:
+            env_index (int, optional): the environment. Defaults to ``0``.
+
+        Keyword Args:
+            key (Tensor, optional): a decision's key ``[D]``.
+            actions (Tensor, optional): executed actions ``[n, A]`` (or one ``[A]``).
+            signal, final_signal (optional): a progress signal value.
+
+        Examples:
+            >>> import torch
+            >>> memory = SuccessMemory(2, 1, 1)
+            >>> memory.validate(key=torch.ones(2), signal=torch.tensor(3))
+            >>> memory.validate(signal=torch.tensor(7))
+            Traceback (most recent call last):
+            ...
+            ValueError: SuccessMemory: signal refused by the estimator: EnvStageProgress: ...
+        """
+        self._check_env(env_index)
+        if key is not None:
+            key = torch.as_tensor(key)
+            if key.numel() != self.key_dim:
+                raise ValueError(
+                    f"SuccessMemory: a key must have size {self.key_dim}, got shape {tuple(key.shape)}."
+                )
+            self._check_key(key.reshape(self.key_dim))
+        if actions is not None:
+            actions = torch.as_tensor(actions)
+            if actions.shape[-1:] != (self.action_dim,):
+                raise ValueError(
+                    f"SuccessMemory: an action must have shape ({self.action_dim},), got "
+                    f"{tuple(actions.shape)}."
+                )
+            self._check_finite("action", actions)
+        if signal is not None:
+            self._check_signal(signal)
+        if final_signal is not None:
+            self._check_signal(final_signal, "final_signal")
 
     def _check_env(self, env_index: int) -> EpisodeBuffer:
         if not 0 <= int(env_index) < len(self.buffers):
@@ -387,6 +641,8 @@ class SuccessMemory:
                 f"{tuple(key.shape)}; record a batch of environments one env_index at a time."
             )
         key = self._check_key(key).reshape(self.key_dim)
+        if signal is not None:
+            self._check_signal(signal)
         if buf.num_decisions and buf.records_signals != (signal is not None):
             raise ValueError(
                 f"SuccessMemory: env {env_index} recorded its first decisions "
@@ -461,6 +717,8 @@ class SuccessMemory:
                 episode stays buffered.
         """
         buf = self._check_env(env_index)
+        if self.directory is not None:
+            self._check_writable("commit")
         num = buf.num_decisions
         if num == 0:
             raise RuntimeError(f"SuccessMemory: env {env_index} has no recorded decision to commit.")
@@ -487,11 +745,15 @@ class SuccessMemory:
         return CommitResult(episode=episode, accepted=accepted, written=written,
                             evicted=evicted, calibration=cal)
 
-    @staticmethod
-    def _episode_signal(buf: EpisodeBuffer, env_index: int, progress_signal: Any,
+    def _episode_signal(self, buf: EpisodeBuffer, env_index: int, progress_signal: Any,
                         final_signal: Any) -> Any:
         """The episode's signal, ``num_decisions + 1`` values: given whole, or as recorded."""
         if progress_signal is not None:
+            if isinstance(progress_signal, Tensor):
+                self._check_signal(progress_signal, "progress_signal")
+            else:
+                for value in progress_signal:
+                    self._check_signal(value, "progress_signal")
             if buf.records_signals or final_signal is not None:
                 raise ValueError(
                     f"SuccessMemory.commit: env {env_index} got progress_signal and also "
@@ -510,6 +772,7 @@ class SuccessMemory:
                 f"SuccessMemory.commit: env {env_index} recorded its signal with its "
                 "decisions; pass final_signal= (the signal of the final observation)."
             )
+        self._check_signal(final_signal, "final_signal")
         signals = [*buf.signals, _snapshot(final_signal)]
         if isinstance(signals[-1], Tensor) and all(s is not None for s in signals):
             stacked = torch.stack(signals)  # [T + 1, *shape]; scalars (e.g. stage [1]) -> [T + 1]
@@ -569,6 +832,8 @@ class SuccessMemory:
             pad_mask (Tensor, optional): ``[N, H]``, ``True`` for padded steps.
             episode, step, task, progress, score: per-entry metadata (broadcast).
         """
+        if self.directory is not None:
+            self._check_writable("extend")
         key = torch.as_tensor(key)
         actions = torch.as_tensor(actions)
         if key.ndim != 2:
@@ -593,6 +858,10 @@ class SuccessMemory:
                 f"SuccessMemory.extend: pad_mask must be [{n}, {self.horizon}], got "
                 f"{tuple(pad_mask.shape)}."
             )
+        for name, value in (("progress", progress), ("score", score)):
+            value = torch.as_tensor(value, dtype=torch.float64)
+            if not torch.isfinite(value).all():
+                raise ValueError(f"SuccessMemory.extend: {name} contains NaN or Inf; nothing was written.")
         if isinstance(task, str):
             task = self.task_id(task)
 
@@ -688,94 +957,145 @@ class SuccessMemory:
             "writer": self._rb.writer.state_dict(),
             "counters": dict(self._counters),
             "tasks": dict(self._tasks),
+            "commit": self._commit,
+            "checksums": {"block_rows": files.BLOCK_ROWS, "blocks": list(self._checksums)},
         }
 
-    def _flush(self) -> None:
-        """Persists storage metadata then (atomically) the memory's own metadata."""
-        if self.directory is None:
-            return
-        if len(self):
-            self._rb.storage.dumps(self._storage_dir(self._generation))
+    def _commit_record(self) -> None:
+        """Writes ``memory.json`` (atomically): from now on it is what a reopen serves."""
+        self._commit += 1
         atomic_write_json(self.directory / _META, self._meta())
 
-    @staticmethod
-    def _read_meta(directory: Path) -> dict[str, Any] | None:
-        path = directory / _META
-        if not path.exists():
-            return None
-        try:
-            meta = json.loads(path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(
-                f"SuccessMemory: {path} is not valid JSON ({err}); the directory holds no "
-                "readable success memory."
-            ) from None
-        missing = [] if not isinstance(meta, dict) else [k for k in _REQUIRED_META if k not in meta]
-        if not isinstance(meta, dict) or missing:
-            raise ValueError(
-                f"SuccessMemory: {path} is not a success memory's metadata (missing "
-                f"{missing or list(_REQUIRED_META)})."
-            )
-        if meta["format_version"] not in (1, _FORMAT_VERSION):
-            raise ValueError(
-                f"SuccessMemory: {path} has format_version {meta['format_version']!r}; this "
-                f"version of rts_torchrl reads 1 and {_FORMAT_VERSION}."
-            )
-        return meta
+    def _flush(self) -> None:
+        """Commits what was written: storage rows to disk, then (atomically) ``memory.json``."""
+        if self.directory is None:
+            return
+        self._check_writable("commit")
+        files.flush(self._arrays)
+        self._checksums = files.block_checksums(self._arrays, len(self), self._dirty,
+                                                self._checksums)
+        self._dirty.clear()
+        self._commit_record()
+        if self._journaled:
+            files.remove_journal(self.directory)
+            self._journaled = False
+
+    def _open_directory(self) -> None:
+        path = self.directory
+        if self.read_only:
+            if not path.is_dir():
+                raise FileNotFoundError(f"SuccessMemory: {path} is not a directory.")
+        else:
+            path.mkdir(parents=True, exist_ok=True)
+            self._lock = files.DirectoryLock(path)
+        meta = files.read_meta(path)
+        if meta is not None:
+            self._restore(meta)
+            return
+        generations = files.storage_generations(path)
+        if generations:
+            raise files.damaged(
+                path, f"{_META} is missing but storage_{generations[-1]}/ remains (refusing to "
+                "start over on top of its entries)")
+        if self.read_only:
+            raise FileNotFoundError(f"SuccessMemory: {path} holds no success memory (no {_META}).")
+        # a new memory: the commit record first (0 entries), then the files it names
+        size = self._start_size()
+        self._generation = 0
+        self._rb = self._ram_buffer(size)
+        self._commit_record()
+        files.create_generation(self._storage_dir(0), self._fields, size, self._layout(size, 0))
+        self._rb = self._file_buffer(self._map(0, size), size)
 
     def _restore(self, meta: dict[str, Any]) -> None:
+        path = self.directory
         for name in ("key_dim", "horizon", "action_dim"):
             if meta[name] != getattr(self, name):
                 raise ValueError(
-                    f"SuccessMemory: the memory in {self.directory} has {name}={meta[name]}, "
+                    f"SuccessMemory: the memory in {path} has {name}={meta[name]}, "
                     f"but {name}={getattr(self, name)} was requested. Open it with matching "
                     "dimensions or choose another directory."
                 )
         if meta["capacity"] != self.capacity:
             raise ValueError(
-                f"SuccessMemory: the memory in {self.directory} was created with capacity="
+                f"SuccessMemory: the memory in {path} was created with capacity="
                 f"{meta['capacity']}, got capacity={self.capacity}."
             )
-        self._generation = meta["generation"]
+        length, size, generation = meta["length"], meta["max_size"], meta["generation"]
+        if meta["format_version"] != 1 and (
+                "rows" not in meta or "writer" not in meta or not isinstance(meta["rows"], int)
+                or min(meta["rows"], size) != length):
+            raise files.damaged(
+                path, f"{_META} is inconsistent (rows={meta.get('rows')!r}, max_size={size}, "
+                f"length={length})")
+        self._generation = generation
+        self._commit = int(meta.get("commit", 0))
         self._counters.update(meta["counters"])
         self._tasks = dict(meta["tasks"])
-        self._rb = self._make_buffer(meta["max_size"], generation=self._generation)
-        length = meta["length"]
-        if length:
-            self._rb.storage.loads(self._storage_dir(self._generation))
-            # the storage's own length may run ahead of memory.json after a kill between the
-            # two writes; memory.json is what was committed, and it cannot exceed the storage
-            if len(self._rb.storage) < length:
-                raise ValueError(
-                    f"SuccessMemory: {self._storage_dir(self._generation)} holds "
-                    f"{len(self._rb.storage)} rows but {self.directory / _META} records {length}; "
-                    "the storage is damaged."
-                )
+        problem = files.file_problem(self._storage_dir(generation), self._fields, size)
+        if problem is not None:
+            if length:
+                raise files.damaged(path, problem)
+            if self.read_only:  # nothing committed yet: serve an empty memory
+                self._rb, self._rows = self._ram_buffer(size), 0
+                return
+            files.create_generation(self._storage_dir(generation), self._fields, size,
+                                    self._layout(size, generation))
+        arrays = self._map(generation, size)
+        journal = files.read_journal(path, self._fields)
+        if journal is not None:
+            if journal["commit"] == self._commit and journal["generation"] == generation:
+                files.apply_journal(arrays, journal)  # the interrupted commit never happened
+                if not self.read_only:
+                    files.flush(arrays)
+            if not self.read_only:
+                files.remove_journal(path)
+        recorded = meta.get("checksums")
+        if recorded is None:  # written before checksums: sizes were checked
+            self._checksums = files.block_checksums(arrays, length)
+        else:
+            blocks = recorded.get("blocks") if isinstance(recorded, dict) else None
+            if not isinstance(blocks, list) or recorded.get("block_rows") != files.BLOCK_ROWS:
+                raise files.damaged(path, f"{_META} records its checksums in an unknown layout")
+            bad = files.bad_blocks(arrays, length, blocks)
+            if bad:
+                rows = sum(min(files.BLOCK_ROWS, length - b * files.BLOCK_ROWS) for b in bad)
+                raise files.damaged(
+                    path, f"{rows} of {length} entries in storage_{generation}/ do not match the "
+                    f"checksums {_META} records (commit {self._commit})")
+            self._checksums = list(blocks)
+        if not self.read_only:
+            files.remove_stale(path, generation)
+        files.warn_unknown(path, files.unknown_files(path, generation, self._fields))
+        self._rb = self._file_buffer(arrays, size)
         if meta["format_version"] == 1:
+            self._rows = length
             self._migrate_v1(meta)
             return
-        if "rows" not in meta or "writer" not in meta or min(meta["rows"], meta["max_size"]) != length:
-            raise ValueError(
-                f"SuccessMemory: {self.directory / _META} is inconsistent (rows="
-                f"{meta.get('rows')!r}, max_size={meta['max_size']}, length={length}); the "
-                "metadata is damaged."
-            )
         self._rb.writer.load_state_dict(meta["writer"])
         self._rows = meta["rows"]
 
     def _migrate_v1(self, meta: dict[str, Any]) -> None:
         """Format 1 kept TorchRL's private cursor: rewrite the entries oldest first (rows 0..)."""
         length = meta["length"]
-        entries = None
+        entries, order = None, None
         if length:
-            data = self._rb.storage.get(slice(0, length))
+            entries = self._rb.storage.get(slice(0, length))
             start = meta["cursor"] if length == meta["max_size"] else 0
-            entries = data[(torch.arange(length) + start) % length].clone()
-        self._replace_buffer(meta["max_size"], entries)
+            order = (torch.arange(length) + start) % length
+        self._replace_buffer(meta["max_size"], entries, order)
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to rebuild the memory: entries in FIFO order and counters."""
-        return {"meta": self._meta(), "entries": self.chronological().clone()}
+        """Everything needed to rebuild the memory: its entries and counters.
+
+        ``entries`` are the stored rows in storage order, sharing memory with the storage (as
+        :meth:`torch.nn.Module.state_dict` does: nothing is copied, so a state of a large
+        memory costs no RAM); ``meta["rows"]`` gives the FIFO position. Save it (or clone it)
+        before writing to the memory again.
+        """
+        data = self._data()
+        entries = data if data is not None else TensorDict({}, batch_size=[0])
+        return {"meta": self._meta(), "entries": entries, "order": "storage"}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Replaces the content with that of :meth:`state_dict` (dimensions must match).
@@ -789,15 +1109,22 @@ class SuccessMemory:
                     f"SuccessMemory.load_state_dict: {name}={meta[name]} in the state, "
                     f"{name}={getattr(self, name)} in this memory."
                 )
+        if self.directory is not None:
+            self._check_writable("load_state_dict")
+        n = entries.shape[0]
+        if state_dict.get("order") == "storage" and meta.get("rows", n) > n and n:
+            order = (torch.arange(n) + meta["rows"] % n) % n  # the ring wrapped: oldest first
+        else:
+            order = torch.arange(n)  # not wrapped, or a state saved oldest first
         self._counters.update(meta["counters"])
-        if self.capacity is not None and entries.shape[0] > self.capacity:
+        if self.capacity is not None and n > self.capacity:
             # a smaller memory keeps the newest entries, FIFO
-            self._counters["evicted"] += entries.shape[0] - self.capacity
-            entries = entries[entries.shape[0] - self.capacity :]
+            self._counters["evicted"] += n - self.capacity
+            order = order[n - self.capacity :]
         self._tasks = dict(meta["tasks"])
         for buf in self.buffers:
             buf.clear()
-        self._replace_buffer(max(self._start_size(), entries.shape[0]), entries)
+        self._replace_buffer(max(self._start_size(), order.numel()), entries if n else None, order)
 
     def __repr__(self) -> str:
         where = "RAM" if self.directory is None else str(self.directory)

@@ -461,6 +461,7 @@ class TestStateDict:
         target = SuccessMemory(2, 1, 1, capacity=10, directory=tmp_path)
         seed_rows(target, [90, 91])
         target.load_state_dict(source.state_dict())
+        target.close()  # one writer at a time
         reopened = SuccessMemory(2, 1, 1, capacity=10, directory=tmp_path)
         assert_same_entries(snapshot(reopened), snapshot(source))
 
@@ -546,6 +547,7 @@ class TestPersistence:
         memory = SuccessMemory(3, 2, 2, directory=tmp_path / "m", capacity=None, initial_size=2)
         self.fill(memory, gen, episodes=2)
         before = snapshot(memory)
+        memory.close()  # one writer at a time
         reopened = SuccessMemory(3, 2, 2, directory=tmp_path / "m")
         assert_same_entries(snapshot(reopened), before)
         # 6 entries from 2 rows: 2 -> 4 -> 8, and only the current generation stays on disk
@@ -557,6 +559,7 @@ class TestPersistence:
         assert reopened.chronological()["episode"].tolist() == [0, 0, 0, 1, 1, 1, 2]
         seed_rows(reopened, [10, 11])  # 9 rows: grows again, 8 -> 16, on disk
         assert reopened.max_size == 16
+        reopened.close()
         again = SuccessMemory(3, 2, 2, directory=tmp_path / "m")
         assert again.chronological()["episode"].tolist() == [0, 0, 0, 1, 1, 1, 2, 10, 11]
         assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.is_dir()) == ["storage_3"]
@@ -564,6 +567,7 @@ class TestPersistence:
         self.fill(wrapped, gen, episodes=3)  # 9 entries through 4 slots
         before = snapshot(wrapped)
         assert before["episode"].tolist() == [1, 2, 2, 2]
+        wrapped.close()
         assert_same_entries(snapshot(SuccessMemory(3, 2, 2, directory=tmp_path / "w", capacity=4)),
                             before)
 
@@ -580,6 +584,7 @@ class TestPersistence:
     def test_reopen_mismatch(self, tmp_path, kw, field):
         memory = SuccessMemory(3, 2, 2, directory=tmp_path, capacity=5)
         seed_rows(memory, [0, 1])
+        memory.close()  # one writer at a time
         args = {"key_dim": 3, "horizon": 2, "action_dim": 2, "capacity": 5}
         args.update(kw)
         with pytest.raises(ValueError, match=field):
@@ -834,6 +839,7 @@ class TestOpen:
         assert_same_entries(snapshot(opened), before)
         assert opened.stats() == stats
         # the other arguments are overrides
+        opened.close()  # one writer at a time
         again = SuccessMemory.open(str(tmp_path), num_envs=3, eta=0.5)
         assert len(again.buffers) == 3 and again.eta == 0.5 and len(again) == 5
 
@@ -916,4 +922,5 @@ class TestMetadata:
         assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["storage_1"]
         assert json.loads((tmp_path / "memory.json").read_text())["format_version"] == 2
         seed_rows(memory, [7])
+        memory.close()
         assert SuccessMemory.open(tmp_path).chronological()["episode"].tolist() == [4, 5, 6, 7]
