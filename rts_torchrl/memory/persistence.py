@@ -506,6 +506,13 @@ def analyse(directory: Path) -> dict[str, Any]:
         else:
             report["notes"].append(f"stale {JOURNAL} of a finished commit (removed by the next writer)")
     recorded = meta.get("checksums")
+    covered = recorded.get("length", length) if isinstance(recorded, dict) else length
+    if covered != length and isinstance(covered, int) and 0 <= covered <= max_size:
+        report["problems"].append(f"{META} records {length} entries but its checksums cover {covered}")
+        rows = meta.get("rows", length)
+        meta = {**meta, "length": covered, "rows": covered if rows <= max_size else rows}
+        length = covered
+        report["meta"] = meta
     if recorded is None:
         report["notes"].append("no checksums recorded (written by an older version): sizes checked only")
         good = np.ones(length, dtype=bool)

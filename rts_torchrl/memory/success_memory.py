@@ -958,7 +958,8 @@ class SuccessMemory:
             "counters": dict(self._counters),
             "tasks": dict(self._tasks),
             "commit": self._commit,
-            "checksums": {"block_rows": files.BLOCK_ROWS, "blocks": list(self._checksums)},
+            "checksums": {"block_rows": files.BLOCK_ROWS, "length": len(self),
+                          "blocks": list(self._checksums)},
         }
 
     def _commit_record(self) -> None:
@@ -1057,6 +1058,10 @@ class SuccessMemory:
             blocks = recorded.get("blocks") if isinstance(recorded, dict) else None
             if not isinstance(blocks, list) or recorded.get("block_rows") != files.BLOCK_ROWS:
                 raise files.damaged(path, f"{_META} records its checksums in an unknown layout")
+            if recorded.get("length", length) != length:
+                raise files.damaged(
+                    path, f"{_META} records {length} entries but its checksums cover "
+                    f"{recorded.get('length')!r}")
             bad = files.bad_blocks(arrays, length, blocks)
             if bad:
                 rows = sum(min(files.BLOCK_ROWS, length - b * files.BLOCK_ROWS) for b in bad)
