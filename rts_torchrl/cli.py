@@ -9,8 +9,14 @@ Subcommands: ``toy`` (toy end-to-end deployment), ``demos`` (record scripted ALO
 demonstrations), ``train`` (train the reference policy), ``evaluate`` (success rate of a
 checkpoint), ``deploy`` (continuous deployment, frozen base vs RtS on the same seeds),
 ``ablate`` (the paper's ablation studies over several seeds), ``train-critic`` /
-``eval-critic`` / ``critic-failures`` (the learned progress critic), ``memory inspect``
-(stats of a persisted success memory).
+``eval-critic`` / ``critic-failures`` (the learned progress critic), ``memory inspect`` /
+``memory check`` / ``memory repair`` (a persisted success memory).
+
+A bad input — a wrong type, a number out of range, a missing or unreadable file, an output
+path under a file — ends the command with one line ``rts <command>: <what is wrong>`` (exit
+status 1) before any episode runs: the schema's ``__post_init__`` checks the values, then
+:func:`preflight` checks the files the command reads and the paths it writes. Set
+``RTS_TRACEBACK=1`` to get the traceback instead.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "load_config", "build_config", "COMMANDS"]
+__all__ = ["main", "load_config", "build_config", "preflight", "COMMANDS"]
 
 CONFIG_DIR = Path(__file__).with_name("configs")
 #: config groups (directories of ``configs/``) a command may pick from
@@ -33,13 +39,19 @@ GROUPS = ("sampler", "memory")
 
 @dataclass
 class MemoryInspectConfig:
-    """``rts memory inspect``: the directory of a persisted success memory."""
+    """``rts memory inspect`` / ``check`` / ``repair``: the directory of a persisted success
+    memory."""
 
     dir: str = ""
 
     def __post_init__(self) -> None:
         if not self.dir:
             raise ValueError("pass the memory directory as dir=PATH.")
+        path = Path(self.dir)
+        if not path.exists():
+            raise FileNotFoundError(f"no directory {self.dir}; pass the memory directory as dir=PATH.")
+        if not path.is_dir():
+            raise ValueError(f"{self.dir} is not a directory; pass the memory directory as dir=PATH.")
 
 
 def _schemas() -> dict[str, tuple[type, str | None]]:
@@ -62,6 +74,8 @@ def _schemas() -> dict[str, tuple[type, str | None]]:
         "eval-critic": (EvalCriticConfig, None),
         "critic-failures": (CriticFailuresConfig, None),
         "memory inspect": (MemoryInspectConfig, None),
+        "memory check": (MemoryInspectConfig, None),
+        "memory repair": (MemoryInspectConfig, None),
     }
 
 
@@ -158,6 +172,81 @@ def build_config(command: str, overrides: list[str]):
         raise ValueError(_bad_override(err, schema, primary)) from None
 
 
+# --------------------------------------------------------------------------- preflight
+def _check_free(owner: str, name: str, path, overwrite: bool) -> None:
+    """A dataset directory to record into: writable, and empty unless ``overwrite``."""
+    from rts_torchrl.deploy.config import check_output_path
+
+    check_output_path(owner, name, path)
+    p = Path(path)
+    if p.is_dir() and any(p.iterdir()) and not overwrite:
+        raise FileExistsError(f"{owner}: {name} {path} is not empty; pass overwrite=true to "
+                              "replace it.")
+
+
+def _open_dataset(owner: str, name: str, path, cameras=()):
+    from rts_torchrl.envs.demos import DemoDataset
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{owner}: {name} {path} does not exist; record a dataset "
+                                "with `rts demos`.")
+    if not p.is_dir():
+        raise ValueError(f"{owner}: {name} {path} is a file, not a dataset directory with a "
+                         "manifest.json.")
+    dataset = DemoDataset(p)
+    missing = [c for c in cameras if c not in dataset.manifest.get("cameras", ())]
+    if missing:
+        raise ValueError(f"{owner}: cameras {missing} are not in the dataset {path} (it has "
+                         f"{dataset.manifest.get('cameras')}).")
+    return dataset
+
+
+def preflight(command: str, cfg) -> None:
+    """Checks what ``command`` reads and writes before it runs (the schema checked the values).
+
+    Inputs must exist and load (demo datasets through
+    :class:`~rts_torchrl.envs.DemoDataset`, which never unpickles; checkpoints through a
+    weights-only read of their header); outputs must be creatable (no parent is a file, a
+    file is not a directory); a dataset to record must be empty unless ``overwrite=true``.
+    Nothing is created.
+
+    Raises:
+        ValueError / FileNotFoundError / FileExistsError: naming the setting and the path.
+    """
+    from rts_torchrl.deploy.config import check_output_path, check_seed, checkpoint_config
+
+    owner = f"rts {command}"
+    for name in ("seed", "shift_seed"):
+        if isinstance(getattr(cfg, name, None), int):
+            check_seed(owner, name, getattr(cfg, name))
+    critic_fmt = "rts_torchrl.PairwiseProgressCritic/1"
+    if command in ("demos", "critic-failures"):
+        _check_free(owner, "out", cfg.out, cfg.overwrite)
+    elif command == "train":
+        _open_dataset(owner, "data", cfg.data, cfg.cameras)
+        check_output_path(owner, "out", cfg.out, kind="file")
+        if cfg.init_from is not None:
+            checkpoint_config(cfg.init_from, owner, name="init_from")
+    elif command == "train-critic":
+        _open_dataset(owner, "data", cfg.data, cfg.cameras)
+        for path in cfg.failures:
+            _open_dataset(owner, "failures", path, cfg.cameras)
+        check_output_path(owner, "out", cfg.out, kind="file")
+    elif command == "eval-critic":
+        checkpoint_config(cfg.critic, owner, name="critic", fmt=critic_fmt)
+        rollouts = Path(cfg.rollouts)
+        recorded = rollouts.is_file() or (rollouts / "rollouts.pt").is_file()
+        if not recorded:
+            if cfg.policy is None:
+                raise ValueError(f"{owner}: rollouts {cfg.rollouts} holds no recording; pass "
+                                 "policy=CHECKPOINT to record held-out rollouts there first.")
+            checkpoint_config(cfg.policy, owner, name="policy")
+            check_output_path(owner, "rollouts", cfg.rollouts)
+        if cfg.out:
+            check_output_path(owner, "out", cfg.out, kind="file")
+
+
 # --------------------------------------------------------------------------- commands
 def _write_json(path: str | os.PathLike, data: Any) -> None:
     from rts_torchrl._io import atomic_write_json
@@ -167,24 +256,24 @@ def _write_json(path: str | os.PathLike, data: Any) -> None:
 
 
 def _toy(cfg) -> int:
-    import csv
-
+    from rts_torchrl.deploy.deployment import new_run_id, open_episodes_csv, remove_stale_results
     from rts_torchrl.deploy.toy import run_toy_deployment, summary_table
     from rts_torchrl.envs.episodes import EpisodeRecord
 
-    result = run_toy_deployment(cfg)
-    print(summary_table(result))
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    run_id = new_run_id()
+    remove_stale_results(out, ("results.json",))
+    result = {"run_id": run_id, **run_toy_deployment(cfg)}
+    print(summary_table(result))
     records = result.pop("records")
-    _write_json(out / "results.json", result)
     columns = [f.name for f in fields(EpisodeRecord) if f.name != "initial_state"]
-    with open(out / "episodes.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
+    fh, writer = open_episodes_csv(out / "episodes.csv", columns)  # appended, tagged run_id
+    with fh:
         for recs in records.values():
-            writer.writerows(r.row() for r in recs)
-    print(f"wrote {out / 'results.json'} and {out / 'episodes.csv'}")
+            writer.writerows({"run_id": run_id, **r.row()} for r in recs)
+    _write_json(out / "results.json", result)
+    print(f"wrote {out / 'results.json'} and {out / 'episodes.csv'} (run {run_id})")
     return 0
 
 
@@ -238,7 +327,8 @@ def _deploy(cfg) -> int:
               f"kept{where}, rerun with the same memory.dir to continue.", file=sys.stderr)
         return 130
     print(summary_table(result["summary"]))
-    print(f"wrote {Path(cfg.out_dir) / 'results.json'}, episodes.csv and cumulative_success.png")
+    print(f"wrote {Path(cfg.out_dir) / 'results.json'}, cumulative_success.png and the rows of "
+          f"run {result['run_id']} in episodes.csv")
     return 0
 
 
@@ -285,11 +375,33 @@ def _critic(command: str) -> Callable[[Any], int]:
 
 
 def _memory_inspect(cfg) -> int:
+    import inspect
+
     from rts_torchrl.memory import SuccessMemory
 
-    memory = SuccessMemory.open(cfg.dir)
+    # read only where the memory supports it: inspecting never takes the writer's lock
+    read_only = "read_only" in inspect.signature(SuccessMemory.open).parameters
+    memory = SuccessMemory.open(cfg.dir, **({"read_only": True} if read_only else {}))
     print(json.dumps(memory.stats(), indent=2))
     return 0
+
+
+def _memory_report(method: str) -> Callable[[Any], int]:
+    """``rts memory check`` / ``repair``: ``SuccessMemory.check(dir)`` / ``.repair(dir)``'s
+    report as JSON; exit status 1 when its ``"ok"`` is false."""
+
+    def run(cfg) -> int:
+        from rts_torchrl.memory import SuccessMemory
+
+        fn = getattr(SuccessMemory, method, None)
+        if fn is None:
+            raise RuntimeError(f"this version of SuccessMemory has no {method}(); update "
+                               "rts_torchrl.")
+        report = fn(cfg.dir)
+        print(json.dumps(report, indent=2, default=str))
+        return 1 if isinstance(report, dict) and report.get("ok") is False else 0
+
+    return run
 
 
 COMMANDS: dict[str, tuple[Callable[[Any], int], str]] = {
@@ -303,6 +415,8 @@ COMMANDS: dict[str, tuple[Callable[[Any], int], str]] = {
     "eval-critic": (_critic("eval-critic"), "evaluate the critic as a success detector"),
     "critic-failures": (_critic("critic-failures"), "record scripted failure episodes"),
     "memory inspect": (_memory_inspect, "print the stats of a persisted memory"),
+    "memory check": (_memory_report("check"), "verify a persisted memory (exit 1 if damaged)"),
+    "memory repair": (_memory_report("repair"), "salvage the intact part of a damaged memory"),
 }
 
 
@@ -316,18 +430,33 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("overrides", nargs="*", help="settings as key=value (Hydra overrides)")
     mem = sub.add_parser("memory", help="success-memory utilities")
     mem_sub = mem.add_subparsers(dest="memory_command", required=True)
-    inspect = mem_sub.add_parser("inspect", help=COMMANDS["memory inspect"][1])
-    inspect.add_argument("overrides", nargs="*", help="dir=PATH")
+    for name in ("inspect", "check", "repair"):
+        p = mem_sub.add_parser(name, help=COMMANDS[f"memory {name}"][1])
+        p.add_argument("overrides", nargs="*", help="dir=PATH")
     args, unknown = parser.parse_known_args(argv)
     command = args.command if args.command != "memory" else f"memory {args.memory_command}"
     overrides = list(args.overrides) + list(unknown)
     try:
         cfg = build_config(command, overrides)
+        preflight(command, cfg)
         return COMMANDS[command][0](cfg)
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as err:
-        message = str(err).strip().strip("'\"")
-        prefix = f"rts {command}: "
-        raise SystemExit(message if message.startswith(prefix) else prefix + message) from None
+    except _USER_ERRORS as err:
+        if os.environ.get("RTS_TRACEBACK"):
+            raise
+        raise SystemExit(_one_line(command, err)) from None
+
+
+#: what a command raises for a bad input or unusable file (a bug still raises the others)
+_USER_ERRORS = (ValueError, TypeError, KeyError, OSError, RuntimeError)
+
+
+def _one_line(command: str, err: BaseException) -> str:
+    """``rts <command>: <message>``, on one line."""
+    message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+    message = " ".join(part.strip() for part in message.strip().splitlines() if part.strip())
+    message = message.strip("'\"") or type(err).__name__
+    prefix = f"rts {command}: "
+    return message if message.startswith(prefix) else prefix + message
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ runs the same ``__post_init__`` checks, so a bad name or value fails before anyt
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -24,7 +25,11 @@ __all__ = [
     "DeployConfig",
     "AblateConfig",
     "EvaluateConfig",
+    "MAX_SEED",
     "resolve_checkpoint",
+    "checkpoint_config",
+    "check_seed",
+    "check_output_path",
 ]
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -34,6 +39,9 @@ ARMS = ("base", "rts")
 ESTIMATORS = ("stage", "success", "critic")
 #: TorchRL loggers ``rts deploy`` can write through ('' = none)
 LOGGERS = ("csv", "tensorboard", "wandb", "")
+#: the largest seed a command takes: env batches seed ``seed, seed + 1, ...`` with NumPy,
+#: whose seeds end at 2**32 - 1, so this leaves room for the batch and the attempts
+MAX_SEED = 2**31 - 1
 
 
 def _fail(owner: str, message: str) -> None:
@@ -45,10 +53,112 @@ def _check_range(owner: str, name: str, value, low=None, high=None, *, optional=
         return
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         _fail(owner, f"{name} must be a number, got {value!r}.")
+    if not math.isfinite(value):
+        _fail(owner, f"{name} must be a finite number, got {value!r}.")
     if (low is not None and value < low) or (high is not None and value > high):
         bounds = f"in [{low}, {high}]" if low is not None and high is not None else (
             f">= {low}" if low is not None else f"<= {high}")
         _fail(owner, f"{name} must be {bounds}, got {value!r}.")
+
+
+def _check_positive(owner: str, name: str, value, *, optional=False) -> None:
+    if value is None and optional:
+        return
+    _check_range(owner, name, value)
+    if not value > 0:
+        _fail(owner, f"{name} must be > 0{' or null' if optional else ''}, got {value!r}.")
+
+
+def check_seed(owner: str, name: str, value) -> None:
+    """Raises a ``ValueError`` unless ``value`` is an integer seed in ``[0, MAX_SEED]``.
+
+    Examples:
+        >>> check_seed("rts deploy", "seed", 7)
+        >>> check_seed("rts deploy", "seed", -1)
+        Traceback (most recent call last):
+        ...
+        ValueError: rts deploy: seed must be an integer in [0, 2147483647], got -1.
+    """
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        _fail(owner, f"{name} must be an integer in [0, {MAX_SEED}], got {value!r}.")
+
+
+def check_output_path(owner: str, name: str, path, *, kind: str = "dir") -> None:
+    """Raises a ``ValueError`` when nothing could be written at ``path``.
+
+    ``path`` must be non-empty, no existing parent of it may be a file, and an existing
+    ``path`` must be a directory (``kind="dir"``) or not a directory (``kind="file"``).
+    Nothing is created.
+
+    Examples:
+        >>> check_output_path("rts deploy", "out_dir", "outputs/deploy")
+        >>> check_output_path("rts deploy", "out_dir", "")
+        Traceback (most recent call last):
+        ...
+        ValueError: rts deploy: out_dir must name a directory, got ''.
+    """
+    if kind not in ("dir", "file"):
+        raise ValueError(f"check_output_path: kind must be 'dir' or 'file', got {kind!r}.")
+    what = "a directory" if kind == "dir" else "a file"
+    if path is None or not str(path).strip():
+        _fail(owner, f"{name} must name {what}, got {path!r}.")
+    out = Path(path)
+    if out.exists():
+        if kind == "dir" and not out.is_dir():
+            _fail(owner, f"{name} {str(path)!r} lies under {str(out)!r}, which is a file; "
+                         "pass a directory.")
+        if kind == "file" and out.is_dir():
+            _fail(owner, f"{name} {str(path)!r} is a directory; pass a file name.")
+        return
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                _fail(owner, f"{name} {str(path)!r} lies under {str(parent)!r}, which is a file.")
+            break
+
+
+_CHECKPOINTS: dict[tuple, dict] = {}
+
+
+def checkpoint_config(path, owner: str, *, name: str = "checkpoint",
+                      fmt: str = "rts_torchrl.ReferenceVLA/1") -> dict[str, Any]:
+    """The ``config`` entry of the weights-only checkpoint at ``path``, read without
+    building the module (``torch.load(weights_only=True, mmap=True)``: no pickle, no copy of
+    the weights); cached per file version.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: ``path`` is a directory, not weights-only loadable, or not a ``fmt``
+            checkpoint with a ``config`` mapping.
+    """
+    p = resolve_checkpoint(str(path))
+    if not p.exists():
+        raise FileNotFoundError(f"{owner}: {name} {path} not found.")
+    if p.is_dir():
+        _fail(owner, f"{name} {str(path)!r} is a directory, not a checkpoint file.")
+    stat = p.stat()
+    key = (str(p.resolve()), stat.st_mtime_ns, stat.st_size, fmt)
+    if key not in _CHECKPOINTS:
+        import torch
+
+        try:
+            ckpt = torch.load(p, map_location="cpu", weights_only=True, mmap=True)
+        except Exception as err:  # any unreadable file: one line, naming it
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            _fail(owner, f"{name} {str(path)!r} is not a loadable weights-only checkpoint "
+                         f"({type(err).__name__}: {first[:160]}).")
+        if not isinstance(ckpt, dict) or ckpt.get("format") != fmt or not isinstance(
+                ckpt.get("config"), dict):
+            _fail(owner, f"{name} {str(path)!r} is not a {fmt} checkpoint.")
+        _CHECKPOINTS[key] = dict(ckpt["config"])
+    return dict(_CHECKPOINTS[key])
+
+
+def _check_execute(owner: str, execute: int, checkpoint: str) -> None:
+    chunk = checkpoint_config(checkpoint, owner).get("chunk_size")
+    if isinstance(chunk, int) and execute > chunk:
+        _fail(owner, f"execute={execute} exceeds the chunk size {chunk} of {checkpoint}; "
+                     f"pass execute=1..{chunk}.")
 
 
 def resolve_checkpoint(path: str) -> Path:
@@ -90,6 +200,7 @@ class EnvConfig:
         resolve_shift(self.task, self.shift)  # raises listing the valid shifts
         _check_range(owner, "max_steps", self.max_steps, 1)
         _check_range(owner, "num_envs", self.num_envs, 1)
+        check_seed(owner, "shift_seed", self.shift_seed)
 
     def resolved_shift(self) -> dict[str, float] | None:
         """The shift mapping (``"default"`` resolved by the task registry), or ``None``."""
@@ -132,10 +243,12 @@ class MemoryConfig:
         if self.estimator == "critic":
             if not self.critic:
                 _fail(owner, "estimator=critic needs memory.critic=<checkpoint>.")
-            if not resolve_checkpoint(self.critic).exists():
-                raise FileNotFoundError(f"memory: critic checkpoint {self.critic} not found.")
-        if self.dir is not None and Path(self.dir).exists() and not Path(self.dir).is_dir():
-            _fail(owner, f"dir {self.dir!r} exists and is not a directory.")
+            checkpoint_config(self.critic, owner, name="critic checkpoint",
+                              fmt="rts_torchrl.PairwiseProgressCritic/1")
+        if self.dir is not None:
+            if Path(self.dir).exists() and not Path(self.dir).is_dir():
+                _fail(owner, f"dir {self.dir!r} exists and is not a directory.")
+            check_output_path(owner, "dir", self.dir)
 
 
 @dataclass
@@ -168,8 +281,7 @@ class RtSConfig:
     def __post_init__(self) -> None:
         owner = "rts"
         _check_range(owner, "k", self.k, 1)
-        if self.tau <= 0:
-            _fail(owner, f"tau must be > 0, got {self.tau!r}.")
+        _check_positive(owner, "tau", self.tau)
         _check_range(owner, "kappa", self.kappa, 0.0)
         _check_range(owner, "t_min", self.t_min, 0.0, 1.0)
         _check_range(owner, "alpha", self.alpha)
@@ -177,8 +289,7 @@ class RtSConfig:
         _check_range(owner, "gamma", self.gamma)
         _check_range(owner, "fixed_t0", self.fixed_t0, 0.0, 1.0, optional=True)
         _check_range(owner, "gamma_sim", self.gamma_sim, -1.0, 1.0, optional=True)
-        if self.s_scale is not None and not self.s_scale > 0:
-            _fail(owner, f"s_scale must be > 0 or null, got {self.s_scale!r}.")
+        _check_positive(owner, "s_scale", self.s_scale, optional=True)
         _check_range(owner, "gate_quantile", self.gate_quantile, 0.0, 1.0)
         _check_range(owner, "recalibrate_every", self.recalibrate_every, 1)
 
@@ -231,23 +342,19 @@ class DeployConfig:
         self.sampler = dict(self.sampler)
         _check_range(owner, "episodes", self.episodes, 1)
         _check_range(owner, "execute", self.execute, 1)
+        check_seed(owner, "seed", self.seed)
         _check_sampler(owner, self.sampler.get("name"))
         _check_sampler(owner, self.base_sampler, "base_sampler")
         bad = sorted(set(self.arms) - set(ARMS))
-        if bad or not self.arms:
-            _fail(owner, f"arms must be a non-empty subset of {list(ARMS)}, got {self.arms}.")
+        if bad or not self.arms or len(set(self.arms)) != len(self.arms):
+            _fail(owner, f"arms must be a non-empty subset of {list(ARMS)} without repeats, "
+                         f"got {self.arms}.")
         if self.logger not in LOGGERS:
             _fail(owner, f"logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
         if self.video and not self.logger:
             _fail(owner, "video=true writes through a logger; set logger=csv (or another).")
-        if not resolve_checkpoint(self.checkpoint).exists():
-            raise FileNotFoundError(f"{owner}: checkpoint {self.checkpoint} not found.")
-        out = Path(self.out_dir)
-        for parent in (out, *out.parents):
-            if parent.exists():
-                if not parent.is_dir():
-                    _fail(owner, f"out_dir {self.out_dir!r} lies under {str(parent)!r}, which is a file.")
-                break
+        _check_execute(owner, self.execute, self.checkpoint)
+        check_output_path(owner, "out_dir", self.out_dir)
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any]):
@@ -282,11 +389,24 @@ class AblateConfig(DeployConfig):
 
         super().__post_init__()
         self.study, self.variant, self.seeds = list(self.study), list(self.variant), list(self.seeds)
+        owner = self._owner
         bad = sorted(set(self.study) - set(STUDIES))
         if bad:
-            _fail(self._owner, f"unknown studies {bad}; valid studies: {sorted(STUDIES)}.")
+            _fail(owner, f"unknown studies {bad}; valid studies: {sorted(STUDIES)}.")
         if not self.seeds:
-            _fail(self._owner, "seeds needs at least one seed, e.g. seeds=[10000,20000].")
+            _fail(owner, "seeds needs at least one seed, e.g. seeds=[10000,20000].")
+        for seed in self.seeds:
+            check_seed(owner, "each of seeds", seed)
+        if len(set(self.seeds)) != len(self.seeds):
+            _fail(owner, f"seeds must be distinct, got {self.seeds}.")
+        names = {n for study in (self.study or STUDIES) for n, _ in STUDIES[study]}
+        unknown = sorted(set(self.variant) - names)
+        if unknown:
+            _fail(owner, f"unknown variants {unknown} in studies {self.study or sorted(STUDIES)}; "
+                         f"valid variants: {sorted(names)}.")
+        if self.name is not None and (not self.name or any(c in self.name for c in "/\\\0")
+                                      or self.name in (".", "..")):
+            _fail(owner, f"name must be a plain file-name part (no '/'), got {self.name!r}.")
 
     def deploy_config(self) -> dict[str, Any]:
         """The deployment part of this config, as a mapping for :func:`run_ablation`."""
@@ -318,8 +438,10 @@ class EvaluateConfig:
             self.env = _build(EnvConfig, self.env, f"{owner}: env")
         _check_range(owner, "episodes", self.episodes, 1)
         _check_range(owner, "execute", self.execute, 1)
-        if not resolve_checkpoint(self.checkpoint).exists():
-            raise FileNotFoundError(f"{owner}: checkpoint {self.checkpoint} not found.")
+        check_seed(owner, "seed", self.seed)
+        _check_execute(owner, self.execute, self.checkpoint)
+        if self.out is not None:
+            check_output_path(owner, "out", self.out, kind="file")
 
 
 def _build(cls, raw: Mapping[str, Any], owner: str):

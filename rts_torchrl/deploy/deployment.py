@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -22,7 +23,8 @@ from rts_torchrl.deploy.summary import summarize
 from rts_torchrl.envs.episodes import EpisodeRecord, EpisodeStatistics
 from rts_torchrl.modules.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 
-__all__ = ["run_arm", "run_deployment", "episodes_per_env", "config_json"]
+__all__ = ["run_arm", "run_deployment", "episodes_per_env", "config_json", "new_run_id",
+           "open_episodes_csv", "remove_stale_results"]
 
 
 def episodes_per_env(episodes: int, num_envs: int) -> int:
@@ -145,8 +147,85 @@ def config_json(cfg) -> Any:
     return json.loads(json.dumps(asdict(cfg), default=str))
 
 
+def new_run_id() -> str:
+    """A run id, ``YYYYmmdd-HHMMSS-PID-XXXX`` (the ``run_id`` column of ``episodes.csv``;
+    ``XXXX`` is random, so two runs of one process in the same second differ)."""
+    import secrets
+
+    return f"{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
+def open_episodes_csv(path: str | os.PathLike, columns: list[str]):
+    """Opens ``episodes.csv`` for appending rows of ``["run_id", *columns]``.
+
+    A rerun into the same directory appends: the rows of earlier runs stay, told apart by
+    their ``run_id``. A row cut short by a kill (no final newline) is dropped first; a file
+    with other columns (written by another version) is moved aside to
+    ``episodes.<mtime>.csv`` with a warning, never overwritten.
+
+    Returns:
+        ``(file, csv.DictWriter)``; close the file when done.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "episodes.csv"
+        >>> for run in ("a", "b"):
+        ...     fh, w = open_episodes_csv(p, ["x"])
+        ...     _ = w.writerow({"run_id": run, "x": 1}); fh.close()
+        >>> p.read_text().split()
+        ['run_id,x', 'a,1', 'b,1']
+    """
+    import warnings
+
+    path = Path(path)
+    fieldnames = ["run_id", *columns]
+    header = ",".join(fieldnames)
+    if path.exists() and path.stat().st_size:
+        with open(path, "rb+") as fh:
+            data = fh.read()
+            first = data.split(b"\n", 1)[0].decode(errors="replace").strip()
+            if first == header and not data.endswith(b"\n"):
+                fh.truncate(data.rfind(b"\n") + 1)  # the row a kill cut short
+        if first != header:
+            aside = path.with_name(f"{path.stem}.{int(path.stat().st_mtime)}{path.suffix}")
+            os.replace(path, aside)
+            warnings.warn(f"{path} has other columns (another version wrote it): moved to "
+                          f"{aside}.", stacklevel=2)
+    new = not path.exists() or not path.stat().st_size
+    fh = open(path, "a", newline="")
+    writer = csv.DictWriter(fh, fieldnames=fieldnames)
+    if new:
+        writer.writeheader()
+        fh.flush()
+    return fh, writer
+
+
+def remove_stale_results(out: Path, names=("results.json", "cumulative_success.png")) -> None:
+    """Removes the results of an earlier run in ``out`` (each unlink is atomic, then the
+    directory is fsynced), so that a run killed before it finishes leaves no ``results.json``
+    describing another run."""
+    for name in names:
+        (Path(out) / name).unlink(missing_ok=True)
+    try:
+        fd = os.open(out, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
-    """Runs every arm of ``cfg`` and writes ``results.json``, ``episodes.csv`` and the plot."""
+    """Runs every arm of ``cfg`` and writes ``results.json``, ``episodes.csv`` and the plot.
+
+    Every run has a ``run_id`` (:func:`new_run_id`). ``episodes.csv`` is appended to, one row
+    per episode as it ends, tagged with the run id (:func:`open_episodes_csv`); the
+    ``results.json`` and the plot of an earlier run are removed before the first episode
+    (:func:`remove_stale_results`), and the new ones are written (atomically) only when
+    every arm has finished. So ``results.json``, when present, describes exactly the rows of
+    its ``run_id``, and a run killed midway leaves its rows and no results.
+    """
     from tqdm import tqdm
 
     from rts_torchrl._io import atomic_write_json
@@ -154,6 +233,8 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    run_id = new_run_id()
+    remove_stale_results(out)
     frozen = ReferenceVLA.load(str(resolve_checkpoint(cfg.checkpoint)))
     frozen_hash = parameter_hash(frozen)
     logger = None
@@ -171,12 +252,10 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     columns = [f.name for f in fields(EpisodeRecord) if f.name != "initial_state"]
     records: dict[str, list[EpisodeRecord]] = {}
     infos: dict[str, Any] = {}
-    with open(out / "episodes.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-
+    fh, writer = open_episodes_csv(out / "episodes.csv", columns)
+    with fh:
         def write_row(rec: EpisodeRecord) -> None:
-            writer.writerow(rec.row())
+            writer.writerow({"run_id": run_id, **rec.row()})
             fh.flush()
 
         for arm in cfg.arms:
@@ -185,14 +264,15 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     bar.close()
     shift = cfg.env.resolved_shift()
     result = {
+        "run_id": run_id,
         "config": config_json(cfg),
         "shift": shift,
         "summary": summarize(records, seed=cfg.seed),
         "arms": infos,
         "policy_unchanged": parameter_hash(frozen) == frozen_hash,
     }
-    atomic_write_json(out / "results.json", result)
     plot_cumulative_success(records, out / "cumulative_success.png",
                             title=f"{cfg.env.task}, shift {shift}")
+    atomic_write_json(out / "results.json", result)
     result["records"] = records
     return result

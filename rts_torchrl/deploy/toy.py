@@ -60,7 +60,13 @@ class ToyConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from rts_torchrl.deploy.config import _check_range, _check_sampler
+        from rts_torchrl.deploy.config import (
+            _check_positive,
+            _check_range,
+            _check_sampler,
+            check_output_path,
+            check_seed,
+        )
 
         owner = "rts toy"
         self.sampler = dict(self.sampler)
@@ -68,9 +74,14 @@ class ToyConfig:
         for name in ("episodes", "action_dim", "chunk_size", "decisions", "success_steps",
                      "train_steps", "hidden", "num_steps", "k"):
             _check_range(owner, name, getattr(self, name), 1)
+        check_seed(owner, "seed", self.seed)
         _check_range(owner, "success_tol", self.success_tol, 0.0, 0.5)
         _check_range(owner, "eta", self.eta, 0.0, 1.0)
         _check_range(owner, "t_min", self.t_min, 0.0, 1.0)
+        _check_range(owner, "gamma_sim", self.gamma_sim, -1.0, 1.0)
+        _check_positive(owner, "s_scale", self.s_scale)
+        _check_positive(owner, "tau", self.tau)
+        check_output_path(owner, "out_dir", self.out_dir)
 
 
 def _oracle_batch(cfg: ToyConfig, n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

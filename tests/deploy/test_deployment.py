@@ -46,6 +46,7 @@ def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
     assert saved["summary"]["base"]["episodes"] == 2 and saved["shift"] == {"layout": 0.3}
     rows = list(csv.DictReader(open(out / "episodes.csv")))
     assert [r["arm"] for r in rows] == ["base", "base", "rts", "rts"]
+    assert {r["run_id"] for r in rows} == {saved["run_id"]} == {result["run_id"]}
     assert (out / "cumulative_success.png").stat().st_size > 1000
     # TorchRL's CSV logger wrote the per-episode scalars
     scalars = out / "logs" / "deploy" / "scalars"
@@ -101,6 +102,61 @@ def test_interrupted_deploy_keeps_committed_episodes_and_continues(tmp_path, sig
     result = json.loads((tmp_path / "b" / "results.json").read_text())
     assert result["arms"]["rts"]["memory_start"] == before
     assert result["arms"]["rts"]["memory"]["size"] == before + 2
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_rerun_after_a_kill_appends_and_never_leaves_a_stale_results_json(tmp_path):
+    """Run A finishes; run B is SIGKILLed mid-deploy; run C finishes. episodes.csv keeps
+    every row of every run (tagged run_id), a row cut short by the kill is dropped, and
+    results.json is absent while B runs and after its kill, then describes exactly C's rows."""
+    out = tmp_path / "out"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def cmd(episodes):
+        return [sys.executable, "-m", "rts_torchrl.cli", "deploy", f"out_dir={out}",
+                f"episodes={episodes}", "arms=[base]", "env.max_steps=20", "progress=false",
+                "logger="]
+
+    done = subprocess.run(cmd(1), cwd=ROOT, env=env, capture_output=True, timeout=240)
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    run_a = json.loads((out / "results.json").read_text())["run_id"]
+    proc = subprocess.Popen(cmd(500), cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    start = time.time()
+    while len(_rows(out / "episodes.csv")) < 3:  # A's row + 2 of B's
+        assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+        assert time.time() - start < 240, "run B wrote no rows in time"
+        # B removed A's results.json before its first episode
+        if len(_rows(out / "episodes.csv")) > 1:
+            assert not (out / "results.json").exists()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "results.json").exists()
+    rows = _rows(out / "episodes.csv")
+    run_b = rows[-1]["run_id"]
+    assert rows[0]["run_id"] == run_a and run_b != run_a
+    killed = [r for r in rows if r["run_id"] == run_b]
+    assert len(killed) >= 2 and len(rows) == 1 + len(killed)
+    with open(out / "episodes.csv", "a") as fh:  # a row the kill cut short
+        fh.write(f"{run_b},base,0,7,1")
+    done = subprocess.run(cmd(2), cwd=ROOT, env=env, capture_output=True, timeout=240)
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    result = json.loads((out / "results.json").read_text())
+    rows = _rows(out / "episodes.csv")
+    run_c = result["run_id"]
+    assert run_c not in (run_a, run_b)
+    assert [r["run_id"] for r in rows] == [run_a] + [run_b] * len(killed) + [run_c] * 2
+    mine = [r for r in rows if r["run_id"] == run_c]
+    assert result["summary"]["base"]["episodes"] == len(mine) == 2
+    rate = sum(int(r["success"]) for r in mine) / 2
+    assert result["summary"]["base"]["success_rate"] == pytest.approx(rate)
+    assert all(len(r) == len(rows[0]) and None not in r.values() for r in rows)
 
 
 def test_critic_memory_loads_the_critic_once_and_renders_its_cameras(tmp_path):
