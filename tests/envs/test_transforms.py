@@ -359,3 +359,37 @@ def test_the_memory_buffer_is_the_one_recorder_of_an_episode():
     td = env.step(CountingActor(3)(td))["next"]
     assert buf.num_decisions == 0 and memory.stats()["episodes_committed"] == 1
     assert len(memory) == 4
+
+
+@pytest.mark.parametrize("bad", ["nan-key", "inf-action", "stage-out-of-range"])
+@pytest.mark.parametrize("persisted", [False, True], ids=["ram", "memmap"])
+def test_a_bad_value_of_one_env_records_nothing_of_the_step_for_any_env(tmp_path, bad, persisted):
+    memory = SuccessMemory(D, H, A, num_envs=2, directory=tmp_path / "m" if persisted else None)
+    env = TransformedEnv(SerialEnv(2, lambda: StageScriptEnv([[0, 1, 2, 4, 4]], n=3)),
+                         SuccessMemoryWriter(memory))
+    actor = CountingActor(3)
+    td = env.step(actor(env.reset()))["next"]  # one clean step: both envs have a decision
+    before = [(len(b.keys), len(b.actions), len(b.signals)) for b in memory.buffers]
+    td = actor(td)
+    if bad == "nan-key":
+        td["rts", "key"][1, 2] = float("nan")
+    elif bad == "inf-action":
+        td["action"][1, 0, 1] = float("inf")
+    else:
+        td["stage"][1] = 7  # the estimator has 4 stages
+    field = {"nan-key": "key", "inf-action": "action", "stage-out-of-range": "signal"}[bad]
+    with pytest.raises(ValueError, match=f"{field}.*env 1 of the batched step"):
+        env.step(td)
+    # env 0's part of the step was not buffered either: the next commit stays aligned
+    assert [(len(b.keys), len(b.actions), len(b.signals)) for b in memory.buffers] == before
+    assert len(memory) == 0
+    env.close()
+
+
+def test_keys_are_normalised_without_overflow():
+    memory = SuccessMemory(3, 1, 1)
+    memory.extend(torch.tensor([[1e38, -1e38, 3e37]]), torch.zeros(1, 1, 1))
+    memory.extend(torch.tensor([[1e300, 0.0, 0.0]], dtype=torch.float64), torch.zeros(1, 1, 1))
+    keys = memory.keys()
+    assert torch.allclose(keys.norm(dim=-1), torch.ones(2))
+    assert torch.allclose(keys[0], torch.nn.functional.normalize(torch.tensor([1.0, -1.0, 0.3]), dim=0))

@@ -924,3 +924,40 @@ class TestMetadata:
         seed_rows(memory, [7])
         memory.close()
         assert SuccessMemory.open(tmp_path).chronological()["episode"].tolist() == [4, 5, 6, 7]
+
+
+class TestSignalsAtTheDoor:
+    @pytest.mark.parametrize(
+        "call",
+        [
+            pytest.param(lambda m: m.record_decision(torch.ones(3), signal=torch.tensor(7)), id="record-7"),
+            pytest.param(lambda m: m.record_decision(torch.ones(3), signal=torch.tensor(-1)), id="record-neg"),
+            pytest.param(lambda m: m.record_decision(torch.ones(3), signal=torch.tensor(float("nan"))),
+                         id="record-nan"),
+            pytest.param(lambda m: m.commit(0, torch.tensor([0, 7])), id="commit-whole-7"),
+            pytest.param(lambda m: m.commit(0, torch.tensor([0.0, float("inf")])), id="commit-whole-inf"),
+            pytest.param(lambda m: m.extend(torch.ones(1, 3), torch.zeros(1, 2, 2),
+                                            progress=float("nan")), id="extend-progress-nan"),
+            pytest.param(lambda m: m.extend(torch.ones(1, 3), torch.zeros(1, 2, 2),
+                                            score=float("inf")), id="extend-score-inf"),
+        ],
+    )
+    def test_out_of_range_or_nan_signals_are_refused_without_side_effects(self, call):
+        memory = SuccessMemory(3, 2, 2, capacity=10, estimator=EnvStageProgress(4))
+        seed_rows(memory, [0, 1])
+        memory.record_decision(torch.ones(3))
+        memory.record_action(torch.ones(2))
+        before, stats = snapshot(memory), memory.stats()
+        with pytest.raises(ValueError, match="signal|progress|score"):
+            call(memory)
+        assert memory.stats() == stats
+        assert_same_entries(snapshot(memory), before)
+        assert memory.buffers[0].num_decisions == 1
+
+    def test_final_signal_out_of_range(self):
+        memory = SuccessMemory(3, 2, 2)
+        memory.record_decision(torch.ones(3), signal=torch.tensor(1))
+        memory.record_action(torch.ones(2))
+        with pytest.raises(ValueError, match="final_signal.*outside \\[0, 4\\]"):
+            memory.commit(0, final_signal=torch.tensor(5))
+        assert memory.commit(0, final_signal=torch.tensor(4)).written == 1
