@@ -23,16 +23,23 @@ def masked_median(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
 
 
 def masked_mean(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
-    """Mean of ``x`` over ``mask`` along ``dim``; ``0`` for rows with no ``True`` entry."""
-    mask = mask.to(x.dtype)
-    total = (torch.nan_to_num(x, neginf=0.0, posinf=0.0) * mask).sum(dim)
-    return total / mask.sum(dim).clamp_min(1.0)
+    """Mean of ``x`` over ``mask`` along ``dim``; ``0`` for rows with no ``True`` entry.
+
+    Values outside the mask are never read (``-inf`` placeholders are fine); a NaN/Inf
+    inside it is kept in the result, not hidden.
+    """
+    mask = mask.to(torch.bool)
+    total = torch.where(mask, x, torch.zeros_like(x)).sum(dim)
+    return total / mask.to(x.dtype).sum(dim).clamp_min(1.0)
 
 
 def masked_std(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
-    """Population standard deviation over ``mask``; ``0`` for fewer than two entries."""
+    """Population standard deviation over ``mask``; ``0`` for fewer than two entries.
+
+    Like :func:`masked_mean`, values outside the mask are never read.
+    """
+    mask = mask.to(torch.bool)
     mean = masked_mean(x, mask, dim).unsqueeze(dim)
-    m = mask.to(x.dtype)
-    dev = torch.nan_to_num(x - mean, nan=0.0, neginf=0.0, posinf=0.0)
-    var = (dev * dev * m).sum(dim) / m.sum(dim).clamp_min(1.0)
+    dev = torch.where(mask, x - mean, torch.zeros_like(x))
+    var = (dev * dev).sum(dim) / mask.to(x.dtype).sum(dim).clamp_min(1.0)
     return var.sqrt()

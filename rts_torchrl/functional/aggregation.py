@@ -7,6 +7,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional._checks import check_finite, check_number
+
 __all__ = ["softmax_weights", "gripper_vote"]
 
 
@@ -26,15 +28,19 @@ def softmax_weights(sims: Tensor, mask: Tensor, tau: float) -> Tensor:
     Returns:
         ``[..., K]`` weights summing to 1 over the mask (all zeros for an empty mask).
 
+    Raises:
+        ValueError: for a ``tau`` that is not a finite number ``> 0``, or a NaN/Inf
+            similarity inside the mask (outside it, ``-inf`` marks a missing candidate).
+
     Examples:
         >>> import torch
         >>> w = softmax_weights(torch.tensor([0.9, 0.8, 0.1]), torch.tensor([True, True, False]), 0.1)
         >>> w
         tensor([0.7311, 0.2689, 0.0000])
     """
-    if not tau > 0:
-        raise ValueError(f"softmax_weights: tau must be > 0, got {tau!r}.")
+    check_number(tau, "softmax_weights", "tau", low=0.0, low_open=True)
     mask = mask.to(torch.bool)
+    check_finite(sims, "softmax_weights", "sims", where=mask)
     neg_inf = torch.finfo(sims.dtype).min
     masked = torch.where(mask, sims, torch.full_like(sims, neg_inf))
     top = masked.max(-1, keepdim=True).values
@@ -75,6 +81,10 @@ def gripper_vote(
     Returns:
         ``[...]`` aggregated commands.
 
+    Raises:
+        ValueError: for a NaN/Inf command or weight, a negative weight, a NaN similarity
+            of a weighted candidate, or a bad ``mode`` / ``contested`` / bound.
+
     Examples:
         >>> import torch
         >>> g = torch.tensor([1.0, 1.0, 0.0])
@@ -84,6 +94,24 @@ def gripper_vote(
         >>> gripper_vote(g, torch.tensor([0.3, 0.3, 0.4]), torch.tensor([0.7, 0.8, 0.9]))
         tensor(0.)
     """
+    check_finite(commands, "gripper_vote", "commands")
+    check_finite(weights, "gripper_vote", "weights")
+    if bool((weights < 0).any()):
+        raise ValueError(
+            f"gripper_vote: weights must be >= 0, got min {weights.min().item()!r}."
+        )
+    for bound, value in (("low", low), ("high", high)):
+        if value is not None:
+            check_finite(torch.as_tensor(value, dtype=commands.dtype), "gripper_vote", bound)
+    if mode == "discrete":
+        active = weights.to(commands.dtype).expand_as(commands) > 0
+        if bool(torch.isnan(torch.where(active, sims.expand_as(commands), 0.0)).any()):
+            raise ValueError("gripper_vote: sims must not be NaN where weights > 0.")
+    return _vote(commands, weights, sims, contested, mode=mode, low=low, high=high)
+
+
+def _vote(commands, weights, sims, contested, *, mode, low, high):
+    """:func:`gripper_vote` without the value checks (inputs checked by the caller)."""
     weights = weights.to(commands.dtype).expand_as(commands)
     if mode == "continuous":
         total = weights.sum(-1).clamp_min(torch.finfo(commands.dtype).tiny)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional._checks import check_finite, check_number
 from rts_torchrl.functional._dtw_kernel import dtw_pairs
 from rts_torchrl.functional._masked import masked_median
 
@@ -25,6 +26,9 @@ def dtw(a: Tensor, b: Tensor) -> Tensor:
     Returns:
         ``[...]`` distances, in the dtype of the inputs.
 
+    Raises:
+        ValueError: for mismatched or empty shapes, or a NaN/Inf value in ``a`` or ``b``.
+
     Examples:
         >>> import torch
         >>> a = torch.tensor([[0.0], [1.0], [2.0]])
@@ -39,6 +43,8 @@ def dtw(a: Tensor, b: Tensor) -> Tensor:
         )
     if a.shape[-2] == 0 or b.shape[-2] == 0:
         raise ValueError("dtw: sequences must hold at least one step.")
+    check_finite(a, "dtw", "a")
+    check_finite(b, "dtw", "b")
     dtype = torch.promote_types(a.dtype, b.dtype)
     a, b = a.to(dtype), b.to(dtype)
     batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
@@ -61,6 +67,9 @@ def pairwise_dtw(chunks: Tensor, mask: Tensor | None = None) -> Tensor:
         ``[..., K, K]`` distances with a zero diagonal; entries involving an invalid
         chunk are ``inf``.
 
+    Raises:
+        ValueError: for a NaN/Inf value in a valid chunk (invalid chunks are not read).
+
     Examples:
         >>> import torch
         >>> chunks = torch.tensor([[[0.0], [1.0]], [[0.0], [1.0]], [[3.0], [3.0]]])
@@ -74,6 +83,11 @@ def pairwise_dtw(chunks: Tensor, mask: Tensor | None = None) -> Tensor:
             f"pairwise_dtw: expected chunks [..., K, H, D], got {tuple(chunks.shape)}."
         )
     *batch, k, h, d = chunks.shape
+    if mask is not None:
+        mask = mask.to(torch.bool)
+        check_finite(chunks, "pairwise_dtw", "chunks", where=mask[..., None, None])
+    else:
+        check_finite(chunks, "pairwise_dtw", "chunks")
     out = chunks.new_zeros(*batch, k, k)
     if k > 1:
         rows, cols = torch.triu_indices(k, k, offset=1, device=chunks.device)
@@ -102,6 +116,9 @@ def inconsistency_scores(dist: Tensor, mask: Tensor) -> Tensor:
     Returns:
         ``[..., K]`` scores; ``0`` where ``i`` is invalid or has no valid peer.
 
+    Raises:
+        ValueError: for a NaN/Inf distance between two valid candidates.
+
     Examples:
         >>> import torch
         >>> d = torch.tensor([[0.0, 1.0, 2.0, 9.0],
@@ -113,9 +130,19 @@ def inconsistency_scores(dist: Tensor, mask: Tensor) -> Tensor:
         >>> inconsistency_scores(d, torch.tensor([True, True, True, False]))
         tensor([1.5000, 2.0000, 2.5000, 0.0000])
     """
-    k = dist.shape[-1]
-    eye = torch.eye(k, dtype=torch.bool, device=dist.device)
-    peers = mask.unsqueeze(-1) & mask.unsqueeze(-2) & ~eye
+    mask = mask.to(torch.bool)
+    peers = _peers(mask, dist.shape[-1])
+    check_finite(dist, "inconsistency_scores", "dist", where=peers,
+                 where_name="the pair mask (both candidates valid)")
+    return _scores(dist, peers)
+
+
+def _peers(mask: Tensor, k: int) -> Tensor:
+    eye = torch.eye(k, dtype=torch.bool, device=mask.device)
+    return mask.unsqueeze(-1) & mask.unsqueeze(-2) & ~eye
+
+
+def _scores(dist: Tensor, peers: Tensor) -> Tensor:
     r = masked_median(dist, peers, dim=-1)
     return torch.where(peers.any(-1), r, torch.zeros_like(r))
 
@@ -139,15 +166,38 @@ def dtw_keep_mask(r: Tensor, mask: Tensor, kappa: float = 2.0) -> Tensor:
     Returns:
         ``[..., K]`` boolean keep mask (a subset of ``mask``).
 
+    Raises:
+        ValueError: for a negative or non-finite ``kappa`` or a NaN/Inf score of a valid
+            candidate.
+
     Examples:
         >>> import torch
         >>> r = torch.tensor([1.0, 1.1, 0.9, 1.0, 5.0])
         >>> dtw_keep_mask(r, torch.ones(5, dtype=torch.bool))
         tensor([ True,  True,  True,  True, False])
     """
-    if kappa < 0:
-        raise ValueError(f"dtw_keep_mask: kappa must be >= 0, got {kappa}.")
+    check_number(kappa, "dtw_keep_mask", "kappa", low=0.0)
     mask = mask.to(torch.bool)
+    check_finite(r, "dtw_keep_mask", "r", where=mask)
+    return _keep(r, mask, kappa)
+
+
+def consistency_filter(chunks: Tensor, mask: Tensor, kappa: float) -> tuple[Tensor, Tensor]:
+    """:func:`pairwise_dtw` -> :func:`inconsistency_scores` -> :func:`dtw_keep_mask` with
+    one input check: finite valid chunks give finite distances and scores, so the two
+    later steps skip theirs (the :class:`~rts_torchrl.modules.DTWConsistencyFilter` path).
+    ``kappa`` is not checked here.
+
+    Returns:
+        ``(r, keep)``, both ``[..., K]``.
+    """
+    mask = mask.to(torch.bool)
+    dist = pairwise_dtw(chunks, mask)
+    r = _scores(dist, _peers(mask, dist.shape[-1]))
+    return r, _keep(r, mask, kappa)
+
+
+def _keep(r: Tensor, mask: Tensor, kappa: float) -> Tensor:
     med = masked_median(r, mask, dim=-1)
     mad = masked_median((r - med.unsqueeze(-1)).abs(), mask, dim=-1)
     keep = mask & (r <= (med + kappa * mad).unsqueeze(-1))

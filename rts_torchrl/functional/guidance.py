@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional._checks import check_finite, check_number
+
 __all__ = ["retrieval_confidence", "guidance_t0", "prior_init"]
 
 
@@ -21,13 +23,33 @@ def retrieval_confidence(
     r"""Retrieval confidence :math:`c = \alpha\,\mathrm{clip}((\bar s - s_{ref}) / s_{scale},
     \pm c_{max}) - \beta\,\sigma_{DTW}`.
 
+    Arguments as in :func:`guidance_t0`.
+
+    Raises:
+        ValueError: for a NaN/Inf ``mean_sim`` or ``sigma_dtw``, a non-finite parameter,
+            ``s_scale <= 0`` or ``c_max < 0``.
+
     Examples:
         >>> import torch
         >>> retrieval_confidence(torch.tensor(0.9997), torch.tensor(2.0), s_ref=0.9992)
         tensor(0.9000)
     """
-    if s_scale <= 0:
-        raise ValueError(f"retrieval_confidence: s_scale must be > 0, got {s_scale!r}.")
+    _check_confidence_inputs("retrieval_confidence", mean_sim, sigma_dtw, s_ref, s_scale,
+                             c_max, alpha, beta)
+    return _confidence(mean_sim, sigma_dtw, s_ref, s_scale, c_max, alpha, beta)
+
+
+def _check_confidence_inputs(owner, mean_sim, sigma_dtw, s_ref, s_scale, c_max, alpha, beta):
+    check_finite(mean_sim, owner, "mean_sim")
+    check_finite(sigma_dtw, owner, "sigma_dtw")
+    check_number(s_ref, owner, "s_ref")
+    check_number(s_scale, owner, "s_scale", low=0.0, low_open=True)
+    check_number(c_max, owner, "c_max", low=0.0)
+    check_number(alpha, owner, "alpha")
+    check_number(beta, owner, "beta")
+
+
+def _confidence(mean_sim, sigma_dtw, s_ref, s_scale, c_max, alpha, beta):
     s_tilde = ((mean_sim - s_ref) / s_scale).clamp(-c_max, c_max)
     return alpha * s_tilde - beta * sigma_dtw
 
@@ -68,18 +90,24 @@ def guidance_t0(
     Returns:
         ``[...]`` start times in ``[t_min, 1]``.
 
+    Raises:
+        ValueError: for a NaN/Inf ``mean_sim`` or ``sigma_dtw``, a non-finite parameter,
+            ``s_scale <= 0``, ``c_max < 0`` or ``t_min`` outside ``[0, 1]``.
+
     Examples:
         >>> import torch
         >>> guidance_t0(torch.tensor(0.9992), torch.tensor(0.0), s_ref=0.9992)
         tensor(0.6500)
     """
-    if s_scale <= 0:
-        raise ValueError(f"guidance_t0: s_scale must be > 0, got {s_scale!r}.")
-    if not 0.0 <= t_min <= 1.0:
-        raise ValueError(f"guidance_t0: t_min must be in [0, 1], got {t_min!r}.")
-    confidence = retrieval_confidence(
-        mean_sim, sigma_dtw, s_ref=s_ref, s_scale=s_scale, c_max=c_max, alpha=alpha, beta=beta
-    )
+    _check_confidence_inputs("guidance_t0", mean_sim, sigma_dtw, s_ref, s_scale, c_max,
+                             alpha, beta)
+    check_number(gamma, "guidance_t0", "gamma")
+    check_number(t_min, "guidance_t0", "t_min", low=0.0, high=1.0)
+    confidence = _confidence(mean_sim, sigma_dtw, s_ref, s_scale, c_max, alpha, beta)
+    return _t0(confidence, gamma, t_min)
+
+
+def _t0(confidence: Tensor, gamma: float, t_min: float) -> Tensor:
     return t_min + (1.0 - t_min) * torch.sigmoid(-gamma * confidence)
 
 
@@ -94,6 +122,10 @@ def prior_init(prior: Tensor, noise: Tensor, t0: Tensor | float) -> Tensor:
     Returns:
         ``[B, ...]`` the initial state.
 
+    Raises:
+        ValueError: for mismatched shapes, a NaN/Inf value in ``prior``, ``noise`` or
+            ``t0``, or a ``t0`` outside ``[0, 1]``.
+
     Examples:
         >>> import torch
         >>> prior_init(torch.ones(2, 3), torch.zeros(2, 3), torch.tensor([0.25, 1.0]))
@@ -105,6 +137,14 @@ def prior_init(prior: Tensor, noise: Tensor, t0: Tensor | float) -> Tensor:
             f"prior_init: prior and noise must share a shape, got {tuple(prior.shape)} "
             f"and {tuple(noise.shape)}."
         )
+    check_finite(prior, "prior_init", "prior")
+    check_finite(noise, "prior_init", "noise")
     t0 = torch.as_tensor(t0, dtype=prior.dtype, device=prior.device)
+    check_finite(t0, "prior_init", "t0")
+    if bool(((t0 < 0) | (t0 > 1)).any()):
+        raise ValueError(
+            f"prior_init: t0 must lie in [0, 1], got min {t0.min().item()!r}, max "
+            f"{t0.max().item()!r}."
+        )
     t0 = t0.reshape(*t0.shape, *([1] * (prior.ndim - t0.ndim)))
     return (1.0 - t0) * prior + t0 * noise

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional._checks import check_finite
+
 __all__ = ["accumulate_progress", "progress_peak", "vlac_pair_labels"]
 
 
@@ -59,6 +61,9 @@ def progress_peak(v: Tensor) -> tuple[Tensor, Tensor]:
         ``(P, index)``: ``[...]`` completion scores on the ``0..1`` scale and ``[...]``
         (``int64``) earliest argmax positions.
 
+    Raises:
+        ValueError: for an empty last dimension or a NaN/Inf value.
+
     Examples:
         >>> import torch
         >>> P, idx = progress_peak(torch.tensor([0.0, 60.0, 96.0, 96.0, 80.0]))
@@ -67,6 +72,7 @@ def progress_peak(v: Tensor) -> tuple[Tensor, Tensor]:
     """
     if v.shape[-1] == 0:
         raise ValueError("progress_peak: v must hold at least one value (v_0 = 0).")
+    check_finite(v, "progress_peak", "v")
     peak, index = v.max(dim=-1)
     # torch.max does not promise the first maximiser on every backend: pick it explicitly.
     positions = torch.arange(v.shape[-1], device=v.device).expand_as(v)

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
+
+from rts_torchrl.functional._checks import check_finite
 
 __all__ = ["cosine_topk"]
 
@@ -41,6 +45,11 @@ def cosine_topk(
         ``indices = 0`` and ``mask = False``; ``mask`` is also ``False`` where
         ``sims < threshold``.
 
+    Raises:
+        ValueError: for mismatched shapes, ``k < 1``, a NaN ``threshold``, a NaN/Inf
+            query, or a NaN/Inf key among the usable rows (found at no extra pass: a
+            non-finite key gives a NaN similarity, which ``topk`` ranks first).
+
     Examples:
         >>> import torch
         >>> keys = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
@@ -57,6 +66,9 @@ def cosine_topk(
         )
     if k < 1:
         raise ValueError(f"cosine_topk: k must be >= 1, got {k}.")
+    if threshold != threshold:
+        raise ValueError("cosine_topk: threshold must not be NaN (use -inf for no gate).")
+    check_finite(query, "cosine_topk", "query")
     batch, n = query.shape[0], keys.shape[0]
     if not normalized:
         query = torch.nn.functional.normalize(query, dim=-1)
@@ -73,6 +85,14 @@ def cosine_topk(
     else:
         sims = sims_all.new_empty(batch, 0)
         indices = torch.empty(batch, 0, dtype=torch.long, device=query.device)
+    if k_eff > 0 and not math.isfinite(sims[:, 0].sum().item()):
+        bad = torch.isnan(sims) | torch.isposinf(sims)
+        if bool(bad.any()):
+            rows = sorted(set(indices[bad].tolist()))
+            raise ValueError(
+                f"cosine_topk: keys must be finite, but rows {rows[:10]} hold NaN/Inf values "
+                "(they give NaN similarities)."
+            )
     if k_eff < k:
         pad = k - k_eff
         sims = torch.cat([sims, sims.new_full((batch, pad), float("-inf"))], dim=-1)

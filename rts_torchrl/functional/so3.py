@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional._checks import check_finite, check_number
+
 __all__ = [
     "so3_exp",
     "so3_log",
@@ -289,6 +291,11 @@ def so3_weighted_mean(
     Returns:
         ``[..., 3]`` the mean as an axis-angle vector (identity where all weights are 0).
 
+    Raises:
+        ValueError: for mismatched shapes, a NaN/Inf rotation vector (even of a zero
+            weight: it would poison the weighted sum), a NaN/Inf or negative weight, or a
+            bad ``tol`` / ``max_iter``.
+
     Examples:
         >>> import torch
         >>> z = torch.tensor([[0.0, 0.0, 0.2], [0.0, 0.0, 0.6]])
@@ -300,7 +307,21 @@ def so3_weighted_mean(
             "so3_weighted_mean: expected rotvecs [..., K, 3] and weights [..., K], got "
             f"{tuple(rotvecs.shape)} and {tuple(weights.shape)}."
         )
-    weights = weights.to(rotvecs.dtype).clamp_min(0.0)
+    check_finite(rotvecs, "so3_weighted_mean", "rotvecs")
+    check_finite(weights, "so3_weighted_mean", "weights")
+    check_number(tol, "so3_weighted_mean", "tol", low=0.0, low_open=True)
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"so3_weighted_mean: max_iter must be an int >= 1, got {max_iter!r}.")
+    if bool((weights < 0).any()):
+        raise ValueError(
+            f"so3_weighted_mean: weights must be >= 0, got min {weights.min().item()!r}."
+        )
+    return _karcher_mean(rotvecs, weights, tol, max_iter)
+
+
+def _karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float, max_iter: int) -> Tensor:
+    """:func:`so3_weighted_mean` without the value checks (inputs checked by the caller)."""
+    weights = weights.to(rotvecs.dtype)
     total = weights.sum(-1, keepdim=True)
     norm_w = weights / total.clamp_min(torch.finfo(rotvecs.dtype).tiny)
     # The iteration runs on unit quaternions: the same geodesic steps as with matrices

@@ -10,7 +10,10 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from rts_torchrl.functional import gripper_vote, so3_weighted_mean, softmax_weights
+from rts_torchrl.functional import softmax_weights
+from rts_torchrl.functional._checks import check_finite, check_number
+from rts_torchrl.functional.aggregation import _vote
+from rts_torchrl.functional.so3 import _karcher_mean
 from rts_torchrl.keys import (
     CAND_ACTIONS_KEY,
     CAND_MASK_KEY,
@@ -67,6 +70,9 @@ class ActionLayout:
             )
         if len(set(used)) != len(used):
             raise ValueError(f"ActionLayout: rotation and gripper dimensions overlap: {used}.")
+        for name in ("gripper_low", "gripper_high"):
+            if getattr(self, name) is not None:
+                check_number(getattr(self, name), "ActionLayout", name)
         if self.gripper_mode not in ("continuous", "discrete"):
             raise ValueError(
                 "ActionLayout: gripper_mode must be 'continuous' or 'discrete', got "
@@ -134,21 +140,29 @@ class EliteAggregator(KeyedModule):
     _out = ("weights", "prior", "has_prior")
 
     def __init__(self, layout: ActionLayout, *, tau: float = 0.05, contested: float = 0.7) -> None:
-        if not tau > 0:
-            raise ValueError(f"EliteAggregator: tau must be > 0, got {tau!r}.")
+        check_number(tau, "EliteAggregator", "tau", low=0.0, low_open=True)
+        check_number(contested, "EliteAggregator", "contested", low=0.0, high=1.0)
         self.layout = layout
         self.tau = float(tau)
         self.contested = float(contested)
         super().__init__()
 
     def aggregate(self, actions: Tensor, sims: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """``[B, K, H, A]`` candidates -> (``[B, H, A]`` prior, ``[B, K]`` weights)."""
+        """``[B, K, H, A]`` candidates -> (``[B, H, A]`` prior, ``[B, K]`` weights).
+
+        Raises:
+            ValueError: for a wrong action size, a NaN/Inf candidate action (every
+                candidate is read: a zero weight times NaN is NaN) or a NaN/Inf similarity
+                of a kept candidate.
+        """
         layout = self.layout
         if actions.shape[-1] != layout.action_dim:
             raise ValueError(
                 f"EliteAggregator: candidates have action size {actions.shape[-1]}, the layout "
                 f"declares {layout.action_dim}."
             )
+        check_finite(actions, "EliteAggregator", "cand_actions",
+                     hint="Candidates come from the success memory: a damaged one can serve such rows.")
         w = softmax_weights(sims, mask, self.tau)  # [B, K]
         prior = torch.zeros_like(actions[:, 0])
         eu = layout.euclidean
@@ -159,14 +173,15 @@ class EliteAggregator(KeyedModule):
             # every rotation block in one batched mean: [B, R, H, K, 3]
             rot = torch.stack([actions[..., s : s + 3].transpose(1, 2) for s in layout.rotations], 1)
             w_r = w_h.unsqueeze(1).expand(rot.shape[:-1])
-            mean = so3_weighted_mean(rot, w_r)  # [B, R, H, 3]
+            # actions are checked above and softmax weights are finite and >= 0
+            mean = _karcher_mean(rot, w_r, 1e-6, 100)  # [B, R, H, 3]
             for i, start in enumerate(layout.rotations):
                 prior[..., start : start + 3] = mean[:, i]
         if layout.grippers:
             s = torch.where(mask, sims, torch.full_like(sims, float("-inf"))).unsqueeze(-2)
             for g in layout.grippers:
                 cmd = actions[..., g].transpose(1, 2)  # [B, H, K]
-                prior[..., g] = gripper_vote(
+                prior[..., g] = _vote(
                     cmd,
                     w.unsqueeze(-2),
                     s,

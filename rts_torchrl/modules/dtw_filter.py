@@ -9,7 +9,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from rts_torchrl.functional import dtw_keep_mask, inconsistency_scores, pairwise_dtw
+from rts_torchrl.functional._checks import check_number
+from rts_torchrl.functional.dtw import consistency_filter
 from rts_torchrl.keys import CAND_ACTIONS_KEY, CAND_MASK_KEY, DTW_R_KEY
 from rts_torchrl.modules._keys import KeyedModule
 
@@ -63,8 +64,7 @@ class DTWConsistencyFilter(KeyedModule):
         kappa: float = 2.0,
         action_transform: Callable[[Tensor], Tensor] | None = None,
     ) -> None:
-        if kappa < 0:
-            raise ValueError(f"DTWConsistencyFilter: kappa must be >= 0, got {kappa}.")
+        check_number(kappa, "DTWConsistencyFilter", "kappa", low=0.0)
         self.kappa = float(kappa)
         self.action_transform = action_transform
         super().__init__()
@@ -75,9 +75,7 @@ class DTWConsistencyFilter(KeyedModule):
         if self.action_transform is not None:
             actions = self.action_transform(actions)
         if mask.any():
-            dist = pairwise_dtw(actions, mask)
-            r = inconsistency_scores(dist, mask)
-            keep = dtw_keep_mask(r, mask, self.kappa)
+            r, keep = consistency_filter(actions, mask, self.kappa)
         else:
             r = actions.new_zeros(mask.shape)
             keep = mask

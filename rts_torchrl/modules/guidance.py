@@ -8,8 +8,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from rts_torchrl.functional import guidance_t0, retrieval_confidence
+from rts_torchrl.functional._checks import check_finite, check_number
 from rts_torchrl.functional._masked import masked_mean, masked_std
+from rts_torchrl.functional.guidance import _confidence, _t0
 from rts_torchrl.keys import (
     CAND_MASK_KEY,
     CONFIDENCE_KEY,
@@ -81,12 +82,14 @@ class AdaptiveGuidance(KeyedModule):
         t_min: float = 0.3,
         fixed_t0: float | None = None,
     ) -> None:
-        if fixed_t0 is not None and not 0.0 <= fixed_t0 <= 1.0:
-            raise ValueError(f"AdaptiveGuidance: fixed_t0 must be in [0, 1], got {fixed_t0!r}.")
-        if s_scale <= 0:
-            raise ValueError(f"AdaptiveGuidance: s_scale must be > 0, got {s_scale!r}.")
-        if not 0.0 <= t_min <= 1.0:
-            raise ValueError(f"AdaptiveGuidance: t_min must be in [0, 1], got {t_min!r}.")
+        owner = "AdaptiveGuidance"
+        if fixed_t0 is not None:
+            check_number(fixed_t0, owner, "fixed_t0", low=0.0, high=1.0)
+        for name, value in (("s_ref", s_ref), ("alpha", alpha), ("beta", beta), ("gamma", gamma)):
+            check_number(value, owner, name)
+        check_number(s_scale, owner, "s_scale", low=0.0, low_open=True)
+        check_number(c_max, owner, "c_max", low=0.0)
+        check_number(t_min, owner, "t_min", low=0.0, high=1.0)
         self.params = dict(s_ref=float(s_ref), s_scale=float(s_scale), c_max=float(c_max),
                            alpha=float(alpha), beta=float(beta), gamma=float(gamma),
                            t_min=float(t_min))
@@ -100,16 +103,22 @@ class AdaptiveGuidance(KeyedModule):
         r = tensordict.get(self.tensor_keys.dtw_r, None)
         if r is None:
             r = torch.zeros_like(sims)
+        else:
+            check_finite(r, "AdaptiveGuidance", f"dtw_r at {self.tensor_keys.dtw_r}",
+                         where=mask, where_name="cand_mask")
+        check_finite(sims, "AdaptiveGuidance", f"sims at {self.tensor_keys.sims}", where=mask,
+                     where_name="cand_mask")
         mean_sim = masked_mean(sims, mask)
         sigma = masked_std(r, mask)
+        # the parameters were checked on construction and the inputs just above: the
+        # functional guidance_t0 / retrieval_confidence would check them again
         p = self.params
-        confidence = retrieval_confidence(
-            mean_sim, sigma, **{k: v for k, v in p.items() if k not in ("gamma", "t_min")}
-        )
+        confidence = _confidence(mean_sim, sigma, p["s_ref"], p["s_scale"], p["c_max"],
+                                 p["alpha"], p["beta"])
         if self.fixed_t0 is not None:
             t0 = torch.full_like(mean_sim, self.fixed_t0)
         else:
-            t0 = guidance_t0(mean_sim, sigma, **p)
+            t0 = _t0(confidence, p["gamma"], p["t_min"])
         t0 = torch.where(has, t0, torch.ones_like(t0))
         tensordict.set(self.tensor_keys.confidence, torch.where(has, confidence, torch.zeros_like(confidence)))
         tensordict.set(self.tensor_keys.t0, t0)

@@ -9,6 +9,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from rts_torchrl.functional._checks import check_finite
 from rts_torchrl.keys import (
     ACTION_CHUNK_KEY,
     CAND_ACTIONS_KEY,
@@ -56,6 +57,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
     where no retrieval runs (empty memory, or a sampler that uses no prior) they hold what an
     empty memory gives (no candidate, ``has_prior = False``, ``t0 = 1``). Keys are renamed with
     :meth:`set_keys`, which forwards each rename to every stage that reads or writes the entry.
+
+    Bad numbers stop at the door: a NaN/Inf in a floating observation entry the frozen
+    policy reads (:attr:`in_keys`: state, float images, ...) or in the given noise raises a
+    ``ValueError`` naming the entry, a non-finite retrieval key (the frozen encoder's
+    tokens) a ``ValueError``, and a non-finite sampled chunk a ``RuntimeError``; the
+    observation and noise are checked before anything is written, the chunk before it is
+    written.
 
     Wrap it in :class:`~torchrl.modules.MultiStepActorWrapper` to execute chunks.
 
@@ -299,35 +307,66 @@ class RetrieveThenSteerPolicy(KeyedModule):
         td.set(keys.confidence, key.new_zeros(batch))
         td.set(keys.t0, key.new_ones(batch))
 
+    def _check_observation(self, td: TensorDictBase) -> None:
+        """Every floating entry the frozen policy reads must be finite (integer images pass)."""
+        for key in self.in_keys:
+            value = td.get(key, None)
+            if value is None:
+                continue  # missing: the frozen policy's encode says which key it needs
+            tensors = value.values(True, True) if isinstance(value, TensorDictBase) else (value,)
+            for tensor in tensors:
+                check_finite(
+                    tensor, type(self).__name__, f"the observation entry {key!r}",
+                    hint="Check the environment's sensors/reset, or drop the step.",
+                )
+
+    def _check_key(self, key: torch.Tensor) -> None:
+        check_finite(
+            key, type(self).__name__, f"the retrieval key at {self.tensor_keys.key}",
+            hint=f"The frozen {type(self.policy).__name__}'s encoder produced NaN/Inf tokens "
+            "from a finite observation: check its weights.",
+        )
+
     @torch.no_grad()
     def retrieval_key(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The retrieval key ``[*B, D]`` of an observation, without sampling anything.
 
         For :class:`~rts_torchrl.envs.SuccessMemoryWriter` under
         :class:`~torchrl.modules.MultiStepActorWrapper`, which does not pass the key on.
+
+        Raises:
+            ValueError: for a NaN/Inf observation entry or retrieval key.
         """
         td = tensordict.copy()
         unbatched = td.batch_dims == 0
         if unbatched:
             td = td.unsqueeze(0)
+        self._check_observation(td)
         td.set(self.tensor_keys.tokens, self.policy.encode(td).get("tokens"))
         key = self.key_encoder(td).get(self.tensor_keys.key)
+        self._check_key(key)
         return key.squeeze(0) if unbatched else key
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         unbatched = tensordict.batch_dims == 0
-        td = tensordict.unsqueeze(0) if unbatched else tensordict
-        if td.batch_dims != 1:
+        if tensordict.batch_dims > 1:
             raise ValueError(
                 f"{type(self).__name__}: expected an unbatched or 1-D batched tensordict, got "
                 f"batch_size={tuple(tensordict.batch_size)}. Flatten the batch first."
             )
         policy, keys = self.policy, self.tensor_keys
+        td = tensordict.unsqueeze(0) if unbatched else tensordict
+        # before anything is written (an unbatched input is only updated at the end)
+        self._check_observation(td)
+        noise = td.get(keys.noise, None)
+        if noise is not None:
+            check_finite(noise, type(self).__name__, f"the noise at {keys.noise}")
         cond = policy.encode(td)
         td.set(keys.tokens, cond.get("tokens"))
         self.key_encoder(td)
         key = td.get(keys.key)
+        self._check_key(key)
         batch = td.shape[0]
         shape = (batch, policy.chunk_size, policy.action_dim)
         if self.sampler.uses_prior and len(self.memory) > 0:
@@ -352,7 +391,17 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{shape}, got {tuple(noise.shape)}."
             )
         x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior)
-        td.set(keys.action_chunk, policy.unnormalize(x))
+        chunk = policy.unnormalize(x)
+        try:
+            check_finite(chunk, type(self).__name__, "the sampled chunk")
+        except ValueError as err:
+            raise RuntimeError(
+                f"{err} The observation, noise, key and prior were finite: the frozen "
+                f"{type(policy).__name__} or the {type(self.sampler).__name__} produced it "
+                f"(has_prior={has_prior.tolist()}, t0={t0.tolist()}); check the policy's "
+                "weights and normalisation statistics."
+            ) from None
+        td.set(keys.action_chunk, chunk)
         if unbatched:
             tensordict.update(td.squeeze(0))
         return tensordict

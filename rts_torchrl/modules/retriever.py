@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from rts_torchrl.functional import cosine_topk
+from rts_torchrl.functional._checks import check_finite
 from rts_torchrl.keys import CAND_ACTIONS_KEY, CAND_INDEX_KEY, CAND_MASK_KEY, KEY_KEY, SIMS_KEY
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules._keys import KeyedModule
@@ -80,7 +81,9 @@ class SuccessRetriever(KeyedModule):
         super().__init__()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        query = torch.nn.functional.normalize(tensordict.get(self.tensor_keys.key), dim=-1)
+        query = tensordict.get(self.tensor_keys.key)
+        check_finite(query, type(self).__name__, f"the query key at {self.tensor_keys.key}")
+        query = torch.nn.functional.normalize(query, dim=-1)
         batch = query.shape[0]
         memory = self.memory
         horizon, adim = memory.horizon, memory.action_dim

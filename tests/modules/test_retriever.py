@@ -126,6 +126,7 @@ def test_memmap_memory_on_disk(tmp_path):
     disk = SuccessMemory(D, H, A, directory=tmp_path / "memory")
     data = ram.chronological()
     disk.extend(data["key"], data["actions"], episode=data["episode"])
+    disk.close()  # one writer per directory: release it before reopening
     reopened = SuccessMemory(D, H, A, directory=tmp_path / "memory")
     query = unit(torch.randn(2, D, generator=torch.Generator().manual_seed(9)))
     a = retrieve(SuccessRetriever(ram, k=3), query.clone())
