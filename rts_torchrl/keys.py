@@ -62,6 +62,9 @@ __all__ = [
     "T0_KEY",
     "NOISE_KEY",
     "LATENCY_KEY",
+    "STEER_KEY",
+    "EVIDENCE_KEY",
+    "SOURCE_EPISODES_KEY",
     "rename_keys",
 ]
 
@@ -82,6 +85,13 @@ T0_KEY = (RTS_KEY, "t0")
 NOISE_KEY = (RTS_KEY, "noise")
 #: wall-clock seconds of the decision (policy call) that produced a step's action
 LATENCY_KEY = (RTS_KEY, "latency")
+#: per-decision steering switch ``bool [*B]`` written by the env's ``SteeringGuard``: ``False``
+#: means the episode runs the frozen base sampler (exploration or back-off)
+STEER_KEY = (RTS_KEY, "steer")
+#: guidance strength lambda in [0, 1] from the evidence (``EvidenceGuidance``)
+EVIDENCE_KEY = (RTS_KEY, "evidence")
+#: distinct successful source episodes among the kept candidates (``EvidenceGuidance``)
+SOURCE_EPISODES_KEY = (RTS_KEY, "source_episodes")
 
 
 def rename_keys(owner, renames) -> None:

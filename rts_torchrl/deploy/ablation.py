@@ -104,6 +104,10 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     settings = asdict(cfg)
     for name in ("seed", "progress", "out_dir", "logger", "arms"):
         settings.pop(name)
+    if arm == "base":
+        # the frozen base never reads the RtS settings: one cached base run serves them all
+        for name in ("sampler", "memory", "rts", "guard"):
+            settings.pop(name, None)
     text = json.dumps(settings, sort_keys=True, default=str)
     return f"{arm}-{hashlib.sha1(text.encode()).hexdigest()[:12]}"
 

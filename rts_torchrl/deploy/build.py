@@ -17,6 +17,7 @@ __all__ = [
     "make_memory",
     "make_env",
     "make_layout",
+    "make_guard",
     "make_policy",
     "env_cameras",
     "key_dim_of",
@@ -103,6 +104,18 @@ def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None):
     return TransformedEnv(env, Compose(*transforms)) if transforms else env
 
 
+def make_guard(cfg: DeployConfig, on_change=None):
+    """The arm's :class:`~rts_torchrl.envs.SteeringGuard`, or ``None`` when disabled."""
+    from rts_torchrl.envs.guard import SteeringGuard
+
+    g = cfg.guard
+    if not g.enabled:
+        return None
+    return SteeringGuard(explore=g.explore, backoff_share=g.backoff_share,
+                         min_episodes=g.min_episodes, backoff_at=g.backoff_at,
+                         resume_at=g.resume_at, seed=int(cfg.seed), on_change=on_change)
+
+
 def make_layout(env: EnvConfig):
     """The :class:`~rts_torchrl.modules.ActionLayout` of the task's action mode."""
     from rts_torchrl.envs import get_task
@@ -114,6 +127,7 @@ def make_layout(env: EnvConfig):
 def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     """The arm's policy: the frozen base sampler, or RtS with ``cfg``'s settings."""
     from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
+    from rts_torchrl.modules.evidence import EvidenceGuidance
     from rts_torchrl.modules.samplers import make_sampler
 
     gen = torch.Generator().manual_seed(int(cfg.seed))
@@ -124,8 +138,15 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     kwargs = {k: v for k, v in cfg.sampler.items() if k != "name"}
     sampler = make_sampler(cfg.sampler["name"], kind=frozen.kind, **kwargs)
     gamma_sim = -1.0 if r.gamma_sim is None else float(r.gamma_sim)
-    guidance = AdaptiveGuidance(s_ref=gamma_sim, s_scale=r.s_scale or 5e-4, alpha=r.alpha,
-                                beta=r.beta, gamma=r.gamma, t_min=r.t_min, fixed_t0=r.fixed_t0)
+    schedule = dict(s_ref=gamma_sim, s_scale=r.s_scale or 5e-4, alpha=r.alpha, beta=r.beta,
+                    gamma=r.gamma, t_min=r.t_min, fixed_t0=r.fixed_t0)
+    if r.confidence == "evidence":
+        guidance = EvidenceGuidance(memory, min_episodes=r.min_episodes,
+                                    full_episodes=r.full_episodes, spread_low=r.spread_low,
+                                    spread_high=r.spread_high, action_transform=frozen.normalize,
+                                    **schedule)
+    else:
+        guidance = AdaptiveGuidance(**schedule)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,

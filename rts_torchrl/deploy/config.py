@@ -22,6 +22,7 @@ __all__ = [
     "EnvConfig",
     "MemoryConfig",
     "RtSConfig",
+    "GuardConfig",
     "DeployConfig",
     "AblateConfig",
     "EvaluateConfig",
@@ -37,6 +38,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 ARMS = ("base", "rts")
 #: progress estimators a memory config may name
 ESTIMATORS = ("stage", "success", "critic")
+#: confidence rules ``rts.confidence`` may name
+CONFIDENCE_RULES = ("evidence", "paper")
 #: TorchRL loggers ``rts deploy`` can write through ('' = none)
 LOGGERS = ("csv", "tensorboard", "wandb", "")
 #: the largest seed a command takes: env batches seed ``seed, seed + 1, ...`` with NumPy,
@@ -252,6 +255,35 @@ class MemoryConfig:
 
 
 @dataclass
+class GuardConfig:
+    """The guard against harm and lock-in (:class:`~rts_torchrl.envs.SteeringGuard`).
+
+    Attributes:
+        enabled: run the guard (``false`` for the paper's ablations).
+        explore: share of unsteered (exploration) episodes while steering.
+        backoff_share: share of steered probe episodes while backed off.
+        min_episodes: episodes of each kind before the sequential test.
+        backoff_at / resume_at: back off when P(steered worse than unsteered) exceeds
+            ``backoff_at``; steer again when it falls below ``resume_at``.
+    """
+
+    enabled: bool = True
+    explore: float = 0.2
+    backoff_share: float = 0.2
+    min_episodes: int = 4
+    backoff_at: float = 0.9
+    resume_at: float = 0.5
+
+    def __post_init__(self) -> None:
+        owner = "guard"
+        for name in ("explore", "backoff_share", "backoff_at", "resume_at"):
+            _check_range(owner, name, getattr(self, name), 0.0, 1.0)
+        _check_range(owner, "min_episodes", self.min_episodes, 1)
+        if self.resume_at > self.backoff_at:
+            _fail(owner, f"resume_at ({self.resume_at}) must not exceed backoff_at ({self.backoff_at}).")
+
+
+@dataclass
 class RtSConfig:
     """Retrieval, filtering, aggregation and guidance settings (the paper's symbols).
 
@@ -262,6 +294,11 @@ class RtSConfig:
         gamma_sim: a fixed similarity gate; ``None`` calibrates it online from the memory
             (``gate_quantile``, every ``recalibrate_every`` accepted episodes).
         s_scale: a fixed similarity scale; ``None`` calibrates it.
+        confidence: ``"evidence"`` (:class:`~rts_torchrl.modules.EvidenceGuidance`: strength
+            from the distinct successful episodes behind the prior — none below
+            ``min_episodes``, full from ``full_episodes`` — times the candidates' agreement,
+            full below a spread of ``spread_low``, none above ``spread_high``) or ``"paper"``
+            (the paper's rule alone, for its ablations).
     """
 
     k: int = 10
@@ -277,9 +314,24 @@ class RtSConfig:
     s_scale: float | None = None
     gate_quantile: float = 0.25
     recalibrate_every: int = 5
+    confidence: str = "evidence"
+    min_episodes: int = 3
+    full_episodes: int = 6
+    spread_low: float = 0.12
+    spread_high: float = 0.22
 
     def __post_init__(self) -> None:
         owner = "rts"
+        if self.confidence not in CONFIDENCE_RULES:
+            _fail(owner, f"confidence must be one of {list(CONFIDENCE_RULES)}, got {self.confidence!r}.")
+        _check_range(owner, "min_episodes", self.min_episodes, 1)
+        if self.full_episodes < self.min_episodes:
+            _fail(owner, f"full_episodes ({self.full_episodes}) must be >= min_episodes "
+                         f"({self.min_episodes}).")
+        if not 0 <= self.spread_low < self.spread_high:
+            _fail(owner, f"need 0 <= spread_low < spread_high, got {self.spread_low} and "
+                         f"{self.spread_high}.")
+
         _check_range(owner, "k", self.k, 1)
         _check_positive(owner, "tau", self.tau)
         _check_range(owner, "kappa", self.kappa, 0.0)
@@ -325,6 +377,7 @@ class DeployConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     rts: RtSConfig = field(default_factory=RtSConfig)
+    guard: GuardConfig = field(default_factory=GuardConfig)
     logger: str = "csv"
     video: bool = False
     progress: bool = True
@@ -334,7 +387,8 @@ class DeployConfig:
 
     def __post_init__(self) -> None:
         owner = self._owner
-        for name, cls in (("env", EnvConfig), ("memory", MemoryConfig), ("rts", RtSConfig)):
+        for name, cls in (("env", EnvConfig), ("memory", MemoryConfig), ("rts", RtSConfig),
+                          ("guard", GuardConfig)):
             value = getattr(self, name)
             if isinstance(value, Mapping):
                 setattr(self, name, _build(cls, value, f"{owner}: {name}"))

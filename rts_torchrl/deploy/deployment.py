@@ -16,7 +16,14 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-from rts_torchrl.deploy.build import env_cameras, key_dim_of, make_env, make_memory, make_policy
+from rts_torchrl.deploy.build import (
+    env_cameras,
+    key_dim_of,
+    make_env,
+    make_guard,
+    make_memory,
+    make_policy,
+)
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint
 from rts_torchrl.deploy.plots import plot_cumulative_success
 from rts_torchrl.deploy.summary import summarize
@@ -126,7 +133,10 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
 
         writer = SuccessMemoryWriter(memory, task=cfg.env.task, on_commit=on_commit)
         writer.set_keys(key=keys.key, action=keys.action)
-        env = make_env(cfg, frozen, transforms=[writer, video, *transforms],
+        guard = make_guard(cfg)
+        if guard is not None:
+            info["guard"] = {"history": guard.history}
+        env = make_env(cfg, frozen, transforms=[writer, guard, video, *transforms],
                        cameras=_union(env_cameras(frozen, memory), extra))
     start = time.perf_counter()
     run = run_episodes(env, actor, episodes_per_env=episodes_per_env(cfg.episodes, num_envs),
@@ -134,6 +144,8 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     info["wall_s"] = time.perf_counter() - start
     if arm != "base":
         info["memory"] = memory.stats()
+        if "guard" in info:
+            info["guard"].update(counts=guard.counts(), backed_off=guard.backed_off)
     env.close()
     return run.records, info
 

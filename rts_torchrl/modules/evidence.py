@@ -1,0 +1,167 @@
+"""Guidance whose confidence grows with evidence, and a per-episode steering switch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from rts_torchrl.functional.evidence import (
+    agreement_strength,
+    candidate_spread,
+    distinct_count,
+    evidence_strength,
+    evidence_t0,
+)
+from rts_torchrl.keys import (
+    CAND_ACTIONS_KEY,
+    CAND_INDEX_KEY,
+    CAND_MASK_KEY,
+    CONFIDENCE_KEY,
+    DTW_R_KEY,
+    EVIDENCE_KEY,
+    HAS_PRIOR_KEY,
+    SIMS_KEY,
+    SOURCE_EPISODES_KEY,
+    STEER_KEY,
+    T0_KEY,
+)
+from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules.guidance import AdaptiveGuidance
+
+__all__ = ["EvidenceGuidance"]
+
+
+class EvidenceGuidance(AdaptiveGuidance):
+    r"""Confidence that grows only with evidence (replaces :class:`AdaptiveGuidance`).
+
+    The paper's rule sets :math:`t_0` from the mean similarity relative to a reference
+    (``s_ref``), which a gate calibrated on the memory's own similarities makes relative: a
+    memory of a few far-away episodes then steers at full strength, and retrieved neighbours
+    from other situations make the robot worse (docs/retrieval.md: success 0.11 when the
+    retrieved entries were more than 2 cm away, 1.00 within 2 cm). Here the strength is the
+    product of two pieces of evidence, both measured on the kept candidates (past the gate and
+    the DTW filter):
+
+    * how many distinct successful episodes they come from, :math:`n`:
+      :math:`\lambda_n = \mathrm{clip}((n - n_{min} + 1) / (n_{full} - n_{min} + 1), 0, 1)`;
+    * how well they agree on what to do: the RMS spread :math:`d` of their action windows
+      (normalised action space, :func:`~rts_torchrl.functional.candidate_spread`),
+      :math:`\lambda_d = \mathrm{clip}((d_{high} - d) / (d_{high} - d_{low}), 0, 1)` —
+      neighbours from the same situation agree, neighbours from different situations do not;
+
+    and :math:`t_0 = 1 - \lambda_n \lambda_d (1 - t_0^{paper})` with :math:`t_0^{paper}` the
+    paper's schedule (``fixed_t0`` replaces it). A decision with zero strength gets no prior
+    (the base sampler), as does one whose input says ``("rts", "steer") == False`` (written by
+    :class:`~rts_torchrl.envs.SteeringGuard`).
+
+    Args:
+        memory (SuccessMemory): the memory the candidates' rows index (for their episode ids).
+
+    Keyword Args:
+        min_episodes (int, optional): distinct source episodes needed for any guidance.
+            Defaults to ``3``.
+        full_episodes (int, optional): distinct source episodes for the full strength.
+            Defaults to ``6``.
+        spread_low, spread_high (float, optional): :math:`d_{low}, d_{high}` (defaults ``0.12``
+            and ``0.22``, set from the spreads measured in docs/retrieval.md: the median spread
+            is 0.16-0.18 where steering helped and 0.37 in the nominal setting where it hurt).
+        action_transform (callable, optional): maps candidate actions to the space the spread
+            is measured in (the policy's ``normalize``). Defaults to the identity.
+        **kwargs: the :class:`AdaptiveGuidance` parameters (``s_ref``, ``s_scale``, ...).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> memory = SuccessMemory(key_dim=2, horizon=1, action_dim=1)
+        >>> memory.extend(torch.eye(2).repeat(2, 1), torch.zeros(4, 1, 1),
+        ...               episode=torch.tensor([0, 1, 2, 2]))
+        >>> g = EvidenceGuidance(memory, s_ref=0.9, min_episodes=2, full_episodes=3, fixed_t0=0.3)
+        >>> td = TensorDict({("rts", "sims"): torch.ones(2, 3),
+        ...                  ("rts", "cand_index"): torch.tensor([[0, 1, 2], [2, 3, 0]]),
+        ...                  ("rts", "cand_mask"): torch.tensor([[True, True, True], [True, True, False]]),
+        ...                  ("rts", "cand_actions"): torch.zeros(2, 3, 1, 1),
+        ...                  ("rts", "dtw_r"): torch.zeros(2, 3),
+        ...                  ("rts", "has_prior"): torch.tensor([True, True])}, [2])
+        >>> td = g(td)
+        >>> td["rts", "source_episodes"], td["rts", "has_prior"], td["rts", "t0"]
+        (tensor([3, 1]), tensor([ True, False]), tensor([0.3000, 1.0000]))
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of :class:`EvidenceGuidance` (those of :class:`AdaptiveGuidance` plus):
+
+        Attributes:
+            cand_index, cand_actions: memory rows and action windows of the candidates (read).
+            steer: optional per-decision switch (read). Defaults to ``("rts", "steer")``.
+            evidence, source_episodes: written, ``[B]``.
+        """
+
+        sims: NestedKey = SIMS_KEY
+        cand_mask: NestedKey = CAND_MASK_KEY
+        dtw_r: NestedKey = DTW_R_KEY
+        has_prior: NestedKey = HAS_PRIOR_KEY
+        confidence: NestedKey = CONFIDENCE_KEY
+        t0: NestedKey = T0_KEY
+        cand_index: NestedKey = CAND_INDEX_KEY
+        cand_actions: NestedKey = CAND_ACTIONS_KEY
+        steer: NestedKey = STEER_KEY
+        evidence: NestedKey = EVIDENCE_KEY
+        source_episodes: NestedKey = SOURCE_EPISODES_KEY
+
+    _in = ("sims", "cand_mask", "has_prior", "cand_index", "cand_actions")
+    _out = ("confidence", "t0", "has_prior", "evidence", "source_episodes")
+
+    def __init__(self, memory: SuccessMemory, *, min_episodes: int = 3, full_episodes: int = 6,
+                 spread_low: float = 0.12, spread_high: float = 0.22, action_transform=None,
+                 **kwargs) -> None:
+        if not isinstance(memory, SuccessMemory):
+            raise TypeError(f"EvidenceGuidance: memory must be a SuccessMemory, got {type(memory).__name__}.")
+        if not 1 <= int(min_episodes) <= int(full_episodes):
+            raise ValueError(
+                f"EvidenceGuidance: need 1 <= min_episodes <= full_episodes, got {min_episodes} "
+                f"and {full_episodes}."
+            )
+        if not 0 <= spread_low < spread_high:
+            raise ValueError(
+                f"EvidenceGuidance: need 0 <= spread_low < spread_high, got {spread_low} and "
+                f"{spread_high}."
+            )
+        super().__init__(**kwargs)
+        self.memory = memory
+        self.min_episodes, self.full_episodes = int(min_episodes), int(full_episodes)
+        self.spread_low, self.spread_high = float(spread_low), float(spread_high)
+        self.action_transform = action_transform
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        super().forward(tensordict)
+        mask = tensordict.get(keys.cand_mask)
+        rows = tensordict.get(keys.cand_index)
+        episodes = torch.zeros_like(rows)
+        if rows.numel() and len(self.memory):
+            valid = mask & (rows >= 0)
+            safe = torch.where(valid, rows, torch.zeros_like(rows))
+            episodes = self.memory.get(safe.reshape(-1))["episode"].reshape(rows.shape)
+            mask = valid
+        n = distinct_count(episodes, mask)
+        actions = tensordict.get(keys.cand_actions)
+        if self.action_transform is not None:
+            actions = self.action_transform(actions)
+        spread = candidate_spread(actions, mask)
+        strength = evidence_strength(n, min_episodes=self.min_episodes,
+                                     full_episodes=self.full_episodes)
+        strength = strength * agreement_strength(spread, low=self.spread_low, high=self.spread_high)
+        has = tensordict.get(keys.has_prior) & (strength > 0)
+        steer = tensordict.get(keys.steer, None)
+        if steer is not None:
+            has = has & steer.reshape(has.shape).to(torch.bool)
+        t0 = torch.where(has, evidence_t0(tensordict.get(keys.t0), strength), torch.ones_like(strength))
+        tensordict.set(keys.has_prior, has)
+        tensordict.set(keys.t0, t0)
+        tensordict.set(keys.evidence, torch.where(has, strength, torch.zeros_like(strength)))
+        tensordict.set(keys.source_episodes, n)
+        return tensordict
