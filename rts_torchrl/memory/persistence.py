@@ -591,7 +591,16 @@ def check_directory(directory: str | os.PathLike) -> dict[str, Any]:
         ``{"ok", "directory", "entries" (intact committed entries), "recorded" (entries
         memory.json records), "lost", "problems" (what is wrong), "notes"}``.
     """
-    report = analyse(Path(directory))
+    for _ in range(3):
+        report = analyse(Path(directory))
+        if report["ok"] or "meta" not in report:
+            break
+        try:  # a writer committed while this check read: check the new state
+            again = read_meta(Path(directory))
+        except DamagedMemoryError:
+            break
+        if again is None or again.get("commit") == report["meta"].get("commit"):
+            break
     return {k: report[k] for k in ("ok", "directory", "entries", "recorded", "lost", "problems", "notes")}
 
 

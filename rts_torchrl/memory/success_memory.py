@@ -34,7 +34,7 @@ _META = files.META
 # files are the ones format 2 always had, so a format-2 directory without checksums is read
 # (sizes checked) and gains them at its next commit.
 _FORMAT_VERSION = files.FORMAT_VERSION
-_CHUNK_ROWS = 65536  # rows copied at a time when a memory is rewritten (bounded extra RAM)
+_CHUNK_ROWS = 8192  # rows copied at a time when a memory is rewritten (bounded extra RAM)
 
 
 @dataclass
@@ -429,7 +429,7 @@ class SuccessMemory:
         for start in range(0, n, _CHUNK_ROWS):
             stop = min(n, start + _CHUNK_ROWS)
             chunk = entries[start:stop] if order is None else entries[order[start:stop]]
-            self._rb.extend(chunk.to_tensordict() if hasattr(chunk, "to_tensordict") else chunk)
+            self._rb.extend(chunk)
         self._rows = n
 
     def _replace_buffer(self, size: int, entries: TensorDictBase | None,
@@ -990,9 +990,17 @@ class SuccessMemory:
             path.mkdir(parents=True, exist_ok=True)
             self._lock = files.DirectoryLock(path)
         meta = files.read_meta(path)
-        if meta is not None:
-            self._restore(meta)
-            return
+        for _ in range(3):
+            if meta is None:
+                break
+            try:
+                self._restore(meta)
+                return
+            except files.DamagedMemoryError:
+                again = files.read_meta(path) if self.read_only else None
+                if again is None or again.get("commit") == meta.get("commit"):
+                    raise
+                meta = again  # a writer committed while this reader verified: read the new state
         generations = files.storage_generations(path)
         if generations:
             raise files.damaged(

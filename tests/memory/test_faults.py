@@ -277,3 +277,20 @@ def test_memory_json_deleted_is_not_overwritten_by_a_new_memory(tmp_path):
     with pytest.raises(ValueError, match="memory.json is missing.*refusing to start over"):
         SuccessMemory(3, 2, 1, capacity=16, directory=directory)
     assert not (directory / "memory.json").exists()
+
+
+def test_readers_and_check_during_live_commits_see_a_committed_state(tmp_path):
+    directory = tmp_path / "m"
+    proc = faults.spawn(directory, "fifo", seed=5)
+    try:
+        assert proc.stdout.readline().startswith("ready")
+        seen = []
+        for _ in range(15):  # the child overwrites rows of the wrapped ring meanwhile
+            memory = SuccessMemory.open(directory, read_only=True)
+            seen.append(len(memory))
+            assert torch.isfinite(memory.keys()).all()
+            assert SuccessMemory.check(directory)["ok"]
+    finally:
+        proc.kill()
+        proc.wait()
+    assert seen[-1] > 0
