@@ -338,12 +338,20 @@ def _ablate(cfg) -> int:
     import time
 
     from rts_torchrl.deploy.ablation import STUDIES, ablation_table, plot_study, run_ablation
+    from rts_torchrl.deploy.grid import GRIDS, grid_table, plot_grid, run_grid
 
     studies = cfg.study or list(STUDIES)
     start = time.time()
-    result = run_ablation(cfg.deploy_config(), studies, cfg.seeds, out_dir=cfg.out_dir,
-                          variants=cfg.variant or None, cached_only=cfg.cached_only,
-                          progress=cfg.progress)
+    plain = [s for s in studies if s not in GRIDS]
+    result = {"summary": {}, "seeds": list(cfg.seeds), "episodes": cfg.episodes}
+    if plain:
+        result = run_ablation(cfg.deploy_config(), plain, cfg.seeds, out_dir=cfg.out_dir,
+                              variants=cfg.variant or None, cached_only=cfg.cached_only,
+                              progress=cfg.progress)
+    grids = {g: run_grid(cfg.deploy_config(), g, cfg.seeds, out_dir=cfg.out_dir,
+                         points=cfg.variant or None, cached_only=cfg.cached_only,
+                         progress=cfg.progress)["summary"] for g in studies if g in GRIDS}
+    result["grids"] = grids
     out = Path(cfg.out_dir)
     name = cfg.name or "_".join(studies)
     _write_json(out / f"ablation_{name}.json", result)
@@ -356,6 +364,10 @@ def _ablate(cfg) -> int:
         plot = out / f"plot_{name}_{study}.png"
         plot_study(study, summary, plot)
         lines += [f"### {study}", "", ablation_table(study, summary), "", f"Plot: `{plot}`", ""]
+    for grid, summary in grids.items():
+        plot = out / f"plot_{name}_{grid}.png"
+        plot_grid(summary, plot, title=f"{grid}: paired difference per setting")
+        lines += [f"### {grid}", "", grid_table(summary), "", f"Plot: `{plot}`", ""]
     (out / f"tables_{name}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return 0

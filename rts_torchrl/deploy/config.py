@@ -421,7 +421,9 @@ class AblateConfig(DeployConfig):
     """``rts ablate``: the deployment settings every variant starts from, plus the studies.
 
     Attributes:
-        study: studies to run (default: all of :data:`rts_torchrl.deploy.ablation.STUDIES`).
+        study: studies to run (default: all of :data:`rts_torchrl.deploy.ablation.STUDIES`);
+            a grid of :data:`rts_torchrl.deploy.grid.GRIDS` (``shifts``) runs base vs RtS at
+            every grid point instead (``variant`` then picks points).
         variant: run only these variants of the studies (default: all).
         seeds: deployment seeds (each a different sequence of layouts).
         name: name of the tables (default: the studies joined by ``_``).
@@ -440,20 +442,23 @@ class AblateConfig(DeployConfig):
 
     def __post_init__(self) -> None:
         from rts_torchrl.deploy.ablation import STUDIES
+        from rts_torchrl.deploy.grid import GRIDS
 
         super().__post_init__()
         self.study, self.variant, self.seeds = list(self.study), list(self.variant), list(self.seeds)
         owner = self._owner
-        bad = sorted(set(self.study) - set(STUDIES))
+        valid = sorted({*STUDIES, *GRIDS})
+        bad = sorted(set(self.study) - set(valid))
         if bad:
-            _fail(owner, f"unknown studies {bad}; valid studies: {sorted(STUDIES)}.")
+            _fail(owner, f"unknown studies {bad}; valid studies: {valid}.")
         if not self.seeds:
             _fail(owner, "seeds needs at least one seed, e.g. seeds=[10000,20000].")
         for seed in self.seeds:
             check_seed(owner, "each of seeds", seed)
         if len(set(self.seeds)) != len(self.seeds):
             _fail(owner, f"seeds must be distinct, got {self.seeds}.")
-        names = {n for study in (self.study or STUDIES) for n, _ in STUDIES[study]}
+        table = {**STUDIES, **GRIDS}
+        names = {n for study in (self.study or STUDIES) for n, _ in table[study]}
         unknown = sorted(set(self.variant) - names)
         if unknown:
             _fail(owner, f"unknown variants {unknown} in studies {self.study or sorted(STUDIES)}; "

@@ -93,6 +93,7 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
         for fn in callbacks:
             fn(rec)
 
+    owned = memory is None or arm == "base"  # a memory built here is closed here
     if arm == "base":
         # an empty memory: the policy is exactly the base sampler and never touches one
         memory = SuccessMemory(key_dim_of(frozen), frozen.chunk_size, frozen.action_dim,
@@ -147,6 +148,8 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
         if "guard" in info:
             info["guard"].update(counts=guard.counts(), backed_off=guard.backed_off)
     env.close()
+    if owned:
+        memory.close()  # releases the directory's writer lock now, not at garbage collection
     return run.records, info
 
 
