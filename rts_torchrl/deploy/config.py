@@ -268,7 +268,7 @@ class GuardConfig:
     """
 
     enabled: bool = True
-    explore: float = 0.2
+    explore: float = 0.1
     backoff_share: float = 0.2
     min_episodes: int = 4
     backoff_at: float = 0.9
@@ -317,8 +317,8 @@ class RtSConfig:
     confidence: str = "evidence"
     min_episodes: int = 3
     full_episodes: int = 6
-    spread_low: float = 0.12
-    spread_high: float = 0.22
+    spread_low: float = 0.15
+    spread_high: float = 0.25
 
     def __post_init__(self) -> None:
         owner = "rts"

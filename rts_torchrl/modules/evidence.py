@@ -65,8 +65,8 @@ class EvidenceGuidance(AdaptiveGuidance):
             Defaults to ``3``.
         full_episodes (int, optional): distinct source episodes for the full strength.
             Defaults to ``6``.
-        spread_low, spread_high (float, optional): :math:`d_{low}, d_{high}` (defaults ``0.12``
-            and ``0.22``, set from the spreads measured in docs/retrieval.md: the median spread
+        spread_low, spread_high (float, optional): :math:`d_{low}, d_{high}` (defaults ``0.15``
+            and ``0.25``, set from the spreads measured in docs/retrieval.md: the median spread
             is 0.16-0.18 where steering helped and 0.37 in the nominal setting where it hurt).
         action_transform (callable, optional): maps candidate actions to the space the spread
             is measured in (the policy's ``normalize``). Defaults to the identity.
@@ -116,7 +116,7 @@ class EvidenceGuidance(AdaptiveGuidance):
     _out = ("confidence", "t0", "has_prior", "evidence", "source_episodes")
 
     def __init__(self, memory: SuccessMemory, *, min_episodes: int = 3, full_episodes: int = 6,
-                 spread_low: float = 0.12, spread_high: float = 0.22, action_transform=None,
+                 spread_low: float = 0.15, spread_high: float = 0.25, action_transform=None,
                  **kwargs) -> None:
         if not isinstance(memory, SuccessMemory):
             raise TypeError(f"EvidenceGuidance: memory must be a SuccessMemory, got {type(memory).__name__}.")
