@@ -41,7 +41,8 @@ from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 SETTINGS = {"nominal": "none", "layout 0.3 (default)": {"layout": 0.3}, "layout 0.1": {"layout": 0.1}}
 OBS_KEEP = [("observation", "image", "top"), ("observation", "state"), ("observation", "env_state"),
-            "stage", ("next", "done"), ("next", "success")]
+            "stage", ("next", "done"), ("next", "success"), "action"]
+SPREAD_THRESHOLDS = (0.15, 0.2, 0.25, 0.3)
 
 
 def collect(cfg: DeployConfig, frozen, arm: str):
@@ -148,6 +149,38 @@ def summarise(q):
     }
 
 
+def windows(frozen, rollouts, horizon: int, execute: int) -> torch.Tensor:
+    """Per decision the executed actions from there on, ``a[t:t+H]`` (padded with the last
+    action), in the policy's normalised space: what a memory entry of that decision holds."""
+    out = []
+    for td in rollouts:
+        a = td["action"].reshape(-1, td["action"].shape[-1])
+        pad = torch.cat([a, a[-1:].expand(horizon, a.shape[-1])])
+        out.append(torch.stack([pad[execute * t: execute * t + horizon] for t in range(td.shape[0])]))
+    return frozen.normalize(torch.cat(out))
+
+
+def agreement(keys, f, memory_rows, wins, k=10):
+    """Spread of the top-K neighbours' windows (what EvidenceGuidance measures) against their
+    mean cube distance from the query (the ground truth)."""
+    from rts_torchrl.functional.evidence import candidate_spread
+
+    mem_keys, mem_ep = keys[memory_rows], f["episode"][memory_rows]
+    sims = keys @ mem_keys.T
+    sims[f["episode"].unsqueeze(1) == mem_ep.unsqueeze(0)] = -2.0
+    rows = memory_rows[sims.topk(k, dim=1).indices]
+    spread = candidate_spread(wins[rows], torch.ones(rows.shape, dtype=torch.bool))
+    dist = (f["cube"].unsqueeze(1) - f["cube"][rows]).norm(dim=-1).mean(1)
+    qs = torch.quantile(spread, torch.tensor([0.1, 0.25, 0.5, 0.75, 0.9])).tolist()
+    rows_out = []
+    for thr in SPREAD_THRESHOLDS:
+        m = spread < thr
+        rows_out.append({"below": thr, "share": float(m.float().mean()),
+                         "within_2cm": float((dist[m] < 0.02).float().mean()) if m.any() else float("nan"),
+                         "within_2cm_rest": float((dist[~m] < 0.02).float().mean()) if (~m).any() else float("nan")})
+    return {"quantiles": qs, "rows": rows_out}
+
+
 def success_rows(records, rollouts, f):
     """Memory rows: decisions of successful episodes up to their first stage-4 decision."""
     rows, offset = [], 0
@@ -179,13 +212,16 @@ def main() -> int:
         f = features(frozen, rolls)
         rows = success_rows(recs, rolls, f)
         per = {}
-        for design, keys in key_designs(f, rows).items():
+        designs = key_designs(f, rows)
+        agree = agreement(designs["pooled 2x2 (current)"], f, rows,
+                          windows(frozen, rolls, frozen.chunk_size, cfg.execute))
+        for design, keys in designs.items():
             q = neighbour_quality(keys, f, rows)
             per[design] = summarise(q)
             if design == "pooled 2x2 (current)":
                 per[design]["_sim_vs_dist"] = (q["sim"][:, 0].tolist(), q["dist"][:, 0].tolist())
         tables[name] = {"base_success": sum(r.success for r in recs) / len(recs),
-                        "memory_rows": int(rows.numel()), "designs": per}
+                        "memory_rows": int(rows.numel()), "designs": per, "agreement": agree}
         # the steered arm: distance of what RtS actually retrieved vs the episode's success
         recs_r, rolls_r, memory = collect(cfg, frozen, "rts")
         fr = features(frozen, rolls_r)
@@ -254,6 +290,21 @@ def write_report(tables, steered, args, wall):
     fig.savefig(figs / "retrieval_sim_vs_distance.png")
     plt.close(fig)
     lines += ["![top-1 similarity vs cube distance](figures/retrieval_sim_vs_distance.png)", "",
+              "## Candidate agreement vs neighbour distance", "",
+              "The spread `d` of the top-10 neighbours' action windows (RMS around their mean, "
+              "the policy's normalised action space; `rts_torchrl.functional.candidate_spread`, "
+              "what `EvidenceGuidance` measures at decision time) against whether they come from "
+              "the query's situation (mean cube distance < 2 cm).", ""]
+    rows = []
+    for name, t in tables.items():
+        a = t["agreement"]
+        q = ", ".join(f"{v:.3f}" for v in a["quantiles"])
+        cells = [f"{r['share']:.2f} / {r['within_2cm']:.2f} / {r['within_2cm_rest']:.2f}"
+                 for r in a["rows"]]
+        rows.append([name, q, *cells])
+    lines += [format_table(["setting", "spread quantiles 10/25/50/75/90%",
+                            *[f"d < {t}: share / within 2 cm / rest within 2 cm"
+                              for t in SPREAD_THRESHOLDS]], rows), "",
               "## Success vs neighbour distance (RtS, default configuration)", ""]
     rows = []
     for name, s in steered.items():

@@ -75,7 +75,7 @@ class SteeringGuard(Transform):
     (resumes when it falls below ``resume_at``). Every change is logged in :attr:`history`.
 
     Keyword Args:
-        explore (float, optional): share of unsteered episodes while steering. Defaults to ``0.2``.
+        explore (float, optional): share of unsteered episodes while steering. Defaults to ``0.1``.
         backoff_share (float, optional): share of steered (probe) episodes while backed off.
             Defaults to ``0.2``.
         min_episodes (int, optional): episodes of each kind before any test. Defaults to ``4``.
@@ -109,7 +109,7 @@ class SteeringGuard(Transform):
         done: NestedKey = "done"
         reset: NestedKey = "_reset"
 
-    def __init__(self, *, explore: float = 0.2, backoff_share: float = 0.2, min_episodes: int = 4,
+    def __init__(self, *, explore: float = 0.1, backoff_share: float = 0.2, min_episodes: int = 4,
                  backoff_at: float = 0.9, resume_at: float = 0.5, seed: int = 0,
                  on_change: Callable[[dict], None] | None = None) -> None:
         for name, value in (("explore", explore), ("backoff_share", backoff_share),
