@@ -219,16 +219,11 @@ def remove_stale_results(out: Path, names=("results.json", "cumulative_success.p
     """Removes the results of an earlier run in ``out`` (each unlink is atomic, then the
     directory is fsynced), so that a run killed before it finishes leaves no ``results.json``
     describing another run."""
+    from rts_torchrl._io import fsync_dir
+
     for name in names:
         (Path(out) / name).unlink(missing_ok=True)
-    try:
-        fd = os.open(out, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    fsync_dir(out)
 
 
 def run_deployment(cfg: DeployConfig) -> dict[str, Any]:

@@ -82,7 +82,9 @@ def _reset_envs(transform: Transform, tensordict: TensorDictBase | None, n: int)
 
 
 class _EpisodeTransform(Transform):
-    """Shared key handling: done / reset keys come from the parent env unless renamed."""
+    """Base of the episode transforms (statistics, frames, the steering guard): keys in an
+    ``_AcceptedKeys`` dataclass with ``set_keys``; done / reset keys come from the parent env
+    unless renamed, as TorchRL's ``InitTracker`` does."""
 
     def __init__(self) -> None:
         super().__init__(in_keys=[], out_keys=[])

@@ -18,9 +18,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical
-from torchrl.envs.transforms import Transform
 
-from rts_torchrl.keys import STEER_KEY, rename_keys
+from rts_torchrl.envs.episodes import _EpisodeTransform
+from rts_torchrl.keys import STEER_KEY
 
 __all__ = ["SteeringGuard", "steering_worse_probability"]
 
@@ -62,7 +62,7 @@ def steering_worse_probability(steered: tuple[int, int], unsteered: tuple[int, i
     return float((ps < pu - margin).float().mean())
 
 
-class SteeringGuard(Transform):
+class SteeringGuard(_EpisodeTransform):
     """Decides per episode whether the policy may steer, and backs off when steering hurts.
 
     At every reset the guard draws, per environment, whether the new episode is steered (with
@@ -122,8 +122,8 @@ class SteeringGuard(Transform):
             )
         if int(min_episodes) < 1:
             raise ValueError(f"SteeringGuard: min_episodes must be >= 1, got {min_episodes!r}.")
-        self._tensor_keys = self._AcceptedKeys()
-        super().__init__(in_keys=[], out_keys=[STEER_KEY])
+        super().__init__()
+        self.out_keys = [self._tensor_keys.steer]
         self.explore, self.backoff_share = float(explore), float(backoff_share)
         self.min_episodes = int(min_episodes)
         self.backoff_at, self.resume_at = float(backoff_at), float(resume_at)
@@ -135,28 +135,12 @@ class SteeringGuard(Transform):
         self._episodes = {True: 0, False: 0}
         self._current: dict[int, bool] = {}
         self._finished = 0
-        self._renamed: set[str] = set()
-
-    @property
-    def tensor_keys(self):
-        return self._tensor_keys
 
     def set_keys(self, **kwargs) -> SteeringGuard:
-        """Renames the keys the guard reads or writes."""
-        rename_keys(self, kwargs)
-        self._renamed.update(kwargs)
+        """Renames the keys the guard reads or writes, e.g. ``set_keys(steer=("my", "steer"))``."""
+        super().set_keys(**kwargs)
         self.out_keys = [self._tensor_keys.steer]
         return self
-
-    def set_container(self, container) -> None:
-        super().set_container(container)
-        parent = self.parent
-        if parent is None:
-            return
-        if "done" not in self._renamed and parent.done_keys:
-            self._tensor_keys.done = parent.done_keys[0]
-        if "reset" not in self._renamed and parent.reset_keys:
-            self._tensor_keys.reset = parent.reset_keys[0]
 
     # ------------------------------------------------------------------ state
     @property

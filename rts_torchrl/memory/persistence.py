@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from rts_torchrl._io import atomic_write_bytes, atomic_write_json
+from rts_torchrl._io import atomic_write_bytes, atomic_write_json, fsync_dir
 
 __all__ = ["DamagedMemoryError", "schema", "check_directory", "repair_directory"]
 
@@ -101,17 +101,6 @@ def field_bytes(dtype: np.dtype, shape: tuple[int, ...]) -> int:
 
 def storage_dir(directory: Path, generation: int) -> Path:
     return directory / f"storage_{generation}"
-
-
-def fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # ----------------------------------------------------------------------------- lock

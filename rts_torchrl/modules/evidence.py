@@ -18,15 +18,9 @@ from rts_torchrl.functional.evidence import (
 from rts_torchrl.keys import (
     CAND_ACTIONS_KEY,
     CAND_INDEX_KEY,
-    CAND_MASK_KEY,
-    CONFIDENCE_KEY,
-    DTW_R_KEY,
     EVIDENCE_KEY,
-    HAS_PRIOR_KEY,
-    SIMS_KEY,
     SOURCE_EPISODES_KEY,
     STEER_KEY,
-    T0_KEY,
 )
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules.guidance import AdaptiveGuidance
@@ -91,8 +85,8 @@ class EvidenceGuidance(AdaptiveGuidance):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        """Keys of :class:`EvidenceGuidance` (those of :class:`AdaptiveGuidance` plus):
+    class _AcceptedKeys(AdaptiveGuidance._AcceptedKeys):
+        """Keys of :class:`EvidenceGuidance`: those of :class:`AdaptiveGuidance` plus
 
         Attributes:
             cand_index, cand_actions: memory rows and action windows of the candidates (read).
@@ -100,12 +94,6 @@ class EvidenceGuidance(AdaptiveGuidance):
             evidence, source_episodes: written, ``[B]``.
         """
 
-        sims: NestedKey = SIMS_KEY
-        cand_mask: NestedKey = CAND_MASK_KEY
-        dtw_r: NestedKey = DTW_R_KEY
-        has_prior: NestedKey = HAS_PRIOR_KEY
-        confidence: NestedKey = CONFIDENCE_KEY
-        t0: NestedKey = T0_KEY
         cand_index: NestedKey = CAND_INDEX_KEY
         cand_actions: NestedKey = CAND_ACTIONS_KEY
         steer: NestedKey = STEER_KEY
