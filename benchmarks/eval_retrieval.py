@@ -12,7 +12,7 @@ In simulation the true situation of every decision is known: the cube position
 3. reports per key design and setting: the cube distance of the top-1 / top-K neighbours,
    precision@K within 1 cm / 2 cm (same stage, cube within the radius), the fraction of
    same-stage neighbours, and the top-1 cosine similarity at which neighbours are within 2 cm;
-4. runs RtS deployments (the default configuration) and relates, per steered episode, the mean
+4. runs RtS deployments (the default confidence rule, without the guard) and relates, per steered episode, the mean
    cube distance of the entries actually retrieved to the episode's success.
 
 Writes ``docs/retrieval.md`` (tables + figures under ``docs/figures/``).
