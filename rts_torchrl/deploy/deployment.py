@@ -140,16 +140,18 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
         env = make_env(cfg, frozen, transforms=[writer, guard, video, *transforms],
                        cameras=_union(env_cameras(frozen, memory), extra))
     start = time.perf_counter()
-    run = run_episodes(env, actor, episodes_per_env=episodes_per_env(cfg.episodes, num_envs),
-                       seed=cfg.seed, statistics=stats)
-    info["wall_s"] = time.perf_counter() - start
-    if arm != "base":
-        info["memory"] = memory.stats()
-        if "guard" in info:
-            info["guard"].update(counts=guard.counts(), backed_off=guard.backed_off)
-    env.close()
-    if owned:
-        memory.close()  # releases the directory's writer lock now, not at garbage collection
+    try:
+        run = run_episodes(env, actor, episodes_per_env=episodes_per_env(cfg.episodes, num_envs),
+                           seed=cfg.seed, statistics=stats)
+        info["wall_s"] = time.perf_counter() - start
+        if arm != "base":
+            info["memory"] = memory.stats()
+            if "guard" in info:
+                info["guard"].update(counts=guard.counts(), backed_off=guard.backed_off)
+    finally:  # also on Ctrl-C or an error: the env closed, the memory's lock released now
+        env.close()
+        if owned:
+            memory.close()
     return run.records, info
 
 

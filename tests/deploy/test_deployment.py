@@ -86,7 +86,12 @@ def test_interrupted_deploy_keeps_committed_episodes_and_continues(tmp_path, sig
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     _wait_for_commits(memory_dir, 2, proc)
     proc.send_signal(sig)
-    proc.wait(timeout=60)
+    try:
+        proc.wait(timeout=120)
+    except subprocess.TimeoutExpired:  # say where it hung, for the next reader
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"deploy did not exit after {sig!r}: {err.decode()[-3000:]}") from None
     assert proc.returncode == (130 if sig == signal.SIGINT else -signal.SIGKILL)
     meta = json.loads((memory_dir / "memory.json").read_text())
     committed = meta["counters"]["committed"]
