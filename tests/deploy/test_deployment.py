@@ -82,8 +82,11 @@ def _deploy_cmd(memory_dir, out_dir, episodes):
 def test_interrupted_deploy_keeps_committed_episodes_and_continues(tmp_path, sig):
     memory_dir = tmp_path / "memory"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # a foreground Ctrl-C: a shell that started this run in the background (no job control)
+    # passes SIGINT on as ignored, and Python then never raises KeyboardInterrupt
     proc = subprocess.Popen(_deploy_cmd(memory_dir, tmp_path / "a", 500), cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _wait_for_commits(memory_dir, 2, proc)
     proc.send_signal(sig)
     try:
