@@ -1,0 +1,42 @@
+"""EvidenceGuidance: strength from distinct source episodes x agreement; the guard's switch."""
+
+import torch
+from tensordict import TensorDict
+
+from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules.evidence import EvidenceGuidance
+
+
+def _td(actions, steer=None):
+    td = TensorDict({("rts", "sims"): torch.ones(1, 4),
+                     ("rts", "cand_index"): torch.tensor([[0, 1, 2, 3]]),
+                     ("rts", "cand_mask"): torch.ones(1, 4, dtype=torch.bool),
+                     ("rts", "cand_actions"): actions,
+                     ("rts", "dtw_r"): torch.zeros(1, 4),
+                     ("rts", "has_prior"): torch.tensor([True])}, [1])
+    if steer is not None:
+        td["rts", "steer"] = torch.tensor([steer])
+    return td
+
+
+def test_strength_is_episodes_times_agreement_and_the_switch_turns_it_off():
+    memory = SuccessMemory(key_dim=2, horizon=1, action_dim=1)
+    memory.extend(torch.eye(2).repeat(2, 1), torch.zeros(4, 1, 1), episode=torch.arange(4))
+    g = EvidenceGuidance(memory, s_ref=0.9, min_episodes=2, full_episodes=5, fixed_t0=0.3,
+                         spread_low=0.1, spread_high=0.3)
+    # 4 distinct episodes: lambda_n = (4 - 2 + 1) / (5 - 2 + 1) = 0.75; identical windows:
+    # spread 0, lambda_d = 1 -> t0 = 1 - 0.75 * 0.7
+    td = g(_td(torch.zeros(1, 4, 1, 1)))
+    assert torch.allclose(td["rts", "evidence"], torch.tensor([0.75]))
+    assert torch.allclose(td["rts", "t0"], torch.tensor([1 - 0.75 * 0.7]))
+    # windows +-0.2 around their mean: spread 0.2, lambda_d = (0.3 - 0.2) / 0.2 = 0.5
+    spread = torch.tensor([0.2, -0.2, 0.2, -0.2]).view(1, 4, 1, 1)
+    td = g(_td(spread))
+    assert torch.allclose(td["rts", "evidence"], torch.tensor([0.375]))
+    # too much disagreement: no prior at all, the base sampler
+    td = g(_td(spread * 2))
+    assert not td["rts", "has_prior"].item() and td["rts", "t0"].item() == 1.0
+    # the guard's switch: an unsteered episode gets no prior whatever the evidence
+    td = g(_td(torch.zeros(1, 4, 1, 1), steer=False))
+    assert not td["rts", "has_prior"].item() and td["rts", "t0"].item() == 1.0
+    assert td["rts", "source_episodes"].item() == 4
