@@ -27,14 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
 
-from rts_torchrl.deploy.deployment import (  # noqa: E402
-    DeployConfig,
-    _resolve_checkpoint,
-    make_env,
-    make_memory,
-    make_policy,
-    run_arm,
-)
+from rts_torchrl.deploy.build import make_env, make_memory, make_policy  # noqa: E402
+from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
+from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
 from rts_torchrl.modules import (
     AdaptiveGuidance,  # noqa: E402
     OnlineSimilarityCalibration,  # noqa: E402
@@ -54,17 +49,18 @@ def main() -> int:
 
     cfg = DeployConfig.from_dict({"episodes": args.episodes, "seed": args.seed, "progress": False,
                                   "env": {"shift": {"layout": args.layout}}, "logger": ""})
-    frozen = ReferenceVLA.load(str(_resolve_checkpoint(cfg.checkpoint)))
+    frozen = ReferenceVLA.load(str(resolve_checkpoint(cfg.checkpoint)))
     memory = make_memory(cfg, frozen, 1)
     _, info = run_arm(cfg, frozen, "rts", memory=memory)
     memory_stats = info["memory"]
-    rts = make_policy(cfg, frozen, memory, "rts", args.seed)
+    rts = make_policy(cfg, frozen, memory, "rts")
     OnlineSimilarityCalibration(rts)  # gate from this memory, as at the end of a deployment
-    base = make_policy(cfg, frozen, memory, "base", args.seed)
-    forced = make_policy(cfg, frozen, memory, "rts", args.seed)
+    base = make_policy(cfg, frozen, memory, "base")
+    forced = make_policy(cfg, frozen, memory, "rts")
     forced.retriever.gamma_sim = rts.retriever.gamma_sim
     p = dict(rts.guidance.params)
     forced.guidance = AdaptiveGuidance(s_ref=p["s_ref"], s_scale=p["s_scale"], fixed_t0=1.0)
+    forced.set_keys()  # the replaced stage takes the policy's keys
 
     # observations of fresh episodes (new seeds), decided by RtS as in the deployment
     env = make_env(cfg, frozen)
