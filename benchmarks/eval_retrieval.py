@@ -23,6 +23,7 @@ Writes ``docs/retrieval.md`` (tables + figures under ``docs/figures/``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -33,10 +34,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import REPO_ROOT, command_line, format_table, machine_info  # noqa: E402
 
-from rts_torchrl.deploy.build import make_env, make_memory, make_policy  # noqa: E402
-from rts_torchrl.deploy.config import DeployConfig  # noqa: E402
-from rts_torchrl.envs import SuccessMemoryWriter, run_episodes  # noqa: E402
-from rts_torchrl.modules import ChunkExecutionActor, OnlineSimilarityCalibration  # noqa: E402
+from rts_torchrl.deploy.build import make_memory  # noqa: E402
+from rts_torchrl.deploy.config import DeployConfig, GuardConfig  # noqa: E402
+from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
+from rts_torchrl.modules import ChunkExecutionActor  # noqa: E402
 from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 SETTINGS = {"nominal": "none", "layout 0.3 (default)": {"layout": 0.3}, "layout 0.1": {"layout": 0.1}}
@@ -46,31 +47,18 @@ SPREAD_THRESHOLDS = (0.15, 0.2, 0.25, 0.3)
 
 
 def collect(cfg: DeployConfig, frozen, arm: str):
-    """Runs one arm; returns (records, per-episode rollouts[T] with observations, memory)."""
-    from rts_torchrl.memory import SuccessMemory
-    from rts_torchrl.modules import RetrievalKeyEncoder
-
-    if arm == "base":
-        memory = SuccessMemory(RetrievalKeyEncoder.key_dim(frozen.token_shape), frozen.chunk_size,
-                               frozen.action_dim)
-        keep = ChunkExecutionActor.KEEP
-    else:
+    """Runs one arm (``rts deploy``'s own, without the guard: every RtS episode may steer);
+    returns (records, per-episode rollouts[T] with observations, the RtS memory or None)."""
+    cfg = dataclasses.replace(cfg, guard=GuardConfig(enabled=False))
+    memory, keep, extra = None, None, []
+    if arm != "base":
         memory = make_memory(cfg, frozen, 1)
         keep = (*ChunkExecutionActor.KEEP, "cand_index", "cand_mask", "sims")
-    policy = make_policy(cfg, frozen, memory, arm)
-    actor = ChunkExecutionActor(policy, cfg.execute, keep=keep)
-    transforms = []
-    if arm != "base":
-        gate = OnlineSimilarityCalibration(policy, every=cfg.rts.recalibrate_every,
-                                           gate_quantile=cfg.rts.gate_quantile)
-        transforms.append(SuccessMemoryWriter(memory, task=cfg.env.task, on_commit=gate))
-    env = make_env(cfg, frozen, transforms=transforms)
-    extra = [] if arm == "base" else [("rts", "cand_index"), ("rts", "cand_mask"), ("rts", "has_prior")]
+        extra = [("rts", "cand_index"), ("rts", "cand_mask"), ("rts", "has_prior")]
     with torch.no_grad():
-        run = run_episodes(env, actor, episodes_per_env=cfg.episodes, seed=cfg.seed,
-                           num_stages=4, keep=OBS_KEEP + extra)
-    env.close()
-    return run.records, run.rollouts, memory
+        records, info = run_arm(cfg, frozen, arm, memory=memory, keep=keep,
+                                rollout_keys=OBS_KEEP + extra)
+    return records, info["rollouts"], memory
 
 
 # ----------------------------------------------------------------------------- key designs
@@ -305,7 +293,7 @@ def write_report(tables, steered, args, wall):
     lines += [format_table(["setting", "spread quantiles 10/25/50/75/90%",
                             *[f"d < {t}: share / within 2 cm / rest within 2 cm"
                               for t in SPREAD_THRESHOLDS]], rows), "",
-              "## Success vs neighbour distance (RtS, default configuration)", ""]
+              "## Success vs neighbour distance: RtS with the evidence rule (the default confidence since issue 10; this script runs it without the guard)", ""]
     rows = []
     for name, s in steered.items():
         eps = s["episodes"]

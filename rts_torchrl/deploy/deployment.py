@@ -58,7 +58,8 @@ def _scalar_logger(logger, arm: str):
 
 
 def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_writer=None,
-            memory=None, rename=None, transforms=(), cameras=None) -> tuple[list[EpisodeRecord], dict]:
+            memory=None, rename=None, transforms=(), cameras=None, keep=None,
+            rollout_keys=None) -> tuple[list[EpisodeRecord], dict]:
     """Runs one arm for ``cfg.episodes`` episodes; returns the records and arm info.
 
     The base arm never touches a memory (its policy holds an empty one, so it is exactly the
@@ -67,7 +68,10 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     (``{key name: new key}``) renames the actor's keys (``ChunkExecutionActor.set_keys``); the
     writer and the episode statistics read the renamed keys. ``transforms`` go on the env
     after the arm's own (e.g. :class:`~rts_torchrl.envs.EpisodeFrames`); ``cameras`` are
-    rendered besides those the policy and the memory need.
+    rendered besides those the policy and the memory need. ``keep`` names the actor's
+    ``tensor_keys`` fields kept in the collected steps (default
+    :attr:`ChunkExecutionActor.KEEP`); with ``rollout_keys``, ``info["rollouts"]`` holds
+    those entries of every recorded episode's steps (see :func:`run_episodes`).
     """
     from rts_torchrl.envs import SuccessMemoryWriter, get_task, run_episodes
     from rts_torchrl.memory import SuccessMemory
@@ -100,7 +104,7 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
                                num_envs=num_envs)
     elif memory is None:
         memory = make_memory(cfg, frozen, num_envs)
-    actor = ChunkExecutionActor(make_policy(cfg, frozen, memory, arm), cfg.execute)
+    actor = ChunkExecutionActor(make_policy(cfg, frozen, memory, arm), cfg.execute, keep=keep)
     if rename:
         actor.set_keys(**rename)
     keys = actor.tensor_keys  # the transforms read what the actor writes, renames included
@@ -142,8 +146,10 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     start = time.perf_counter()
     try:
         run = run_episodes(env, actor, episodes_per_env=episodes_per_env(cfg.episodes, num_envs),
-                           seed=cfg.seed, statistics=stats)
+                           seed=cfg.seed, statistics=stats, keep=rollout_keys)
         info["wall_s"] = time.perf_counter() - start
+        if rollout_keys is not None:
+            info["rollouts"] = run.rollouts
         if arm != "base":
             info["memory"] = memory.stats()
             if "guard" in info:
