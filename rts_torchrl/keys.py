@@ -65,6 +65,8 @@ __all__ = [
     "STEER_KEY",
     "EVIDENCE_KEY",
     "SOURCE_EPISODES_KEY",
+    "MEAN_ACTION_KEY",
+    "AGREEMENT_KEY",
     "rename_keys",
 ]
 
@@ -92,6 +94,11 @@ STEER_KEY = (RTS_KEY, "steer")
 EVIDENCE_KEY = (RTS_KEY, "evidence")
 #: distinct successful source episodes among the kept candidates (``EvidenceGuidance``)
 SOURCE_EPISODES_KEY = (RTS_KEY, "source_episodes")
+#: the frozen policy's own mean-action estimate ``[*B, H, A]`` for the decision (environment
+#: action space), from its first velocity evaluation (``PolicyAgreementGate``)
+MEAN_ACTION_KEY = (RTS_KEY, "mean_action")
+#: RMS distance between the prior and the policy's mean action ``[*B]`` (normalised space)
+AGREEMENT_KEY = (RTS_KEY, "agreement")
 
 
 def rename_keys(owner, renames) -> None:

@@ -127,8 +127,8 @@ def make_layout(env: EnvConfig):
 def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     """The arm's policy: the frozen base sampler, or RtS with ``cfg``'s settings."""
     from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
-    from rts_torchrl.modules.evidence import EvidenceGuidance
-    from rts_torchrl.modules.samplers import make_sampler
+    from rts_torchrl.modules.evidence import EvidenceGuidance, PolicyAgreementGate
+    from rts_torchrl.modules.samplers import FlowEulerSampler, make_sampler
 
     gen = torch.Generator().manual_seed(int(cfg.seed))
     if arm == "base":
@@ -147,8 +147,13 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
                                     **schedule)
     else:
         guidance = AdaptiveGuidance(**schedule)
+    gate = None
+    if r.policy_agreement and isinstance(sampler, FlowEulerSampler):
+        # the gate reads the flow sampler's first velocity; other samplers run without it
+        gate = PolicyAgreementGate(low=r.agreement_low, high=r.agreement_high,
+                                   num_steps=frozen.num_steps, action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
-        generator=gen,
+        agreement_gate=gate, generator=gen,
     )

@@ -299,6 +299,11 @@ class RtSConfig:
             ``min_episodes``, full from ``full_episodes`` — times the candidates' agreement,
             full below a spread of ``spread_low``, none above ``spread_high``) or ``"paper"``
             (the paper's rule alone, for its ablations).
+        policy_agreement: keep only priors close to the frozen policy's own mean action
+            (:class:`~rts_torchrl.modules.PolicyAgreementGate`, flow samplers): full strength
+            up to an RMS distance of ``agreement_low``, none from ``agreement_high``
+            (normalised action space), and only where steering saves an Euler step.
+            ``false`` for the paper's pipeline.
     """
 
     k: int = 10
@@ -319,6 +324,9 @@ class RtSConfig:
     full_episodes: int = 6
     spread_low: float = 0.15
     spread_high: float = 0.25
+    policy_agreement: bool = True
+    agreement_low: float = 0.15
+    agreement_high: float = 0.30
 
     def __post_init__(self) -> None:
         owner = "rts"
@@ -331,6 +339,9 @@ class RtSConfig:
         if not 0 <= self.spread_low < self.spread_high:
             _fail(owner, f"need 0 <= spread_low < spread_high, got {self.spread_low} and "
                          f"{self.spread_high}.")
+        if not 0 <= self.agreement_low < self.agreement_high:
+            _fail(owner, f"need 0 <= agreement_low < agreement_high, got {self.agreement_low} "
+                         f"and {self.agreement_high}.")
 
         _check_range(owner, "k", self.k, 1)
         _check_positive(owner, "tau", self.tau)

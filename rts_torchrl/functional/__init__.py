@@ -5,6 +5,7 @@ Every function keeps the dtype and device of its inputs and honours masks.
 
 from rts_torchrl.functional.aggregation import gripper_vote, softmax_weights
 from rts_torchrl.functional.dtw import dtw, dtw_keep_mask, inconsistency_scores, pairwise_dtw
+from rts_torchrl.functional.evidence import flow_mean_action, prior_disagreement
 from rts_torchrl.functional.guidance import guidance_t0, prior_init, retrieval_confidence
 from rts_torchrl.functional.progress import accumulate_progress, progress_peak, vlac_pair_labels
 from rts_torchrl.functional.retrieval import cosine_topk
@@ -27,4 +28,6 @@ __all__ = [
     "retrieval_confidence",
     "guidance_t0",
     "prior_init",
+    "flow_mean_action",
+    "prior_disagreement",
 ]

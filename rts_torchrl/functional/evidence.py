@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["distinct_count", "evidence_strength", "candidate_spread", "agreement_strength",
-           "evidence_t0"]
+           "evidence_t0", "flow_mean_action", "prior_disagreement"]
 
 
 def distinct_count(ids: Tensor, mask: Tensor) -> Tensor:
@@ -122,3 +122,55 @@ def evidence_t0(t0: Tensor, strength: Tensor) -> Tensor:
         tensor([1.0000, 0.6500, 0.5000])
     """
     return 1.0 - strength * (1.0 - t0)
+
+
+def flow_mean_action(noise: Tensor, velocity: Tensor) -> Tensor:
+    r"""The flow policy's estimate of its own mean action from its first Euler step:
+    :math:`\hat a = x_1 - v_\theta(x_1, 1, z)`, :math:`x_1 = \epsilon`.
+
+    With :math:`x_t = (1 - t)\, a + t\, \epsilon` and :math:`v = \epsilon - a`, the velocity
+    at :math:`t = 1` regresses :math:`\epsilon - \mathbb{E}[a \mid z]`: the state carries no
+    information about the action there, so :math:`\hat a` is the policy's mean action for
+    the observation whatever the noise. It costs nothing: the base sampler evaluates this
+    velocity as its first step anyway.
+
+    Args:
+        noise (Tensor): ``[*B, H, A]`` the sampler's initial noise.
+        velocity (Tensor): ``[*B, H, A]`` :math:`v_\theta(\epsilon, 1, z)`.
+
+    Examples:
+        >>> flow_mean_action(torch.ones(1, 2, 1), torch.full((1, 2, 1), 0.25))
+        tensor([[[0.7500],
+                 [0.7500]]])
+    """
+    if noise.shape != velocity.shape:
+        raise ValueError(
+            f"flow_mean_action: noise {tuple(noise.shape)} and velocity {tuple(velocity.shape)} differ."
+        )
+    return noise - velocity
+
+
+def prior_disagreement(prior: Tensor, mean_action: Tensor) -> Tensor:
+    r"""RMS distance between a prior and the frozen policy's mean action, per decision:
+
+    .. math::
+        \delta = \sqrt{\frac{1}{HA} \lVert a_{elite} - \hat a \rVert^2}
+
+    in the normalised action space. A prior from the same situation lies about as far from
+    the mean action as the policy's own samples do (median 0.13-0.17 for the shipped policy,
+    docs/retrieval.md); one from another situation lies farther.
+
+    Args:
+        prior (Tensor): ``[*B, H, A]``.
+        mean_action (Tensor): ``[*B, H, A]``.
+
+    Examples:
+        >>> prior_disagreement(torch.zeros(2, 2, 1), torch.tensor([[[0.0], [0.0]], [[1.0], [-1.0]]]))
+        tensor([0., 1.])
+    """
+    if prior.shape != mean_action.shape:
+        raise ValueError(
+            f"prior_disagreement: prior {tuple(prior.shape)} and mean_action "
+            f"{tuple(mean_action.shape)} differ."
+        )
+    return (prior - mean_action).pow(2).mean((-2, -1)).sqrt()

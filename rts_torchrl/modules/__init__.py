@@ -3,6 +3,7 @@
 from rts_torchrl.modules.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
+from rts_torchrl.modules.evidence import EvidenceGuidance, PolicyAgreementGate
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 from rts_torchrl.modules.key_encoder import RetrievalKeyEncoder
 from rts_torchrl.modules.policy import RetrieveThenSteerPolicy
@@ -28,6 +29,8 @@ __all__ = [
     "ActionLayout",
     "EliteAggregator",
     "AdaptiveGuidance",
+    "EvidenceGuidance",
+    "PolicyAgreementGate",
     "RetrieveThenSteerPolicy",
     "ChunkExecutionActor",
     "OnlineSimilarityCalibration",

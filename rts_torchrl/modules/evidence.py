@@ -8,24 +8,32 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from rts_torchrl.functional._checks import check_number
 from rts_torchrl.functional.evidence import (
     agreement_strength,
     candidate_spread,
     distinct_count,
     evidence_strength,
     evidence_t0,
+    prior_disagreement,
 )
 from rts_torchrl.keys import (
+    AGREEMENT_KEY,
     CAND_ACTIONS_KEY,
     CAND_INDEX_KEY,
     EVIDENCE_KEY,
+    HAS_PRIOR_KEY,
+    MEAN_ACTION_KEY,
+    PRIOR_KEY,
     SOURCE_EPISODES_KEY,
     STEER_KEY,
+    T0_KEY,
 )
 from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules._keys import KeyedModule
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 
-__all__ = ["EvidenceGuidance"]
+__all__ = ["EvidenceGuidance", "PolicyAgreementGate"]
 
 
 class EvidenceGuidance(AdaptiveGuidance):
@@ -152,4 +160,103 @@ class EvidenceGuidance(AdaptiveGuidance):
         tensordict.set(keys.t0, t0)
         tensordict.set(keys.evidence, torch.where(has, strength, torch.zeros_like(strength)))
         tensordict.set(keys.source_episodes, n)
+        return tensordict
+
+
+class PolicyAgreementGate(KeyedModule):
+    r"""Steers only towards priors the frozen policy itself finds typical.
+
+    The retrieval key cannot tell situations a few centimetres apart (docs/retrieval.md), so a
+    prior may come from another situation; steering towards it then makes the robot worse.
+    The frozen policy knows its situation: its mean action :math:`\hat a` for the observation
+    (:func:`~rts_torchrl.functional.flow_mean_action`, read at ``mean_action``) comes free
+    with the base sampler's first velocity evaluation. A prior from the same situation lies
+    about as far from :math:`\hat a` as the policy's own samples do; one from elsewhere
+    lies farther. With :math:`\delta` the RMS distance between them
+    (:func:`~rts_torchrl.functional.prior_disagreement`, normalised action space):
+
+    .. math::
+        \lambda_a = \mathrm{clip}\Big(\frac{\delta_{high} - \delta}{\delta_{high} - \delta_{low}}, 0, 1\Big),
+        \qquad t_0' = 1 - \lambda_a (1 - t_0)
+
+    and a decision keeps its prior only where :math:`\lambda_a > 0` and, with ``num_steps``,
+    where steering still saves an Euler step (:math:`\lceil t_0' N \rceil < N`), so a
+    steered decision never costs more than the base sampler. ``evidence`` (when present) is
+    scaled by :math:`\lambda_a`.
+
+    Keyword Args:
+        low, high (float, optional): :math:`\delta_{low}, \delta_{high}`. Default to ``0.15``
+            (the median distance of the shipped policy's own samples from its mean action)
+            and ``0.30`` (twice that).
+        num_steps (int, optional): the sampler's Euler steps :math:`N`; ``None`` skips the
+            step-saving rule.
+        action_transform (callable, optional): maps ``prior`` and ``mean_action`` (environment
+            action space) to the space :math:`\delta` is measured in (the policy's
+            ``normalize``). Defaults to the identity.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
+        >>> td = TensorDict({("rts", "prior"): torch.zeros(3, 2, 1),
+        ...                  ("rts", "mean_action"): torch.tensor([0.05, 0.2, 0.5]).reshape(3, 1, 1).expand(3, 2, 1),
+        ...                  ("rts", "has_prior"): torch.tensor([True, True, True]),
+        ...                  ("rts", "t0"): torch.full((3,), 0.4)}, [3])
+        >>> td = gate(td)
+        >>> td["rts", "agreement"], td["rts", "has_prior"], td["rts", "t0"]
+        (tensor([0.0500, 0.2000, 0.5000]), tensor([ True,  True, False]), tensor([0.4000, 0.7000, 1.0000]))
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        r"""Keys of :class:`PolicyAgreementGate`.
+
+        Attributes:
+            prior, mean_action: read, ``[B, H, A]`` (environment action space).
+            has_prior, t0: read and rewritten, ``[B]``.
+            evidence: optional, scaled by the agreement where present.
+            agreement: written, :math:`\delta` ``[B]``.
+        """
+
+        prior: NestedKey = PRIOR_KEY
+        mean_action: NestedKey = MEAN_ACTION_KEY
+        has_prior: NestedKey = HAS_PRIOR_KEY
+        t0: NestedKey = T0_KEY
+        evidence: NestedKey = EVIDENCE_KEY
+        agreement: NestedKey = AGREEMENT_KEY
+
+    _in = ("prior", "mean_action", "has_prior", "t0")
+    _out = ("has_prior", "t0", "agreement")
+
+    def __init__(self, *, low: float = 0.15, high: float = 0.30, num_steps: int | None = None,
+                 action_transform=None) -> None:
+        owner = "PolicyAgreementGate"
+        check_number(low, owner, "low", low=0.0)
+        check_number(high, owner, "high", low=0.0)
+        if not low < high:
+            raise ValueError(f"{owner}: need low < high, got {low} and {high}.")
+        if num_steps is not None and int(num_steps) < 1:
+            raise ValueError(f"{owner}: num_steps must be >= 1, got {num_steps}.")
+        super().__init__()
+        self.low, self.high = float(low), float(high)
+        self.num_steps = None if num_steps is None else int(num_steps)
+        self.action_transform = action_transform
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        prior, mean = tensordict.get(keys.prior), tensordict.get(keys.mean_action)
+        if self.action_transform is not None:
+            prior, mean = self.action_transform(prior), self.action_transform(mean)
+        delta = prior_disagreement(prior, mean)
+        strength = agreement_strength(delta, low=self.low, high=self.high)
+        t0 = evidence_t0(tensordict.get(keys.t0), strength)
+        has = tensordict.get(keys.has_prior) & (strength > 0)
+        if self.num_steps is not None:
+            has = has & (torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps)
+        tensordict.set(keys.has_prior, has)
+        tensordict.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
+        tensordict.set(keys.agreement, delta)
+        evidence = tensordict.get(keys.evidence, None)
+        if evidence is not None:
+            tensordict.set(keys.evidence, torch.where(has, evidence * strength, torch.zeros_like(evidence)))
         return tensordict

@@ -10,18 +10,24 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from rts_torchrl.functional._checks import check_finite
+from rts_torchrl.functional.evidence import flow_mean_action
 from rts_torchrl.keys import (
     ACTION_CHUNK_KEY,
+    AGREEMENT_KEY,
     CAND_ACTIONS_KEY,
     CAND_INDEX_KEY,
     CAND_MASK_KEY,
     CONFIDENCE_KEY,
     DTW_R_KEY,
+    EVIDENCE_KEY,
     HAS_PRIOR_KEY,
     KEY_KEY,
+    MEAN_ACTION_KEY,
     NOISE_KEY,
     PRIOR_KEY,
     SIMS_KEY,
+    SOURCE_EPISODES_KEY,
+    STEER_KEY,
     T0_KEY,
     TOKENS_KEY,
     WEIGHTS_KEY,
@@ -31,10 +37,11 @@ from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules._keys import KeyedModule
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
+from rts_torchrl.modules.evidence import EvidenceGuidance, PolicyAgreementGate
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 from rts_torchrl.modules.key_encoder import RetrievalKeyEncoder
 from rts_torchrl.modules.retriever import SuccessRetriever
-from rts_torchrl.modules.samplers import Sampler, make_sampler
+from rts_torchrl.modules.samplers import FlowEulerSampler, Sampler, make_sampler
 from rts_torchrl.policies.base import GenerativePolicy, freeze
 
 __all__ = ["RetrieveThenSteerPolicy"]
@@ -85,6 +92,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
             (``gamma_sim=-1``) every retrieval then saturates the confidence (t0 = t_min), so
             set ``gamma_sim`` / ``s_ref`` / ``s_scale`` from
             :func:`~rts_torchrl.memory.calibrate_similarity` for real use.
+        agreement_gate (PolicyAgreementGate, optional): keeps only priors close to the frozen
+            policy's own mean action (flow samplers only). The mean action comes from the
+            velocity at ``t = 1`` on the decision's noise, which the sampler then reuses as
+            the base path's first step, so the gate costs no extra evaluation. Defaults to
+            ``None`` (the paper's pipeline).
         task (str or int, optional): retrieve only this task's entries.
         generator (torch.Generator, optional): source of the initial noise when the input
             carries none at ``("rts", "noise")``.
@@ -133,6 +145,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 ``("rts", "dtw_r")``.
             weights, prior, has_prior: aggregation. Default to ``("rts", <name>)``.
             confidence, t0: guidance. Default to ``("rts", <name>)``.
+            mean_action, agreement: the frozen policy's mean action and the prior's distance
+                from it (written with an ``agreement_gate`` only). Default to
+                ``("rts", <name>)``.
+            evidence, source_episodes: written by an
+                :class:`~rts_torchrl.modules.EvidenceGuidance` only; ``steer`` its optional
+                per-decision switch (read). Default to ``("rts", <name>)``.
             observation, image, state, instruction: the frozen policy's observation keys,
                 where its adapter declares them in its own ``tensor_keys`` (``set_keys``
                 forwards the rename to it); ``None`` where it does not (the keys it reads are
@@ -154,6 +172,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
         has_prior: NestedKey = HAS_PRIOR_KEY
         confidence: NestedKey = CONFIDENCE_KEY
         t0: NestedKey = T0_KEY
+        mean_action: NestedKey = MEAN_ACTION_KEY
+        agreement: NestedKey = AGREEMENT_KEY
+        evidence: NestedKey = EVIDENCE_KEY
+        source_episodes: NestedKey = SOURCE_EPISODES_KEY
+        steer: NestedKey = STEER_KEY
         observation: NestedKey | None = None
         image: NestedKey | None = None
         state: NestedKey | None = None
@@ -176,6 +199,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         use_dtw: bool = True,
         kappa: float = 2.0,
         guidance: AdaptiveGuidance | None = None,
+        agreement_gate: PolicyAgreementGate | None = None,
         task: str | int | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
@@ -207,6 +231,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
         )
         self.aggregator = EliteAggregator(layout or ActionLayout(policy.action_dim), tau=tau)
         self.guidance = guidance if guidance is not None else AdaptiveGuidance(s_ref=gamma_sim)
+        if agreement_gate is not None and not isinstance(sampler, FlowEulerSampler):
+            raise ValueError(
+                "RetrieveThenSteerPolicy: agreement_gate reads the flow policy's first velocity "
+                f"evaluation; the {type(sampler).__name__} sampler has none. Use a flow "
+                "sampler (prior_guided_flow) or drop the gate."
+            )
+        self.agreement_gate = agreement_gate
         self.generator = generator
         self._pull_observation_keys()
         self._forward_stage_keys()
@@ -216,7 +247,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
     def stages(self) -> list[KeyedModule]:
         """The keyed stages in call order (the DTW filter only with ``use_dtw``)."""
         return [s for s in (self.key_encoder, self.retriever, self.consistency_filter,
-                            self.aggregator, self.guidance) if s is not None]
+                            self.aggregator, self.guidance,
+                            getattr(self, "agreement_gate", None)) if s is not None]
 
     def _policy_key_fields(self) -> set[str]:
         """Observation fields the frozen policy's adapter declares in its ``tensor_keys``."""
@@ -244,7 +276,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
                  "cand_mask"]
         if getattr(self, "consistency_filter", None) is not None:
             names.append("dtw_r")
-        return (*names, "weights", "prior", "has_prior", "confidence", "t0")
+        names = (*names, "weights", "prior", "has_prior", "confidence", "t0")
+        if isinstance(getattr(self, "guidance", None), EvidenceGuidance):
+            names = (*names, "evidence", "source_episodes")
+        if getattr(self, "agreement_gate", None) is not None:
+            names = (*names, "mean_action", "agreement")
+        return names
 
     def _refresh_keys(self) -> None:
         # what this module reads: the frozen policy's observation keys (``noise`` is optional)
@@ -306,6 +343,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
         td.set(keys.has_prior, torch.zeros(batch, dtype=torch.bool, device=device))
         td.set(keys.confidence, key.new_zeros(batch))
         td.set(keys.t0, key.new_ones(batch))
+        if isinstance(self.guidance, EvidenceGuidance):
+            td.set(keys.evidence, key.new_zeros(batch))
+            td.set(keys.source_episodes, torch.zeros(batch, dtype=torch.long, device=device))
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""
@@ -375,13 +415,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 self.consistency_filter(td)
             self.aggregator(td)
             self.guidance(td)
-            prior = policy.normalize(td.get(keys.prior))
         else:
             # no retrieval: the same entries, with the values of an empty memory
             self._fill_without_retrieval(td, shape)
-            prior = key.new_zeros(shape)
-        has_prior = td.get(keys.has_prior)
-        t0 = td.get(keys.t0)
         noise = td.get(keys.noise, None)
         if noise is None:
             noise = torch.randn(shape, generator=self.generator, dtype=key.dtype)
@@ -390,7 +426,17 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{type(self).__name__}: noise at {keys.noise} must have shape "
                 f"{shape}, got {tuple(noise.shape)}."
             )
-        x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior)
+        extra = {}
+        if self.agreement_gate is not None:
+            # the base path's first velocity: the policy's mean action, reused by the sampler
+            first = policy.velocity(noise, noise.new_ones(batch), cond)
+            td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
+            self.agreement_gate(td)
+            extra["first_velocity"] = first
+        has_prior = td.get(keys.has_prior)
+        t0 = td.get(keys.t0)
+        prior = policy.normalize(td.get(keys.prior))
+        x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior, **extra)
         chunk = policy.unnormalize(x)
         try:
             check_finite(chunk, type(self).__name__, "the sampled chunk")

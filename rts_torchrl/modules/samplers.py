@@ -94,20 +94,37 @@ class FlowEulerSampler(Sampler):
     kind = "flow"
 
     @staticmethod
-    def integrate(policy: GenerativePolicy, cond: TensorDictBase, x: Tensor, t0: Tensor) -> Tensor:
+    def integrate(policy: GenerativePolicy, cond: TensorDictBase, x: Tensor, t0: Tensor, *,
+                  first_velocity: Tensor | None = None) -> Tensor:
         """Euler from per-element ``t0`` to 0 with the base step ``1/N`` (last step shortened).
 
         ``ceil(t0 N)`` steps; for ``t0 = 1`` this is exactly the base sampler.
+
+        Keyword Args:
+            first_velocity (Tensor, optional): ``[B, H, A]`` :math:`v_\theta(x, 1, z)`, already
+                evaluated on this batch (e.g. by :class:`~rts_torchrl.modules.PolicyAgreementGate`'s
+                caller): elements that start at ``t0 = 1`` take their first step from it
+                instead of evaluating the velocity again, with the same arithmetic.
         """
         n = policy.num_steps
         t0 = t0.to(x.dtype)
         start = t0 * n
         steps = torch.ceil(start - 1e-6).clamp(1, n).to(torch.long)
         base_dt = 1.0 / n
+        done_first = torch.zeros_like(steps, dtype=torch.bool)
+        if first_velocity is not None:
+            if first_velocity.shape != x.shape:
+                raise ValueError(
+                    f"FlowEulerSampler: first_velocity {tuple(first_velocity.shape)} must have "
+                    f"the shape of the state {tuple(x.shape)}."
+                )
+            done_first = steps == n
+            dt = (start / n).clamp(max=base_dt).reshape(-1, *([1] * (x.ndim - 1)))
+            x = torch.where(done_first.reshape(dt.shape), x - dt * first_velocity, x)
         for k in range(int(steps.max())):
             t = (start - k) / n
             dt = t.clamp(max=base_dt)
-            active = steps > k
+            active = (steps > k) & ~(done_first & (k == 0))
 
             def step(x_sub, cond_sub, t=t, dt=dt):
                 v = policy.velocity(x_sub, t, cond_sub)
@@ -116,28 +133,31 @@ class FlowEulerSampler(Sampler):
             x = _masked_update(x, active, cond, step)
         return x
 
-    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
+                 first_velocity=None):
         self._check(policy)
         ones = noise.new_ones(noise.shape[0])
-        return self.integrate(policy, cond, noise, ones)
+        return self.integrate(policy, cond, noise, ones, first_velocity=first_velocity)
 
 
 class PriorGuidedFlowSampler(FlowEulerSampler):
     r"""Starts the flow at :math:`x_{t_0} = (1 - t_0)\, a_{elite} + t_0 \epsilon` (Sec. 3.3).
 
     Integrates the same velocity field from the per-element :math:`t_0` to 0 with the base
-    step size, i.e. ``ceil(t0 N)`` velocity evaluations instead of ``N``.
+    step size, i.e. ``ceil(t0 N)`` velocity evaluations instead of ``N``. ``first_velocity``
+    (see :meth:`FlowEulerSampler.integrate`) is reused by the elements without a prior.
     """
 
     uses_prior = True
 
-    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
+                 first_velocity=None):
         self._check(policy)
         if prior is None or t0 is None or has_prior is None:
-            return super().__call__(policy, cond, noise)
+            return super().__call__(policy, cond, noise, first_velocity=first_velocity)
         t0 = torch.where(has_prior, t0.to(noise.dtype), torch.ones_like(t0, dtype=noise.dtype))
         x = torch.where(has_prior.reshape(-1, 1, 1), prior_init(prior, noise, t0), noise)
-        return self.integrate(policy, cond, x, t0)
+        return self.integrate(policy, cond, x, t0, first_velocity=first_velocity)
 
 
 class DDPMSampler(Sampler):

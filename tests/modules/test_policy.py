@@ -16,7 +16,9 @@ from rts_torchrl.modules import (
     DDIMSampler,
     DDPMSampler,
     DirectReplay,
+    EvidenceGuidance,
     FlowEulerSampler,
+    PolicyAgreementGate,
     PriorGuidedDDIMSampler,
     PriorGuidedFlowSampler,
     RetrieveThenSteerPolicy,
@@ -412,8 +414,16 @@ def test_renaming_every_key_reaches_every_stage(filled):
     obs, noise = torch.randn(2, OBS), torch.randn(2, H, A)
     memory = consistent_memory(obs[0]) if filled else SuccessMemory(OBS, H, A)
     kwargs = dict(k=5, gamma_sim=0.5, generator=torch.Generator().manual_seed(0))
-    reference = RetrieveThenSteerPolicy(plain, memory, **kwargs)
-    rts = RetrieveThenSteerPolicy(renamable, memory, **kwargs)
+
+    def stages():
+        # evidence guidance and a gate wide enough to pass the toy policy's priors: their keys
+        # must follow renames too
+        return dict(guidance=EvidenceGuidance(memory, s_ref=0.5, min_episodes=1, full_episodes=1,
+                                              spread_low=0.0, spread_high=1e6),
+                    agreement_gate=PolicyAgreementGate(low=0.0, high=1e6))
+
+    reference = RetrieveThenSteerPolicy(plain, memory, **kwargs, **stages())
+    rts = RetrieveThenSteerPolicy(renamable, memory, **kwargs, **stages())
     renames = all_renames(rts)
     assert set(renames) == {f.name for f in dataclasses.fields(rts.tensor_keys)} - {
         "image", "state", "instruction"}  # the adapter declares only its observation key
@@ -423,7 +433,8 @@ def test_renaming_every_key_reaches_every_stage(filled):
         for f in dataclasses.fields(stage.tensor_keys):
             assert getattr(stage.tensor_keys, f.name) == ("mine", f.name), (stage, f.name)
     assert rts.in_keys == [("mine", "observation")]
-    assert set(rts.out_keys) == {v for n, v in renames.items() if n not in ("observation", "noise")}
+    read_only = ("observation", "noise", "steer")
+    assert set(rts.out_keys) == {v for n, v in renames.items() if n not in read_only}
 
     expected = decide(reference, obs, noise)
     td = TensorDict({("mine", "observation"): obs, ("mine", "noise"): noise}, [2])
@@ -434,6 +445,8 @@ def test_renaming_every_key_reaches_every_stage(filled):
         assert expected["rts", "has_prior"][0] and not expected["rts", "cand_mask"].all()
     defaults = {"observation": "observation"}
     for name, key in renames.items():
+        if name == "steer":
+            continue  # read only, and absent here
         default = defaults.get(name, getattr(reference.tensor_keys, name))
         assert torch.equal(out.get(key), expected.get(default)), name
     steered = not torch.equal(out["mine", "action_chunk"], base_chunk(plain, obs, noise))
