@@ -393,6 +393,10 @@ class DeployConfig:
     video: bool = False
     progress: bool = True
     out_dir: str = "outputs/deploy"
+    #: each episode's sampler noise from ``(seed, env, episode)`` (``DecisionNoise``): the
+    #: arms share random numbers decision by decision, so an unsteered RtS episode is the
+    #: base arm's episode; ``false`` draws one stream per arm (before 2026-12)
+    paired_noise: bool = True
 
     _owner = "rts deploy"
 

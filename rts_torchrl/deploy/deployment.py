@@ -27,7 +27,7 @@ from rts_torchrl.deploy.build import (
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint
 from rts_torchrl.deploy.plots import plot_cumulative_success
 from rts_torchrl.deploy.summary import summarize
-from rts_torchrl.envs.episodes import EpisodeRecord, EpisodeStatistics
+from rts_torchrl.envs.episodes import DecisionNoise, EpisodeRecord, EpisodeStatistics
 from rts_torchrl.modules.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 
 __all__ = ["run_arm", "run_deployment", "episodes_per_env", "config_json", "new_run_id",
@@ -111,6 +111,9 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     stats = EpisodeStatistics(num_stages=get_task(cfg.env.task).num_stages, arm=arm,
                               actions_per_step=cfg.execute, on_episode=on_episode)
     stats.set_keys(has_prior=keys.has_prior, t0=keys.t0, latency=keys.latency)
+    if cfg.paired_noise:
+        noise = DecisionNoise((frozen.chunk_size, frozen.action_dim), seed=cfg.seed)
+        transforms = [noise.set_keys(noise=keys.noise), *transforms]
     video = None
     if cfg.video and logger is not None:
         from torchrl.record import VideoRecorder

@@ -14,7 +14,12 @@ from rts_torchrl.envs.demos import (
     record_demos,
     run_demos,
 )
-from rts_torchrl.envs.episodes import EpisodeFrames, EpisodeRecord, EpisodeStatistics
+from rts_torchrl.envs.episodes import (
+    DecisionNoise,
+    EpisodeFrames,
+    EpisodeRecord,
+    EpisodeStatistics,
+)
 from rts_torchrl.envs.fetch import ScriptedFetchPickAndPlace, make_fetch_env
 from rts_torchrl.envs.runner import DemonstratorActor, EpisodeRun, run_episodes
 from rts_torchrl.envs.scripted import Demonstrator, as_policy
@@ -53,6 +58,7 @@ __all__ = [
     "ScriptedFetchPickAndPlace",
     "SuccessMemoryWriter",
     "run_episodes",
+    "DecisionNoise",
     "EpisodeRun",
     "DemonstratorActor",
     "EpisodeRecord",

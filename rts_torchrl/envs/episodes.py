@@ -18,9 +18,9 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
-from rts_torchrl.keys import HAS_PRIOR_KEY, LATENCY_KEY, T0_KEY, rename_keys
+from rts_torchrl.keys import HAS_PRIOR_KEY, LATENCY_KEY, NOISE_KEY, T0_KEY, rename_keys
 
-__all__ = ["EpisodeRecord", "EpisodeStatistics", "EpisodeFrames"]
+__all__ = ["EpisodeRecord", "EpisodeStatistics", "EpisodeFrames", "DecisionNoise"]
 
 
 @dataclass
@@ -347,3 +347,104 @@ class EpisodeFrames(_EpisodeTransform):
                 })
                 del self._running[b]
         return next_tensordict
+
+
+def episode_noise_seed(seed: int, env: int, episode: int) -> int:
+    """A 63-bit generator seed for ``(seed, env, episode)``, mixed by NumPy's ``SeedSequence``.
+
+    Examples:
+        >>> episode_noise_seed(0, 0, 0) == episode_noise_seed(0, 0, 0) != episode_noise_seed(0, 0, 1)
+        True
+    """
+    import numpy as np
+
+    state = np.random.SeedSequence([int(seed), int(env), int(episode)]).generate_state(2, np.uint32)
+    return int((int(state[0]) << 31) ^ int(state[1]))
+
+
+class DecisionNoise(_EpisodeTransform):
+    r"""Writes the sampler's initial noise for the next decision, drawn per episode.
+
+    Every environment of the batch draws from its own generator, re-seeded at each reset
+    from ``(seed, env, episode)`` (:func:`episode_noise_seed`), so the noise of decision
+    :math:`d` of episode :math:`e` does not depend on how long earlier episodes ran. Two arms
+    of a paired comparison (base and RtS, same ``seed``) then share their random numbers
+    decision by decision: an episode RtS does not steer is the base arm's episode, and the
+    paired difference measures only what steering changed. Without it the noise is one
+    stream, and a single episode that ends earlier in one arm shifts every later one.
+
+    The entry is ``[*B, H, A]`` at ``noise`` (the policy's ``("rts", "noise")``), written at
+    reset and after every step; :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` reads
+    it instead of drawing its own.
+
+    Args:
+        shape (tuple of int): ``(H, A)``, the policy's normalised chunk shape.
+
+    Keyword Args:
+        seed (int): the deployment seed.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.envs.custom import ToyVLAEnv
+        >>> env = TransformedEnv(ToyVLAEnv(), DecisionNoise((2, 3), seed=0))
+        >>> td = env.reset()
+        >>> first = td["rts", "noise"].clone()
+        >>> td = env.reset()  # the next episode: other numbers
+        >>> td["rts", "noise"].shape, bool((td["rts", "noise"] != first).any())
+        (torch.Size([2, 3]), True)
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of :class:`DecisionNoise`: ``noise`` (written), done and reset (read)."""
+
+        noise: NestedKey = NOISE_KEY
+        done: NestedKey = "done"
+        reset: NestedKey = "_reset"
+
+    def __init__(self, shape: Sequence[int], *, seed: int) -> None:
+        shape = tuple(int(n) for n in shape)
+        if len(shape) != 2 or min(shape) < 1:
+            raise ValueError(f"DecisionNoise: shape must be (H, A) with H, A >= 1, got {shape}.")
+        super().__init__()
+        self.shape = shape
+        self.seed = int(seed)
+        self._generators: dict[int, torch.Generator] = {}
+        self._episodes: dict[int, int] = {}
+        self._current: dict[int, torch.Tensor] = {}
+
+    def _restart(self, b: int) -> None:
+        episode = self._episodes.get(b, 0)
+        self._episodes[b] = episode + 1
+        self._generators[b] = torch.Generator().manual_seed(episode_noise_seed(self.seed, b, episode))
+
+    def _next(self, b: int) -> torch.Tensor:
+        if b not in self._generators:  # stepped before its first reset: episode 0
+            self._restart(b)
+        self._current[b] = torch.randn(self.shape, generator=self._generators[b])
+        return self._current[b]
+
+    def _write(self, td: TensorDictBase, noise: list[torch.Tensor]) -> TensorDictBase:
+        td.set(self.tensor_keys.noise, torch.stack(noise).reshape(*td.shape, *self.shape))
+        return td
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        n = _flat(tensordict_reset).shape[0]
+        restarted = set(_reset_envs(self, tensordict, n))
+        for b in restarted:
+            self._restart(b)
+        # an env the (partial) reset does not restart keeps its pending noise: no draw
+        noise = [self._next(b) if b in restarted or b not in self._current else self._current[b]
+                 for b in range(n)]
+        return self._write(tensordict_reset, noise)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write(next_tensordict, [self._next(b) for b in range(_flat(next_tensordict).shape[0])])
+
+    def transform_observation_spec(self, observation_spec):
+        from torchrl.data import Unbounded
+
+        observation_spec[self.tensor_keys.noise] = Unbounded(
+            shape=(*observation_spec.shape, *self.shape), dtype=torch.float32,
+            device=observation_spec.device)
+        return observation_spec

@@ -258,9 +258,10 @@ def test_a_deployment_with_every_rts_key_renamed(tmp_path):
 
     cfg = config(tmp_path, episodes=3, arms=["rts"], env={"max_steps": 30},
                  memory={"verify": False, "truncate": False},
-                 # the paper's confidence rule, no guard: every decision after the first
-                 # episode is steered, so every renamed key is exercised
-                 rts={"gamma_sim": -1.0, "s_scale": 0.01, "confidence": "paper"},
+                 # the paper's pipeline, no guard: every decision after the first episode is
+                 # steered, so every renamed key is exercised (the noise of DecisionNoise too)
+                 rts={"gamma_sim": -1.0, "s_scale": 0.01, "confidence": "paper",
+                      "policy_agreement": False},
                  guard={"enabled": False})
     frozen = ReferenceVLA.load(ROOT / cfg.checkpoint)
     names = [f.name for f in dc_fields(ChunkExecutionActor._AcceptedKeys)]

@@ -70,10 +70,21 @@ def test_evidence_rule_does_not_steer_from_two_episodes(two_successes):
 
 def test_the_papers_rule_steers_at_full_strength_on_the_same_memory(two_successes):
     frozen, episodes = two_successes
-    records = _deploy(frozen, _memory(frozen, episodes), confidence="paper")
+    records = _deploy(frozen, _memory(frozen, episodes), confidence="paper",
+                      policy_agreement=False)
     # the quantile gate opens on two episodes and the schedule saturates: the lock-in's cause
     assert all(r.prior_fraction > 0.5 for r in records)
     assert max(r.mean_t0 for r in records) < 0.6
+
+
+def test_the_agreement_gate_alone_refuses_priors_from_far_away_layouts(two_successes):
+    """The paper's confidence, but the policy-agreement gate on: the far-away episodes'
+    priors lie far from what the frozen policy would do here, so they are dropped."""
+    frozen, episodes = two_successes
+    records = _deploy(frozen, _memory(frozen, episodes), confidence="paper")
+    # measured: no decision steered (the paper's rule alone steers > 50% at t0 < 0.6 above)
+    assert all(r.prior_fraction <= 0.1 for r in records)
+    assert min(r.mean_t0 for r in records) >= 0.95
 
 
 def test_evidence_strength_stays_below_full_with_two_episodes_even_when_allowed(two_successes):

@@ -52,3 +52,26 @@ def test_candidate_spread_and_agreement_against_the_equation():
         agreement_strength(lam, low=0.3, high=0.2)
     with pytest.raises(ValueError, match="do not match"):
         candidate_spread(actions, mask[:, :3])
+
+
+def test_flow_mean_action_is_the_target_of_a_linear_field():
+    # v(x, 1) = x - c (the velocity of a flow whose data is the point c): x - v = c for any x
+    from rts_torchrl.functional import flow_mean_action
+
+    c = torch.tensor([[1.0, -2.0], [0.5, 3.0]])
+    for seed in range(3):
+        x = torch.randn(4, 2, 2, generator=torch.Generator().manual_seed(seed))
+        torch.testing.assert_close(flow_mean_action(x, x - c), c.expand(4, 2, 2))
+    with pytest.raises(ValueError, match="differ"):
+        flow_mean_action(torch.zeros(1, 2, 2), torch.zeros(1, 2, 3))
+
+
+def test_prior_disagreement_is_the_rms_distance():
+    from rts_torchrl.functional import prior_disagreement
+
+    prior = torch.zeros(2, 2, 2)
+    mean = torch.tensor([[[3.0, 0.0], [0.0, 4.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    # sqrt((9 + 16) / 4) = 2.5 and sqrt(4 / 4) = 1
+    torch.testing.assert_close(prior_disagreement(prior, mean), torch.tensor([2.5, 1.0]))
+    with pytest.raises(ValueError, match="differ"):
+        prior_disagreement(prior, mean[:1])

@@ -40,3 +40,55 @@ def test_strength_is_episodes_times_agreement_and_the_switch_turns_it_off():
     td = g(_td(torch.zeros(1, 4, 1, 1), steer=False))
     assert not td["rts", "has_prior"].item() and td["rts", "t0"].item() == 1.0
     assert td["rts", "source_episodes"].item() == 4
+
+
+def _gate_td(deltas, t0=0.4, evidence=None):
+    b = len(deltas)
+    td = TensorDict({("rts", "prior"): torch.zeros(b, 2, 1),
+                     ("rts", "mean_action"): torch.tensor(deltas).reshape(b, 1, 1).expand(b, 2, 1),
+                     ("rts", "has_prior"): torch.ones(b, dtype=torch.bool),
+                     ("rts", "t0"): torch.full((b,), t0)}, [b])
+    if evidence is not None:
+        td["rts", "evidence"] = torch.full((b,), evidence)
+    return td
+
+
+def test_agreement_gate_scales_t0_by_the_distance_to_the_policy_mean():
+    from rts_torchrl.modules import PolicyAgreementGate
+
+    gate = PolicyAgreementGate(low=0.1, high=0.3)
+    # delta = |mean - prior| (RMS of a constant); lambda = clip((0.3 - delta) / 0.2, 0, 1);
+    # t0' = 1 - lambda * (1 - 0.4)
+    td = gate(_gate_td([0.0, 0.1, 0.15, 0.25, 0.3, 2.0], evidence=0.8))
+    lam = torch.tensor([1.0, 1.0, 0.75, 0.25, 0.0, 0.0])
+    torch.testing.assert_close(td["rts", "agreement"], torch.tensor([0.0, 0.1, 0.15, 0.25, 0.3, 2.0]))
+    assert td["rts", "has_prior"].tolist() == [True, True, True, True, False, False]
+    torch.testing.assert_close(td["rts", "t0"], torch.where(lam > 0, 1 - lam * 0.6, torch.ones(6)))
+    torch.testing.assert_close(td["rts", "evidence"], 0.8 * lam)
+    # a decision already without a prior stays without one
+    td = _gate_td([0.0])
+    td["rts", "has_prior"] = torch.tensor([False])
+    td["rts", "t0"] = torch.ones(1)
+    td = gate(td)
+    assert not td["rts", "has_prior"].item() and td["rts", "t0"].item() == 1.0
+
+
+def test_agreement_gate_steers_only_where_an_euler_step_is_saved():
+    from rts_torchrl.modules import PolicyAgreementGate
+
+    gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
+    # lambda 0.25 -> t0' = 0.85: ceil(8.5) = 9 < 10 steers; lambda 0.1 -> 0.94: ceil(9.4) = 10
+    td = gate(_gate_td([0.25, 0.28]))
+    assert td["rts", "has_prior"].tolist() == [True, False]
+    torch.testing.assert_close(td["rts", "t0"], torch.tensor([0.85, 1.0]))
+
+
+def test_agreement_gate_refuses_bad_bands():
+    import pytest
+
+    from rts_torchrl.modules import PolicyAgreementGate
+
+    with pytest.raises(ValueError, match="low < high"):
+        PolicyAgreementGate(low=0.3, high=0.3)
+    with pytest.raises(ValueError, match="num_steps"):
+        PolicyAgreementGate(num_steps=0)

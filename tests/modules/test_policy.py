@@ -502,3 +502,53 @@ def test_set_keys_errors():
     assert renamable.tensor_keys.observation == "observation"
     with pytest.raises(ValueError, match="'state'"):
         renamable.set_keys(state=("my", "state"))
+
+
+class CountingFlow(FlowMatchingPolicyAdapter):
+    """A flow adapter that counts its velocity evaluations."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.calls = 0
+
+    def velocity(self, x, t, cond):
+        self.calls += 1
+        return super().velocity(x, t, cond)
+
+
+@pytest.mark.parametrize("near", [True, False])
+def test_agreement_gate_drops_priors_the_policy_disagrees_with_at_no_extra_cost(near):
+    actor, plain = flow_policy()
+    policy = CountingFlow(actor, H, A)
+    obs, noise = torch.randn(1, OBS), torch.randn(1, H, A)
+    # the policy's own mean action for obs (flow_mean_action on its t = 1 velocity)
+    cond = plain.encode(TensorDict(observation=obs, batch_size=[1]))
+    mean = plain.unnormalize(noise - plain.velocity(noise, torch.ones(1), cond))[0]
+    chunk = mean + (0.01 if near else 3.0)  # stored as a success at this observation
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs.expand(5, OBS), chunk.expand(5, H, A), episode=torch.arange(5))
+    gate = PolicyAgreementGate(low=0.15, high=0.30, num_steps=policy.num_steps,
+                               action_transform=policy.normalize)
+    rts = RetrieveThenSteerPolicy(policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
+                                  guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    td = decide(rts, obs, noise)
+    delta = (plain.normalize(chunk) - plain.normalize(mean)).pow(2).mean().sqrt()
+    torch.testing.assert_close(td["rts", "agreement"], delta.reshape(1), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(td["rts", "mean_action"], mean.unsqueeze(0))
+    if near:
+        # full agreement: the guidance's t0 stands, 1 + ceil(0.4 N) evaluations (< N)
+        assert td["rts", "has_prior"].item() and td["rts", "t0"].item() == pytest.approx(0.4)
+        assert policy.calls == 1 + 4
+        assert not torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
+    else:
+        # a prior from elsewhere: the base sampler bit for bit, N evaluations as the base
+        assert not td["rts", "has_prior"].item() and td["rts", "t0"].item() == 1.0
+        assert policy.calls == policy.num_steps
+        assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
+
+
+def test_agreement_gate_needs_a_flow_sampler():
+    _, policy = flow_policy()
+    with pytest.raises(ValueError, match="first velocity"):
+        RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A), sampler="direct_replay",
+                                agreement_gate=PolicyAgreementGate())

@@ -391,3 +391,44 @@ class TestRegistry:
         cond = policy.encode(TensorDict(observation=torch.randn(1, 4), batch_size=[1]))
         with pytest.raises(ValueError, match="flow"):
             make_sampler(name)(policy, cond, torch.randn(1, H, A))
+
+
+class TestFirstVelocityReuse:
+    """``first_velocity``: rows starting at t = 1 take their first step from it."""
+
+    def test_reused_first_step_is_the_base_sampler_bit_for_bit_with_one_call_less(self):
+        _, policy = mlp_flow(num_steps=10)
+        obs = torch.randn(5, 4)
+        cond = policy.encode(TensorDict(observation=obs, batch_size=[5]))
+        noise = torch.randn(5, H, A)
+        base = FlowEulerSampler()(policy, cond, noise)
+        first = policy.velocity(noise, torch.ones(5), cond)
+        assert torch.equal(FlowEulerSampler()(policy, cond, noise, first_velocity=first), base)
+        # mixed batch: the rows without a prior still match the base sampler exactly
+        has = torch.tensor([True, False, False, True, False])
+        t0 = torch.tensor([0.4, 1.0, 1.0, 0.7, 1.0])
+        prior = torch.randn(5, H, A)
+        out = PriorGuidedFlowSampler()(policy, cond, noise, prior=prior, t0=t0, has_prior=has,
+                                       first_velocity=first)
+        ref = PriorGuidedFlowSampler()(policy, cond, noise, prior=prior, t0=t0, has_prior=has)
+        assert torch.equal(out[~has], base[~has])
+        assert torch.equal(out, ref)
+
+    def test_velocity_calls(self):
+        c = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]], dtype=F64)
+        policy = LinearFlow(c, num_steps=10)
+        noise = torch.randn(1, H, A, dtype=F64)
+        first = policy.velocity(noise, torch.ones(1, dtype=F64), empty_cond(policy, 1))
+        policy.times.clear()
+        out = FlowEulerSampler()(policy, empty_cond(policy, 1), noise, first_velocity=first)
+        # 9 evaluations at t = 0.9 ... 0.1 after the given one at t = 1
+        assert len(policy.times) == 9
+        for k, t in enumerate(policy.times):
+            assert t.item() == pytest.approx(0.9 - k / 10, abs=1e-12)
+        torch.testing.assert_close(out, hand_euler(noise, c, [0.1] * 10), rtol=1e-10, atol=1e-10)
+
+    def test_wrong_shape_is_refused(self):
+        policy = LinearFlow(torch.ones(H, A), num_steps=4)
+        with pytest.raises(ValueError, match="first_velocity"):
+            FlowEulerSampler()(policy, empty_cond(policy, 2), torch.randn(2, H, A),
+                               first_velocity=torch.randn(1, H, A))
