@@ -169,6 +169,47 @@ def agreement(keys, f, memory_rows, wins, k=10):
     return {"quantiles": qs, "rows": rows_out}
 
 
+AGREEMENT_THRESHOLDS = (0.15, 0.2, 0.25, 0.3)
+
+
+def policy_agreement(frozen, rollouts, keys, f, memory_rows, wins, k=10):
+    """The frozen policy's own verdict on a prior (what ``PolicyAgreementGate`` measures):
+    per decision the policy's mean action from its velocity at t = 1, the prior (mean of the
+    top-K neighbours' windows), their RMS distance, against the neighbours' cube distance."""
+    from tensordict import TensorDict
+
+    from rts_torchrl.functional import flow_mean_action, prior_disagreement
+
+    gen = torch.Generator().manual_seed(0)
+    means = []
+    with torch.no_grad():
+        for td in rollouts:
+            n = td.shape[0]
+            obs = TensorDict({"observation": {"image": {"top": td["observation", "image", "top"]},
+                                              "state": td["observation", "state"]}}, batch_size=[n])
+            cond = frozen.encode(obs)
+            noise = torch.randn(n, frozen.chunk_size, frozen.action_dim, generator=gen)
+            means.append(flow_mean_action(noise, frozen.velocity(noise, torch.ones(n), cond)))
+    mean = torch.cat(means)
+    mem_keys, mem_ep = keys[memory_rows], f["episode"][memory_rows]
+    sims = keys @ mem_keys.T
+    sims[f["episode"].unsqueeze(1) == mem_ep.unsqueeze(0)] = -2.0
+    rows = memory_rows[sims.topk(k, dim=1).indices]
+    delta = prior_disagreement(wins[rows].mean(1), mean)
+    own = prior_disagreement(wins, mean)  # the policy's own executed window
+    near = (f["cube"].unsqueeze(1) - f["cube"][rows]).norm(dim=-1).mean(1) < 0.02
+    qs = torch.tensor([0.1, 0.5, 0.9])
+    out = {"own": torch.quantile(own, qs).tolist(),
+           "near": torch.quantile(delta[near], qs).tolist() if near.any() else None,
+           "far": torch.quantile(delta[~near], qs).tolist() if (~near).any() else None,
+           "within_2cm": float(near.float().mean()), "rows": []}
+    for thr in AGREEMENT_THRESHOLDS:
+        m = delta < thr
+        out["rows"].append({"below": thr, "share": float(m.float().mean()),
+                            "within_2cm": float(near[m].float().mean()) if m.any() else float("nan")})
+    return out
+
+
 def success_rows(records, rollouts, f):
     """Memory rows: decisions of successful episodes up to their first stage-4 decision."""
     rows, offset = [], 0
@@ -201,15 +242,17 @@ def main() -> int:
         rows = success_rows(recs, rolls, f)
         per = {}
         designs = key_designs(f, rows)
-        agree = agreement(designs["pooled 2x2 (current)"], f, rows,
-                          windows(frozen, rolls, frozen.chunk_size, cfg.execute))
+        wins = windows(frozen, rolls, frozen.chunk_size, cfg.execute)
+        agree = agreement(designs["pooled 2x2 (current)"], f, rows, wins)
+        verdict = policy_agreement(frozen, rolls, designs["pooled 2x2 (current)"], f, rows, wins)
         for design, keys in designs.items():
             q = neighbour_quality(keys, f, rows)
             per[design] = summarise(q)
             if design == "pooled 2x2 (current)":
                 per[design]["_sim_vs_dist"] = (q["sim"][:, 0].tolist(), q["dist"][:, 0].tolist())
         tables[name] = {"base_success": sum(r.success for r in recs) / len(recs),
-                        "memory_rows": int(rows.numel()), "designs": per, "agreement": agree}
+                        "memory_rows": int(rows.numel()), "designs": per, "agreement": agree,
+                        "policy_agreement": verdict}
         # the steered arm: distance of what RtS actually retrieved vs the episode's success
         recs_r, rolls_r, memory = collect(cfg, frozen, "rts")
         fr = features(frozen, rolls_r)
@@ -293,7 +336,27 @@ def write_report(tables, steered, args, wall):
     lines += [format_table(["setting", "spread quantiles 10/25/50/75/90%",
                             *[f"d < {t}: share / within 2 cm / rest within 2 cm"
                               for t in SPREAD_THRESHOLDS]], rows), "",
-              "## Success vs neighbour distance: RtS with the evidence rule (the default confidence since issue 10; this script runs it without the guard)", ""]
+              "## The policy's own verdict: prior vs the frozen policy's mean action", "",
+              "`δ`: RMS distance (normalised action space) between the prior (mean of the "
+              "top-10 neighbours' windows) and the frozen policy's mean action for the query, "
+              "read from its velocity at t = 1 (`rts_torchrl.functional.flow_mean_action`; "
+              "what `PolicyAgreementGate` measures, for free). 'own': the distance of the "
+              "policy's own executed window from its mean: how far a prior from the same "
+              "situation is expected to lie.", ""]
+    rows = []
+    for name, t in tables.items():
+        v = t["policy_agreement"]
+
+        def fmt(q):
+            return "-" if q is None else ", ".join(f"{x:.3f}" for x in q)
+
+        rows.append([name, f"{v['within_2cm']:.2f}", fmt(v["own"]), fmt(v["near"]), fmt(v["far"]),
+                     *[f"{r['share']:.2f} / {r['within_2cm']:.2f}" for r in v["rows"]]])
+    lines += [format_table(["setting", "priors within 2 cm", "own δ 10/50/90%",
+                            "δ, prior within 2 cm", "δ, prior farther",
+                            *[f"δ < {t}: share / within 2 cm" for t in AGREEMENT_THRESHOLDS]],
+                           rows), "",
+              "## Success vs neighbour distance: RtS with the default rule (evidence confidence and the agreement gate; this script runs it without the guard)", ""]
     rows = []
     for name, s in steered.items():
         eps = s["episodes"]

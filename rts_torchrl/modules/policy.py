@@ -149,8 +149,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 from it (written with an ``agreement_gate`` only). Default to
                 ``("rts", <name>)``.
             evidence, source_episodes: written by an
-                :class:`~rts_torchrl.modules.EvidenceGuidance` only; ``steer`` its optional
-                per-decision switch (read). Default to ``("rts", <name>)``.
+                :class:`~rts_torchrl.modules.EvidenceGuidance` only. Default to
+                ``("rts", <name>)``.
+            steer: optional per-decision switch ``bool [*B]`` (read), written by the env's
+                :class:`~rts_torchrl.envs.SteeringGuard`: ``False`` drops the prior whatever
+                the guidance says. Defaults to ``("rts", "steer")``.
             observation, image, state, instruction: the frozen policy's observation keys,
                 where its adapter declares them in its own ``tensor_keys`` (``set_keys``
                 forwards the rename to it); ``None`` where it does not (the keys it reads are
@@ -415,6 +418,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 self.consistency_filter(td)
             self.aggregator(td)
             self.guidance(td)
+            steer = td.get(keys.steer, None)
+            if steer is not None:  # the env's SteeringGuard: this episode runs unsteered
+                has = td.get(keys.has_prior) & steer.reshape(batch).to(torch.bool)
+                td.set(keys.has_prior, has)
+                td.set(keys.t0, torch.where(has, td.get(keys.t0), torch.ones_like(td.get(keys.t0))))
         else:
             # no retrieval: the same entries, with the values of an empty memory
             self._fill_without_retrieval(td, shape)

@@ -277,3 +277,27 @@ def test_a_deployment_with_every_rts_key_renamed(tmp_path):
     assert records[1].prior_fraction == 1.0 and records[2].mean_t0 < 1.0
     assert all(r.latency_s > 0 for r in records)
     assert info["memory"]["size"] == 9
+
+
+def test_paired_noise_makes_every_unsteered_rts_episode_the_base_arms_episode(tmp_path):
+    """With ``paired_noise`` both arms draw decision d of episode e from the same generator:
+    the guard's exploration episodes (never steered) repeat the base arm's episodes exactly,
+    after steered episodes that ran differently."""
+    from rts_torchrl.deploy.deployment import run_arm
+    from rts_torchrl.policies import ReferenceVLA
+
+    cfg = config(tmp_path, episodes=6, env={"max_steps": 40},
+                 memory={"verify": False, "truncate": False},
+                 rts={"gamma_sim": -1.0, "s_scale": 0.01, "confidence": "paper",
+                      "policy_agreement": False},
+                 guard={"explore": 0.5, "min_episodes": 100})
+    frozen = ReferenceVLA.load(ROOT / cfg.checkpoint)
+    base, _ = run_arm(cfg, frozen, "base")
+    rts, _ = run_arm(cfg, frozen, "rts")
+    steered = [r.prior_fraction > 0 for r in rts]
+    assert any(steered) and not all(steered[1:])
+    for b, r, s in zip(base, rts, steered):
+        assert b.initial_state == r.initial_state
+        if not s:
+            assert (b.success, b.max_stage, b.completion, b.control_steps) == \
+                (r.success, r.max_stage, r.completion, r.control_steps)

@@ -552,3 +552,18 @@ def test_agreement_gate_needs_a_flow_sampler():
     with pytest.raises(ValueError, match="first velocity"):
         RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A), sampler="direct_replay",
                                 agreement_gate=PolicyAgreementGate())
+
+
+def test_the_guards_switch_drops_the_prior_whatever_the_guidance():
+    _, policy = flow_policy()
+    obs, noise = torch.randn(2, OBS), torch.randn(2, H, A)
+    rts = RetrieveThenSteerPolicy(policy, consistent_memory(obs[0]), k=5, gamma_sim=0.5,
+                                  guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    td = TensorDict({"observation": obs[:1].expand(2, OBS), ("rts", "noise"): noise,
+                     ("rts", "steer"): torch.tensor([True, False])}, [2])
+    td = rts(td)
+    assert td["rts", "has_prior"].tolist() == [True, False]
+    assert td["rts", "t0"].tolist() == [pytest.approx(0.4), 1.0]
+    base = base_chunk(policy, obs[:1].expand(2, OBS), noise)
+    assert torch.equal(td["vla_action", "chunk"][1], base[1])
+    assert not torch.equal(td["vla_action", "chunk"][0], base[0])
