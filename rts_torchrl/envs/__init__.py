@@ -27,6 +27,14 @@ from rts_torchrl.envs.shifts import (
 )
 from rts_torchrl.envs.tasks import ACTION_MODES, TASKS, TaskSpec, get_task, register_task
 from rts_torchrl.envs.transforms import SuccessMemoryWriter
+from rts_torchrl.envs.video import (
+    EpisodeVideo,
+    Mp4Writer,
+    VideoRecord,
+    read_mp4,
+    resolve_episodes,
+    write_mp4,
+)
 
 __all__ = [
     "AlohaBimanualEnv",
@@ -58,4 +66,10 @@ __all__ = [
     "EpisodeRecord",
     "EpisodeStatistics",
     "EpisodeFrames",
+    "EpisodeVideo",
+    "VideoRecord",
+    "Mp4Writer",
+    "write_mp4",
+    "read_mp4",
+    "resolve_episodes",
 ]

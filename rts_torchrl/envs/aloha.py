@@ -4,7 +4,8 @@ The stock gym-aloha env renders three 480x640 frames on every step. This one dri
 same dm_control physics and gym-aloha task classes directly: it renders only the requested
 cameras, at a low resolution, with shadows and reflections off, and only when an
 observation is returned. With ``actions_per_step = n`` one TorchRL step executes ``n``
-control steps (a chunk slice, like TorchRL's ``MultiAction``) and renders once.
+control steps (a chunk slice, like TorchRL's ``MultiAction``) and renders once; a video camera
+(``video_camera``) is rendered after every control step, in the episodes asked for only.
 """
 
 from __future__ import annotations
@@ -46,6 +47,14 @@ class AlohaBimanualEnv(EnvBase):
     inside the step, ``0`` after a reset) and, for scripted
     demonstrators, ``("observation", "env_state")`` (object poses). The reward is the stage.
 
+    With ``video_camera``, ``"video_frames"`` holds uint8 ``[n, 3, H, W]`` frames of that
+    camera at the control rate (``n = actions_per_step``): after a step, the frame after each
+    executed control action (the first ``executed_actions`` of them; the rest repeat the last
+    one); after a reset, the initial frame ``n`` times. Only episodes in ``video_episodes``
+    (ordinals since the last :meth:`set_seed`, the pairing index of
+    :func:`~rts_torchrl.envs.run_episodes`) are rendered; the others hold zeros, at no
+    rendering cost. :class:`~rts_torchrl.envs.EpisodeVideo` writes them as MP4.
+
     Actions (14-D): ``joint`` mode, 6 joint targets + gripper (0 closed .. 1 open) per arm
     (left first); ``ee`` mode, per arm the mocap position (3), an axis-angle orientation
     (3) and the gripper. Actions outside the bounds of the action spec are **clipped** to
@@ -76,6 +85,12 @@ class AlohaBimanualEnv(EnvBase):
             :func:`~rts_torchrl.envs.shifts.parse_shifts` takes (mappings,
             :class:`~rts_torchrl.envs.DeploymentShift` objects, lists of those).
         seed (int, optional): seed of the object layouts.
+        video_camera (str, optional): a camera of :data:`CAMERAS` to render at the control
+            rate into ``"video_frames"``. Defaults to ``None`` (no entry).
+        video_size (tuple, optional): ``(H, W)`` of the video frames. Defaults to ``(240, 320)``.
+        video_episodes (sequence of int, optional): episode ordinals (``0`` = the first
+            episode after :meth:`set_seed`) whose video frames are rendered. Defaults to
+            ``None``: every episode.
 
     Examples:
         >>> env = AlohaBimanualEnv("transfer_cube", cameras=("top",), seed=0)
@@ -85,6 +100,16 @@ class AlohaBimanualEnv(EnvBase):
         >>> td["action"] = env.action_spec.zero()
         >>> env.step(td)["next", "stage"]
         tensor([0])
+
+        Control-rate frames of episode 0 (one per control action):
+
+        >>> env = AlohaBimanualEnv("transfer_cube", cameras=(), actions_per_step=5, seed=0,
+        ...                        video_camera="angle", video_size=(24, 32), video_episodes=[0])
+        >>> td = env.reset()
+        >>> td["action"] = env.action_spec.zero()
+        >>> frames = env.step(td)["next", "video_frames"]
+        >>> frames.shape, bool(frames.any())
+        (torch.Size([5, 3, 24, 32]), True)
     """
 
     batch_locked = True
@@ -101,6 +126,9 @@ class AlohaBimanualEnv(EnvBase):
         terminate_on_success: bool = True,
         shift=None,
         seed: int | None = None,
+        video_camera: str | None = None,
+        video_size: tuple[int, int] = (240, 320),
+        video_episodes: Sequence[int] | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
         try:
@@ -115,6 +143,14 @@ class AlohaBimanualEnv(EnvBase):
             raise ValueError("AlohaBimanualEnv: max_steps and actions_per_step must be >= 1.")
         if len(image_size) != 2 or min(image_size) < 8:
             raise ValueError(f"AlohaBimanualEnv: image_size must be (H, W) >= 8, got {image_size!r}.")
+        if video_camera is not None and video_camera not in CAMERAS:
+            raise ValueError(f"AlohaBimanualEnv: unknown video_camera {video_camera!r}; valid "
+                             f"cameras are {list(CAMERAS)}.")
+        if len(video_size) != 2 or min(video_size) < 8:
+            raise ValueError(f"AlohaBimanualEnv: video_size must be (H, W) >= 8, got {video_size!r}.")
+        if video_episodes is not None and any(int(k) < 0 for k in video_episodes):
+            raise ValueError(f"AlohaBimanualEnv: video_episodes are episode ordinals >= 0, got "
+                             f"{list(video_episodes)!r}; resolve negative indices first.")
         super().__init__(device=device, batch_size=torch.Size([]))
         require_aloha()
         self.spec = spec
@@ -130,6 +166,11 @@ class AlohaBimanualEnv(EnvBase):
             shift = resolve_shift(task, shift)
         self.shifts: tuple[DeploymentShift, ...] = parse_shifts(shift)
         self.instruction = spec.instruction
+        self.video_camera = video_camera
+        self.video_size = (int(video_size[0]), int(video_size[1]))
+        self.video_episodes = None if video_episodes is None else frozenset(map(int, video_episodes))
+        self._episode = -1  # ordinal of the running episode since the last set_seed
+        self._video_on = False
         self._build_physics()
         self._make_specs()
         self._rng = np.random.RandomState(seed)
@@ -153,6 +194,7 @@ class AlohaBimanualEnv(EnvBase):
         model.mat_reflectance[:] = 0
         self._apply_model_shifts()
         self._cams = {}
+        self._video_cam = None
         self._bias = np.zeros(14)
         for s in self.shifts:
             if s.name == "actuation_bias":
@@ -228,6 +270,10 @@ class AlohaBimanualEnv(EnvBase):
             executed_actions=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
             shape=(),
         )
+        if self.video_camera is not None:
+            vh, vw = self.video_size
+            self.observation_spec["video_frames"] = Bounded(
+                0, 255, shape=(n, 3, vh, vw), dtype=torch.uint8, device=self.device)
         self.reward_spec = Unbounded(shape=(1,), device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
@@ -248,6 +294,25 @@ class AlohaBimanualEnv(EnvBase):
             img = self._cams[cam].render()
             frames[cam] = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
         return frames
+
+    def _video_frame(self) -> torch.Tensor:
+        """One ``[3, H, W]`` frame of the video camera."""
+        from dm_control import mujoco
+
+        if self._video_cam is None:
+            vh, vw = self.video_size
+            self._video_cam = mujoco.Camera(self._physics, height=vh, width=vw,
+                                            camera_id=self.video_camera)
+        img = self._video_cam.render()
+        return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+
+    def _video_frames(self, frames: list[torch.Tensor]) -> torch.Tensor:
+        """The ``"video_frames"`` entry: ``frames`` padded with the last one to ``n``, or
+        zeros outside the recorded episodes."""
+        n = self.actions_per_step
+        if not self._video_on or not frames:
+            return torch.zeros(n, 3, *self.video_size, dtype=torch.uint8)
+        return torch.stack(frames + [frames[-1]] * (n - len(frames)))
 
     def _object_state(self) -> np.ndarray:
         qpos = self._physics.named.data.qpos
@@ -299,8 +364,13 @@ class AlohaBimanualEnv(EnvBase):
             for joint, pose in poses.items():
                 physics.named.data.qpos[joint] = pose
         self._step_count = 0
+        self._episode += 1
+        self._video_on = self.video_camera is not None and (
+            self.video_episodes is None or self._episode in self.video_episodes)
         out = self._observation(int(self._task.get_reward(physics)))
         out.update(self.full_done_spec.zero())
+        if self.video_camera is not None:
+            out.set("video_frames", self._video_frames([self._video_frame()] if self._video_on else []))
         return out
 
     def _check_action(self, action: torch.Tensor) -> np.ndarray:
@@ -323,6 +393,7 @@ class AlohaBimanualEnv(EnvBase):
         best = 0
         unstable = False
         start = self._step_count
+        frames: list[torch.Tensor] = []
         for action in actions:
             self._task.before_step(self._to_task_action(action), physics)
             try:
@@ -335,6 +406,8 @@ class AlohaBimanualEnv(EnvBase):
                 unstable = True
                 break
             self._step_count += 1
+            if self._video_on:
+                frames.append(self._video_frame())
             best = max(best, int(self._task.get_reward(physics)))
             if (best >= self.num_stages and self.terminate_on_success) or self._step_count >= self.max_steps:
                 break
@@ -345,7 +418,12 @@ class AlohaBimanualEnv(EnvBase):
         out.set("terminated", torch.tensor([terminated]))
         out.set("truncated", torch.tensor([truncated]))
         out.set("done", torch.tensor([terminated or truncated]))
+        if self.video_camera is not None:
+            if self._video_on and not frames:  # nothing ran (an unstable first action)
+                frames = [self._video_frame()]
+            out.set("video_frames", self._video_frames(frames))
         return out
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.RandomState(seed)
+        self._episode = -1  # the next reset starts episode 0 of this seed
