@@ -10,7 +10,8 @@ demonstrations), ``train`` (train the reference policy), ``evaluate`` (success r
 checkpoint), ``deploy`` (continuous deployment, frozen base vs RtS on the same seeds),
 ``ablate`` (the paper's ablation studies over several seeds), ``train-critic`` /
 ``eval-critic`` / ``critic-failures`` (the learned progress critic), ``memory inspect`` /
-``memory check`` / ``memory repair`` (a persisted success memory).
+``memory check`` / ``memory repair`` (a persisted success memory), ``report`` (the HTML page
+of an ``rts deploy`` or ``rts ablate`` output directory: ``rts report DIR``).
 
 A bad input — a wrong type, a number out of range, a missing or unreadable file, an output
 path under a file — ends the command with one line ``rts <command>: <what is wrong>`` (exit
@@ -59,6 +60,7 @@ def _schemas() -> dict[str, tuple[type, str | None]]:
     from rts_torchrl.critic.commands import CriticFailuresConfig, EvalCriticConfig
     from rts_torchrl.critic.training import TrainCriticConfig
     from rts_torchrl.deploy.config import AblateConfig, DeployConfig, EvaluateConfig
+    from rts_torchrl.deploy.report import ReportConfig
     from rts_torchrl.deploy.toy import ToyConfig
     from rts_torchrl.envs.demos import DemosConfig
     from rts_torchrl.policies.training import TrainConfig
@@ -73,6 +75,7 @@ def _schemas() -> dict[str, tuple[type, str | None]]:
         "train-critic": (TrainCriticConfig, None),
         "eval-critic": (EvalCriticConfig, None),
         "critic-failures": (CriticFailuresConfig, None),
+        "report": (ReportConfig, None),
         "memory inspect": (MemoryInspectConfig, None),
         "memory check": (MemoryInspectConfig, None),
         "memory repair": (MemoryInspectConfig, None),
@@ -112,11 +115,26 @@ def _compose(command: str, overrides: list[str]):
                 f"settings are passed as key=value (no flags, no positional values), got "
                 f"{item!r}; e.g. {_example(schema)}."
             )
+        _check_not_a_group(schema, item)
     try:
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
             return compose(config_name=primary or _schema_name(command), overrides=overrides)
     except (HydraException, OmegaConfBaseException) as err:
         raise ValueError(_bad_override(err, schema, primary)) from None
+
+
+def _check_not_a_group(schema, item: str) -> None:
+    """``video=true`` on a field that holds settings (not a config group): say how to set it."""
+    key, value = item.split("=", 1)
+    key = key.lstrip("+~")
+    f = next((f for f in fields(schema) if f.name == key), None)
+    if f is None or key in GROUPS or value.strip().startswith("{"):
+        return
+    sub = f.default_factory() if callable(f.default_factory) else None
+    if is_dataclass(sub):
+        names = [g.name for g in fields(sub)]
+        raise ValueError(f"{key} holds settings, set them one by one as {key}.<name>=value "
+                         f"(valid names: {names}), got {item!r}.")
 
 
 def _bad_override(err: Exception, schema, primary: str | None) -> str:
@@ -327,8 +345,13 @@ def _deploy(cfg) -> int:
               f"kept{where}, rerun with the same memory.dir to continue.", file=sys.stderr)
         return 130
     print(summary_table(result["summary"]))
-    print(f"wrote {Path(cfg.out_dir) / 'results.json'}, cumulative_success.png and the rows of "
-          f"run {result['run_id']} in episodes.csv")
+    out = Path(cfg.out_dir)
+    n = len(result.get("videos", []))
+    videos = f", {n} recorded episode{'s' if n != 1 else ''} in {out / 'videos'}" if n else ""
+    print(f"wrote {out / 'results.json'}, cumulative_success.png and the rows of "
+          f"run {result['run_id']} in episodes.csv{videos}")
+    if "report" in result:
+        print(f"report: {result['report']} (open it in a browser)")
     return 0
 
 
@@ -370,6 +393,17 @@ def _ablate(cfg) -> int:
         lines += [f"### {grid}", "", grid_table(summary), "", f"Plot: `{plot}`", ""]
     (out / f"tables_{name}.md").write_text("\n".join(lines))
     print("\n".join(lines))
+    if cfg.report:
+        from rts_torchrl.deploy.report import write_report
+
+        print(f"report: {write_report(out)} (every study of {out} on one page)")
+    return 0
+
+
+def _report(cfg) -> int:
+    from rts_torchrl.deploy.report import write_report
+
+    print(f"wrote {write_report(cfg.dir, cfg.out)}")
     return 0
 
 
@@ -426,6 +460,7 @@ COMMANDS: dict[str, tuple[Callable[[Any], int], str]] = {
     "train-critic": (_critic("train-critic"), "train the pairwise progress critic"),
     "eval-critic": (_critic("eval-critic"), "evaluate the critic as a success detector"),
     "critic-failures": (_critic("critic-failures"), "record scripted failure episodes"),
+    "report": (_report, "the HTML report of an rts deploy / rts ablate output directory"),
     "memory inspect": (_memory_inspect, "print the stats of a persisted memory"),
     "memory check": (_memory_report("check"), "verify a persisted memory (exit 1 if damaged)"),
     "memory repair": (_memory_report("repair"), "salvage the intact part of a damaged memory"),
@@ -448,6 +483,9 @@ def main(argv: list[str] | None = None) -> int:
     args, unknown = parser.parse_known_args(argv)
     command = args.command if args.command != "memory" else f"memory {args.memory_command}"
     overrides = list(args.overrides) + list(unknown)
+    if command == "report" and len(overrides) == 1 and "=" not in overrides[0] and not overrides[
+            0].startswith("-"):
+        overrides = [f"dir={overrides[0]}"]  # rts report DIR, the one positional shorthand
     try:
         cfg = build_config(command, overrides)
         preflight(command, cfg)

@@ -102,8 +102,11 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     import hashlib
 
     settings = asdict(cfg)
-    for name in ("seed", "progress", "out_dir", "logger", "arms"):
+    for name in ("seed", "progress", "out_dir", "logger", "arms", "report"):
         settings.pop(name)
+    # an ablation records no videos (AblateConfig refuses video.episodes); ``False`` is the
+    # value the field had before it took settings, so runs cached before keep their ids
+    settings["video"] = False
     if arm == "base":
         # the frozen base never reads the RtS settings: one cached base run serves them all
         for name in ("sampler", "memory", "rts", "guard"):

@@ -79,8 +79,12 @@ def make_memory(cfg: DeployConfig, policy, num_envs: int):
     )
 
 
-def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None):
-    """The (batched) deployment env, with ``transforms`` on the batch (in this process)."""
+def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None, video_episodes=None):
+    """The (batched) deployment env, with ``transforms`` on the batch (in this process).
+
+    With ``video_episodes`` (episode ordinals), each env renders ``cfg.video.camera`` at the
+    control rate in those episodes (``"video_frames"``, for an
+    :class:`~rts_torchrl.envs.EpisodeVideo`)."""
     from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
 
     from rts_torchrl.envs import AlohaBimanualEnv
@@ -88,11 +92,14 @@ def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None):
     shift = make_shifts(cfg.env)
     cameras = tuple(policy.config.cameras) if cameras is None else tuple(cameras)
     image_size = policy.config.image_size
+    video = {} if video_episodes is None else {
+        "video_camera": cfg.video.camera, "video_size": tuple(cfg.video.size),
+        "video_episodes": list(video_episodes)}
 
     def make_one():
         return AlohaBimanualEnv(cfg.env.task, action_mode=cfg.env.action_mode, cameras=cameras,
                                 image_size=image_size, max_steps=cfg.env.max_steps,
-                                actions_per_step=cfg.execute, shift=shift)
+                                actions_per_step=cfg.execute, shift=shift, **video)
 
     if cfg.env.num_envs == 1:
         env = make_one()

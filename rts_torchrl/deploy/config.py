@@ -23,6 +23,7 @@ __all__ = [
     "MemoryConfig",
     "RtSConfig",
     "GuardConfig",
+    "VideoConfig",
     "DeployConfig",
     "AblateConfig",
     "EvaluateConfig",
@@ -346,6 +347,50 @@ class RtSConfig:
         _check_range(owner, "recalibrate_every", self.recalibrate_every, 1)
 
 
+@dataclass
+class VideoConfig:
+    """MP4 videos of chosen episodes of ``rts deploy`` (:class:`~rts_torchrl.envs.EpisodeVideo`
+    on each arm's env, frames at the control rate), written under ``out_dir/videos``.
+
+    Attributes:
+        episodes: pairing indices (the episode's ordinal in its environment, ``env_episode``
+            of ``episodes.csv``) recorded in every arm; negative indices count from the end
+            (``[0, 10, -1]``: the first, the 11th and the last). Empty (the default): no videos.
+        camera: the camera filmed (any of :data:`rts_torchrl.envs.CAMERAS`).
+        size: ``[H, W]`` of the video frames.
+        side_by_side: also write, per recorded episode, one MP4 with the base arm and the
+            RtS arm of the same initial state next to each other (each decision's ``t0`` and
+            whether it was steered burned into the RtS half).
+
+    Examples:
+        >>> VideoConfig(episodes=[0, -1]).camera
+        'angle'
+        >>> VideoConfig(camera="fisheye")
+        Traceback (most recent call last):
+        ...
+        ValueError: video: unknown camera 'fisheye'; valid cameras: ['top', 'left_wrist', 'right_wrist', 'angle', 'front_close'].
+    """
+
+    episodes: list[int] = field(default_factory=list)
+    camera: str = "angle"
+    size: list[int] = field(default_factory=lambda: [240, 320])
+    side_by_side: bool = True
+
+    def __post_init__(self) -> None:
+        from rts_torchrl.envs import CAMERAS
+
+        owner = "video"
+        self.episodes, self.size = list(self.episodes), list(self.size)
+        for k in self.episodes:
+            if isinstance(k, bool) or not isinstance(k, int):
+                _fail(owner, f"episodes must be integers (negative: from the end), got {self.episodes!r}.")
+        if self.camera not in CAMERAS:
+            _fail(owner, f"unknown camera {self.camera!r}; valid cameras: {list(CAMERAS)}.")
+        if len(self.size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 8
+                                      for v in self.size):
+            _fail(owner, f"size must be [H, W] with both >= 8, got {self.size!r}.")
+
+
 def _check_sampler(owner: str, name: str | None, what: str = "sampler") -> None:
     from rts_torchrl.modules.samplers import SAMPLERS
 
@@ -379,7 +424,8 @@ class DeployConfig:
     rts: RtSConfig = field(default_factory=RtSConfig)
     guard: GuardConfig = field(default_factory=GuardConfig)
     logger: str = "csv"
-    video: bool = False
+    video: VideoConfig = field(default_factory=VideoConfig)
+    report: bool = True  #: write ``report.html`` (:func:`~rts_torchrl.deploy.report.write_report`)
     progress: bool = True
     out_dir: str = "outputs/deploy"
 
@@ -388,7 +434,7 @@ class DeployConfig:
     def __post_init__(self) -> None:
         owner = self._owner
         for name, cls in (("env", EnvConfig), ("memory", MemoryConfig), ("rts", RtSConfig),
-                          ("guard", GuardConfig)):
+                          ("guard", GuardConfig), ("video", VideoConfig)):
             value = getattr(self, name)
             if isinstance(value, Mapping):
                 setattr(self, name, _build(cls, value, f"{owner}: {name}"))
@@ -405,8 +451,13 @@ class DeployConfig:
                          f"got {self.arms}.")
         if self.logger not in LOGGERS:
             _fail(owner, f"logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
-        if self.video and not self.logger:
-            _fail(owner, "video=true writes through a logger; set logger=csv (or another).")
+        if not isinstance(self.video, VideoConfig):
+            _fail(owner, f"video takes settings such as video.episodes=[0,-1], got {self.video!r}.")
+        if self.video.episodes:
+            from rts_torchrl.envs import resolve_episodes
+
+            n = -(-int(self.episodes) // max(1, int(self.env.num_envs)))  # episodes per env
+            resolve_episodes(self.video.episodes, n, f"{owner}: video.episodes")
         _check_execute(owner, self.execute, self.checkpoint)
         check_output_path(owner, "out_dir", self.out_dir)
 
@@ -447,6 +498,9 @@ class AblateConfig(DeployConfig):
         super().__post_init__()
         self.study, self.variant, self.seeds = list(self.study), list(self.variant), list(self.seeds)
         owner = self._owner
+        if self.video.episodes:
+            _fail(owner, "records no videos (video.episodes is for rts deploy); drop "
+                         f"video.episodes={self.video.episodes}.")
         valid = sorted({*STUDIES, *GRIDS})
         bad = sorted(set(self.study) - set(valid))
         if bad:

@@ -59,7 +59,7 @@ def _scalar_logger(logger, arm: str):
 
 def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_writer=None,
             memory=None, rename=None, transforms=(), cameras=None, keep=None,
-            rollout_keys=None) -> tuple[list[EpisodeRecord], dict]:
+            rollout_keys=None, video_dir=None) -> tuple[list[EpisodeRecord], dict]:
     """Runs one arm for ``cfg.episodes`` episodes; returns the records and arm info.
 
     The base arm never touches a memory (its policy holds an empty one, so it is exactly the
@@ -71,7 +71,10 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     rendered besides those the policy and the memory need. ``keep`` names the actor's
     ``tensor_keys`` fields kept in the collected steps (default
     :attr:`ChunkExecutionActor.KEEP`); with ``rollout_keys``, ``info["rollouts"]`` holds
-    those entries of every recorded episode's steps (see :func:`run_episodes`).
+    those entries of every recorded episode's steps (see :func:`run_episodes`). With
+    ``video_dir`` and ``cfg.video.episodes``, an :class:`~rts_torchrl.envs.EpisodeVideo`
+    writes those episodes as ``{video_dir}/{arm}_env{b}_ep{k:04d}.mp4`` at the control rate
+    (``info["videos"]``: their sidecars).
     """
     from rts_torchrl.envs import SuccessMemoryWriter, get_task, run_episodes
     from rts_torchrl.memory import SuccessMemory
@@ -111,16 +114,18 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     stats = EpisodeStatistics(num_stages=get_task(cfg.env.task).num_stages, arm=arm,
                               actions_per_step=cfg.execute, on_episode=on_episode)
     stats.set_keys(has_prior=keys.has_prior, t0=keys.t0, latency=keys.latency)
-    video = None
-    if cfg.video and logger is not None:
-        from torchrl.record import VideoRecorder
+    video, filmed = None, None
+    if video_dir is not None and cfg.video.episodes:
+        from rts_torchrl.envs import EpisodeVideo, control_hz, resolve_episodes
 
-        video = VideoRecorder(logger, tag=f"{arm}_episode", skip=1, dump_on_done=True,
-                              in_keys=[("observation", "image", frozen.config.cameras[0])])
+        filmed = resolve_episodes(cfg.video.episodes, episodes_per_env(cfg.episodes, num_envs),
+                                  "video.episodes")
+        video = EpisodeVideo(video_dir, episodes=filmed, fps=control_hz(), prefix=arm)
+        video.set_keys(has_prior=keys.has_prior, t0=keys.t0)
     extra = tuple(cameras or ())
     if arm == "base":
         env = make_env(cfg, frozen, transforms=[video, *transforms],
-                       cameras=_union(env_cameras(frozen), extra))
+                       cameras=_union(env_cameras(frozen), extra), video_episodes=filmed)
     else:
         info["memory_start"] = len(memory)
         gate = None
@@ -142,7 +147,7 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
         if guard is not None:
             info["guard"] = {"history": guard.history}
         env = make_env(cfg, frozen, transforms=[writer, guard, video, *transforms],
-                       cameras=_union(env_cameras(frozen, memory), extra))
+                       cameras=_union(env_cameras(frozen, memory), extra), video_episodes=filmed)
     start = time.perf_counter()
     try:
         run = run_episodes(env, actor, episodes_per_env=episodes_per_env(cfg.episodes, num_envs),
@@ -150,6 +155,8 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
         info["wall_s"] = time.perf_counter() - start
         if rollout_keys is not None:
             info["rollouts"] = run.rollouts
+        if video is not None:
+            info["videos"] = [v.to_json() for v in video.videos]
         if arm != "base":
             info["memory"] = memory.stats()
             if "guard" in info:
@@ -223,7 +230,8 @@ def open_episodes_csv(path: str | os.PathLike, columns: list[str]):
     return fh, writer
 
 
-def remove_stale_results(out: Path, names=("results.json", "cumulative_success.png")) -> None:
+def remove_stale_results(out: Path, names=("results.json", "cumulative_success.png",
+                                          "report.html")) -> None:
     """Removes the results of an earlier run in ``out`` (each unlink is atomic, then the
     directory is fsynced), so that a run killed before it finishes leaves no ``results.json``
     describing another run."""
@@ -235,7 +243,8 @@ def remove_stale_results(out: Path, names=("results.json", "cumulative_success.p
 
 
 def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
-    """Runs every arm of ``cfg`` and writes ``results.json``, ``episodes.csv`` and the plot.
+    """Runs every arm of ``cfg`` and writes ``results.json``, ``episodes.csv``, the plot, the
+    videos asked for (``cfg.video``, under ``videos/``) and ``report.html`` (``cfg.report``).
 
     Every run has a ``run_id`` (:func:`new_run_id`). ``episodes.csv`` is appended to, one row
     per episode as it ends, tagged with the run id (:func:`open_episodes_csv`); the
@@ -259,7 +268,8 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     if cfg.logger == "csv":
         from torchrl.record.loggers import CSVLogger
 
-        # videos as tensors (.pt): MP4 would need torchcodec, which is not installed here
+        # scalars only: videos are MP4 files of EpisodeVideo (the CSV logger's MP4 needs
+        # torchcodec, which does not pair with our torch pin)
         logger = CSVLogger("deploy", log_dir=str(out / "logs"), video_format="pt")
     elif cfg.logger:
         from torchrl.record.loggers import get_logger
@@ -270,6 +280,7 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     columns = [f.name for f in fields(EpisodeRecord) if f.name != "initial_state"]
     records: dict[str, list[EpisodeRecord]] = {}
     infos: dict[str, Any] = {}
+    video_dir = out / "videos" if cfg.video.episodes else None
     fh, writer = open_episodes_csv(out / "episodes.csv", columns)
     with fh:
         def write_row(rec: EpisodeRecord) -> None:
@@ -278,7 +289,7 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
 
         for arm in cfg.arms:
             records[arm], infos[arm] = run_arm(cfg, frozen, arm, bar=bar, logger=logger,
-                                               csv_writer=write_row)
+                                               csv_writer=write_row, video_dir=video_dir)
     bar.close()
     shift = cfg.env.resolved_shift()
     result = {
@@ -289,8 +300,17 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
         "arms": infos,
         "policy_unchanged": parameter_hash(frozen) == frozen_hash,
     }
+    if video_dir is not None:
+        from rts_torchrl.deploy.videos import pair_videos
+
+        result["videos"] = pair_videos(infos, video_dir, relative_to=out,
+                                       compose=cfg.video.side_by_side)
     plot_cumulative_success(records, out / "cumulative_success.png",
                             title=f"{cfg.env.task}, shift {shift}")
     atomic_write_json(out / "results.json", result)
+    if cfg.report:
+        from rts_torchrl.deploy.report import write_report
+
+        result["report"] = str(write_report(out))
     result["records"] = records
     return result

@@ -6,7 +6,7 @@ Importing this package changes nothing in the process environment: the headless 
 environment or physics is built.
 """
 
-from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, AlohaBimanualEnv
+from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, AlohaBimanualEnv, control_hz
 from rts_torchrl.envs.demos import (
     DemoDataset,
     DemosConfig,
@@ -45,6 +45,7 @@ __all__ = [
     "register_task",
     "CAMERAS",
     "INSTRUCTIONS",
+    "control_hz",
     "DeploymentShift",
     "SHIFT_RANGES",
     "parse_shifts",

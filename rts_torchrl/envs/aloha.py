@@ -25,7 +25,7 @@ from rts_torchrl.envs.shifts import DeploymentShift, parse_shifts, resolve_shift
 from rts_torchrl.envs.tasks import TASKS, get_task
 from rts_torchrl.functional.so3 import quat_from_rotvec, quat_mul
 
-__all__ = ["AlohaBimanualEnv", "TASKS", "CAMERAS", "INSTRUCTIONS"]
+__all__ = ["AlohaBimanualEnv", "TASKS", "CAMERAS", "INSTRUCTIONS", "control_hz"]
 
 CAMERAS = ("top", "left_wrist", "right_wrist", "angle", "front_close")
 #: ``{task: instruction}``, a view of the registry (:mod:`rts_torchrl.envs.tasks`)
@@ -33,6 +33,20 @@ INSTRUCTIONS = {name: spec.instruction for name, spec in TASKS.items()}
 # End-effector action bounds of one arm (xyz, axis-angle, gripper): the robot's reach.
 _EE_LOW = np.array([-0.6, 0.0, 0.0, -np.pi, -np.pi, -np.pi, 0.0], dtype=np.float32)
 _EE_HIGH = np.array([0.6, 1.0, 0.7, np.pi, np.pi, np.pi, 1.0], dtype=np.float32)
+
+
+def control_hz() -> float:
+    """ALOHA's control rate in control steps per second, ``1 / gym_aloha.constants.DT``
+    (the frame rate of control-rate videos).
+
+    Examples:
+        >>> control_hz()
+        50.0
+    """
+    require_aloha()
+    from gym_aloha.constants import DT
+
+    return 1.0 / DT
 
 
 class AlohaBimanualEnv(EnvBase):
@@ -188,6 +202,7 @@ class AlohaBimanualEnv(EnvBase):
         self._task = cls(random=np.random.RandomState(0))
         self._physics = physics
         self._n_sub_steps = int(round(DT / physics.timestep()))
+        self.control_hz = 1.0 / DT  #: control steps per second
         model = physics.model
         # Shadows and reflections off: about 4x cheaper frames on software EGL.
         model.light_castshadow[:] = 0
