@@ -95,8 +95,14 @@ BATTERY: list[tuple[list[str], str]] = [
     (_cmd("deploy", _D, "arms=[base,base]"), "arms must be"),
     (_cmd("deploy", _D, "arms=[base"), "bad setting"),
     (_cmd("deploy", _D, "logger=stdout"), "logger must be one of"),
-    (_cmd("deploy", _D, "video=true"), "video=true writes through a logger"),
+    (_cmd("deploy", _D, "video=true"), "video.<name>=value"),
     (_cmd("deploy", _D, "video=maybe"), "video"),
+    (_cmd("deploy", _D, "video.episodes=[0,1]"), "out of range for 1 episodes"),
+    (_cmd("deploy", _D, "video.episodes=[abc]"), "video.episodes"),
+    (_cmd("deploy", _D, "video.camera=fisheye"), "valid cameras"),
+    (_cmd("deploy", _D, "video.size=[4,4]"), "size must be [H, W]"),
+    (_cmd("deploy", _D, "video.side_by_side=maybe"), "side_by_side"),
+    (_cmd("deploy", _D, "report=maybe"), "report"),
     (_cmd("deploy", _D, "checkpoint={tmp}/nowhere.pt"), "nowhere.pt"),
     (_cmd("deploy", _D, "checkpoint={garbage}"), "garbage.pt"),
     (_cmd("deploy", _D, "checkpoint={empty}"), "empty"),
@@ -120,6 +126,7 @@ BATTERY: list[tuple[list[str], str]] = [
     (_cmd("ablate", _A, "episodes=0"), "episodes must be >= 1"),
     (_cmd("ablate", _A, "cached_only=maybe"), "cached_only"),
     (_cmd("ablate", _A, "out_dir={file}/x"), "which is a file"),
+    (_cmd("ablate", _A, "video.episodes=[0]"), "records no videos"),
     # ---------------------------------------------------------------- evaluate
     (_cmd("evaluate", _E, "episodes=0"), "episodes must be >= 1"),
     (_cmd("evaluate", _E, "episodes=abc"), "episodes"),
@@ -201,6 +208,13 @@ BATTERY: list[tuple[list[str], str]] = [
     (["memory", "inspect", "dir={empty}"], "no success memory"),
     (["memory", "inspect", "dir={bad_memory}"], "memory.json"),
     (["memory", "inspect", "dir={empty}", "bogus=1"], "valid settings"),
+    # ---------------------------------------------------------------- report
+    (["report"], "pass the output directory"),
+    (["report", "{tmp}/nowhere"], "not a directory"),
+    (["report", "{file}"], "not a directory"),
+    (["report", "{empty}"], "holds no results.json"),
+    (["report", "dir={empty}", "bogus=1"], "valid settings"),
+    (["report", "{empty}", "{empty}"], "key=value"),
 ]
 
 
@@ -270,7 +284,7 @@ def test_battery_is_large_and_covers_every_command():
     assert len(BATTERY) >= 58
     commands = {command_of(argv) for argv, _ in BATTERY}
     assert commands == {"deploy", "ablate", "evaluate", "toy", "demos", "train", "train-critic",
-                        "eval-critic", "critic-failures", "memory inspect"}
+                        "eval-critic", "critic-failures", "memory inspect", "report"}
 
 
 @pytest.fixture(scope="module")

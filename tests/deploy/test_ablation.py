@@ -56,3 +56,15 @@ def test_cli_writes_tables_and_rejects_unknown_names(tmp_path, capsys):
     with pytest.raises(ValueError, match="valid studies"):
         study_variants("nope")
     assert {"component", "memory", "t0", "capacity", "sensitivity"} <= set(STUDIES)
+
+
+def test_run_ids_ignore_videos_and_the_report_so_cached_runs_stay_valid():
+    from rts_torchrl.deploy.ablation import _run_id
+    from rts_torchrl.deploy.config import DeployConfig
+
+    plain = DeployConfig(episodes=4)
+    for other in (DeployConfig(episodes=4, report=False),
+                  DeployConfig(episodes=4, video={"episodes": [0, -1], "camera": "top"})):
+        for arm in ("base", "rts"):
+            assert _run_id(other, arm) == _run_id(plain, arm)
+    assert _run_id(DeployConfig(episodes=5), "rts") != _run_id(plain, "rts")

@@ -26,8 +26,7 @@ def config(tmp_path, **kwargs):
 
 
 def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
-    result = run_deployment(config(tmp_path, memory={"verify": False, "truncate": False},
-                                   video=True))
+    result = run_deployment(config(tmp_path, memory={"verify": False, "truncate": False}))
     out = tmp_path / "out"
     records = result["records"]
     assert [len(records[a]) for a in ("base", "rts")] == [2, 2]
@@ -51,11 +50,11 @@ def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
     # TorchRL's CSV logger wrote the per-episode scalars
     scalars = out / "logs" / "deploy" / "scalars"
     assert any(scalars.rglob("memory_size*")) and any(scalars.rglob("cumulative_success*"))
-    # ... and TorchRL's VideoRecorder one video per episode and arm (CSV logger: .pt tensors)
-    videos = sorted(p.name for p in (out / "logs" / "deploy" / "videos").rglob("*.pt"))
-    assert len(videos) == 4, videos
-    frames = torch.load(next((out / "logs" / "deploy" / "videos").rglob("rts_episode*.pt")))
-    assert frames.shape[-3:] == (3, 96, 128) and frames.dtype == torch.uint8
+    # no video asked for: none recorded (tests/deploy/test_report.py records them); the
+    # report is written by default
+    assert "videos" not in saved and not (out / "videos").exists()
+    assert result["report"] == str(out / "report.html") and saved["run_id"] in Path(
+        result["report"]).read_text()
 
 
 def _wait_for_commits(directory: Path, n: int, proc, timeout=240.0) -> int:
