@@ -112,8 +112,8 @@ def plot_episode_outcomes(records: Mapping[str, Sequence[EpisodeRecord]], path: 
                 if grid[i, j] >= 0 and grid[i, j] < stages:
                     ax.text(j, i, f"{int(grid[i, j])}", ha="center", va="center", fontsize=6,
                             color="white")
-    ax.set_title(title or "outcome per episode (green: success; red: failed, number = max stage)",
-                 fontsize=9)
+    ax.set_title(title or "green: success; red: failed (number: the max stage it reached)",
+                 fontsize=8)
     _save(fig, path)
 
 

@@ -75,7 +75,7 @@ def side_by_side(base: str | Path, rts: str | Path, out: str | Path) -> Path:
     Both inputs are :class:`~rts_torchrl.envs.EpisodeVideo` files (each with its ``.json``
     sidecar) of the same size and frame rate. The result has ``max`` of their frame counts
     (the shorter episode holds its last frame), is ``2 W + 4`` wide and ``H + bar`` high, the
-    caption strip (``bar`` rows) above each half as described in the module docstring.
+    caption strip (``bar = max(14, 2 round(H / 20))`` rows) above each half as described in the module docstring.
 
     Raises:
         ValueError: the two videos differ in size or frame rate.
@@ -90,7 +90,7 @@ def side_by_side(base: str | Path, rts: str | Path, out: str | Path) -> Path:
                          f"{Path(rts).name} ({fr.shape[1:3]}, {mr['fps']} fps) must have one size "
                          "and frame rate.")
     h, w = fb.shape[1:3]
-    bar = max(14, round(h / 14) * 2)
+    bar = max(14, 2 * round(h / 20))  # 24 rows for 240-row frames
     font = _font(bar - 4)
     with Mp4Writer(out, fps=mb["fps"]) as writer:
         for i in range(max(len(fb), len(fr))):

@@ -66,8 +66,8 @@ class Mp4Writer:
 
     Keyword Args:
         fps (float): frames per second (the control rate for robot videos).
-        quality (float, optional): imageio-ffmpeg quality, 1 (worst) to 10; ``7`` is x264
-            CRF 15. Defaults to ``7``.
+        quality (float, optional): imageio-ffmpeg quality, 1 (worst) to 10; ``6`` is x264
+            CRF 20. Defaults to ``6``.
 
     Examples:
         >>> import tempfile, torch
@@ -80,7 +80,7 @@ class Mp4Writer:
         (torch.Size([10, 3, 24, 32]), 50.0)
     """
 
-    def __init__(self, path: str | os.PathLike, *, fps: float, quality: float = 7) -> None:
+    def __init__(self, path: str | os.PathLike, *, fps: float, quality: float = 6) -> None:
         if not float(fps) > 0:
             raise ValueError(f"Mp4Writer: fps must be > 0, got {fps!r}.")
         self.path = Path(path)
@@ -147,7 +147,7 @@ class Mp4Writer:
             self.abort()
 
 
-def write_mp4(path: str | os.PathLike, frames: Iterable, *, fps: float, quality: float = 7) -> Path:
+def write_mp4(path: str | os.PathLike, frames: Iterable, *, fps: float, quality: float = 6) -> Path:
     """Writes uint8 frames (``[T, 3, H, W]``, or an iterable of ``[3, H, W]`` / ``[H, W, 3]``)
     as an H.264 MP4; returns the path (see :class:`Mp4Writer`)."""
     with Mp4Writer(path, fps=fps, quality=quality) as writer:
@@ -327,7 +327,12 @@ class EpisodeVideo(_EpisodeTransform):
         return self.directory / f"{self.prefix}_env{env}_ep{episode:04d}.mp4"
 
     def _frames(self, td: TensorDictBase, b: int, count: int | None) -> list[torch.Tensor]:
-        x = td.get(self.tensor_keys.frames)[b]
+        x = td.get(self.tensor_keys.frames, None)
+        if x is None:
+            raise KeyError(f"EpisodeVideo: the env writes no {self.tensor_keys.frames!r} entry; build "
+                           "AlohaBimanualEnv with video_camera=... (and the same video_episodes), "
+                           "or set_keys(frames=<an image key>).")
+        x = x[b]
         if x.ndim == 3:
             return [x]
         if x.ndim != 4:

@@ -18,7 +18,7 @@ from rts_torchrl.envs import read_mp4
 from tests._browser import Browser, find_chromium
 
 H, W = 48, 64
-BAR = 14  # caption strip of a 48-row video (side_by_side: max(14, 2 round(H / 14)))
+BAR = 14  # caption strip of a 48-row video (side_by_side: max(14, 2 round(H / 20)))
 #: two short episodes per arm; the paper's rule with a fixed open gate, so that the second
 #: RtS episode is steered from the first one's (unverified) entries
 TINY = {"episodes": 2, "env": {"max_steps": 20}, "progress": False, "logger": "",

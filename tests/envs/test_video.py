@@ -22,9 +22,11 @@ from rts_torchrl.envs import (
 SIZE = (24, 32)
 
 
-def make_env(max_steps=6, n=3, episodes=None, cameras=(), **kwargs):
+def make_env(max_steps=6, n=3, episodes=None, cameras=(), video_camera="angle", video_size=SIZE,
+             **kwargs):
     return AlohaBimanualEnv("transfer_cube", cameras=cameras, max_steps=max_steps, actions_per_step=n,
-                            video_camera="angle", video_size=SIZE, video_episodes=episodes, **kwargs)
+                            video_camera=video_camera, video_size=video_size,
+                            video_episodes=episodes, **kwargs)
 
 
 def moving_actor(n=3):
@@ -163,13 +165,15 @@ def test_episode_video_on_a_serial_batch_films_each_env(tmp_path):
     video = EpisodeVideo(tmp_path, episodes=[1], prefix="b")
     # (a batch needs a non-empty image spec: one tiny policy camera)
     env = TransformedEnv(SerialEnv(2, lambda: make_env(max_steps=3, episodes=[1], cameras=("top",),
-                                                       image_size=(8, 8))), video)
+                                                       image_size=(8, 8), video_camera="top",
+                                                       video_size=(48, 64))), video)
     run_episodes(env, moving_actor(), episodes_per_env=2, seed=2, num_stages=4)
     assert sorted(p.name for p in tmp_path.glob("*.mp4")) == ["b_env0_ep0001.mp4",
                                                               "b_env1_ep0001.mp4"]
     a, b = (read_mp4(tmp_path / f"b_env{i}_ep0001.mp4")[0] for i in (0, 1))
-    assert a.shape == b.shape == (4, 3, *SIZE)
-    assert not torch.equal(a, b)  # two envs, two initial states (the encoder is deterministic)
+    assert a.shape == b.shape == (4, 3, 48, 64)
+    # two envs, two initial states: the cube is elsewhere in the top view
+    assert (a[0].float() - b[0].float()).abs().amax() > 30  # codec noise is a few levels
 
 
 def test_episode_video_validates_its_settings(tmp_path):
@@ -180,3 +184,16 @@ def test_episode_video_validates_its_settings(tmp_path):
     with pytest.raises(ValueError, match="fps"):
         EpisodeVideo(tmp_path, fps=0)
     assert EpisodeVideo(tmp_path, episodes=[-1], episodes_per_env=4).episodes == {3}
+
+
+def test_episode_video_says_which_entry_is_missing(tmp_path):
+    env = TransformedEnv(AlohaBimanualEnv("transfer_cube", cameras=(), max_steps=2),
+                         EpisodeVideo(tmp_path))
+    with pytest.raises(KeyError, match="video_camera"):
+        env.reset()
+    # any per-step image works too: one frame per step
+    env = TransformedEnv(AlohaBimanualEnv("transfer_cube", image_size=(16, 16), max_steps=2),
+                         EpisodeVideo(tmp_path).set_keys(frames=("observation", "image", "top")))
+    env.rollout(2)
+    (video,) = env.transform.videos
+    assert read_mp4(video.path)[0].shape == (3, 3, 16, 16) and video.control_steps == 2
