@@ -6,7 +6,7 @@ Importing this package changes nothing in the process environment: the headless 
 environment or physics is built.
 """
 
-from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, AlohaBimanualEnv
+from rts_torchrl.envs.aloha import CAMERAS, INSTRUCTIONS, AlohaBimanualEnv, control_hz
 from rts_torchrl.envs.demos import (
     DemoDataset,
     DemosConfig,
@@ -32,6 +32,14 @@ from rts_torchrl.envs.shifts import (
 )
 from rts_torchrl.envs.tasks import ACTION_MODES, TASKS, TaskSpec, get_task, register_task
 from rts_torchrl.envs.transforms import SuccessMemoryWriter
+from rts_torchrl.envs.video import (
+    EpisodeVideo,
+    Mp4Writer,
+    VideoRecord,
+    read_mp4,
+    resolve_episodes,
+    write_mp4,
+)
 
 __all__ = [
     "AlohaBimanualEnv",
@@ -42,6 +50,7 @@ __all__ = [
     "register_task",
     "CAMERAS",
     "INSTRUCTIONS",
+    "control_hz",
     "DeploymentShift",
     "SHIFT_RANGES",
     "parse_shifts",
@@ -64,4 +73,10 @@ __all__ = [
     "EpisodeRecord",
     "EpisodeStatistics",
     "EpisodeFrames",
+    "EpisodeVideo",
+    "VideoRecord",
+    "Mp4Writer",
+    "write_mp4",
+    "read_mp4",
+    "resolve_episodes",
 ]
