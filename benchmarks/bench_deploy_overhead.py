@@ -44,11 +44,14 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=10_000)
     parser.add_argument("--decisions", type=int, default=30, help="replayed decisions timed")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per decision and path")
+    parser.add_argument("--agreement-filter", action="store_true",
+                        help="rts.agreement_filter=true (candidates checked before DTW)")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
     cfg = DeployConfig.from_dict({"episodes": args.episodes, "seed": args.seed, "progress": False,
-                                  "env": {"shift": {"layout": args.layout}}, "logger": ""})
+                                  "env": {"shift": {"layout": args.layout}}, "logger": "",
+                                  "rts": {"agreement_filter": args.agreement_filter}})
     frozen = ReferenceVLA.load(str(resolve_checkpoint(cfg.checkpoint)))
     memory = make_memory(cfg, frozen, 1)
     _, info = run_arm(cfg, frozen, "rts", memory=memory)
@@ -99,7 +102,9 @@ def main() -> int:
     detail = (f"memory: {memory_stats['size']} entries from {memory_stats['episodes_committed']} "
               f"successful of {args.episodes} episodes (layout {args.layout}, seed {args.seed}); "
               f"{per} replayed decisions, {with_prior} with a prior, mean t0 "
-              f"{statistics.mean(t0s):.3f}; gate {rts.retriever.gamma_sim:.4f} (calibrated)")
+              f"{statistics.mean(t0s):.3f}; gate {rts.retriever.gamma_sim:.4f} (calibrated); "
+              f"policy-agreement gate {'on' if rts.agreement_gate is not None else 'off'}, "
+              f"candidate filter {'on' if rts.agreement_filter is not None else 'off'}")
     print(detail)
     ok = ratio <= 1.05
     print(f"target (full <= 1.05x): {'met' if ok else 'NOT met'}")

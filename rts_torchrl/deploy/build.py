@@ -134,7 +134,11 @@ def make_layout(env: EnvConfig):
 def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     """The arm's policy: the frozen base sampler, or RtS with ``cfg``'s settings."""
     from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
-    from rts_torchrl.modules.evidence import EvidenceGuidance, PolicyAgreementGate
+    from rts_torchrl.modules.evidence import (
+        EvidenceGuidance,
+        PolicyAgreementFilter,
+        PolicyAgreementGate,
+    )
     from rts_torchrl.modules.samplers import FlowEulerSampler, make_sampler
 
     gen = torch.Generator().manual_seed(int(cfg.seed))
@@ -154,13 +158,16 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
                                     **schedule)
     else:
         guidance = AdaptiveGuidance(**schedule)
-    gate = None
+    gate = candidates = None
     if r.policy_agreement and isinstance(sampler, FlowEulerSampler):
         # the gate reads the flow sampler's first velocity; other samplers run without it
         gate = PolicyAgreementGate(low=r.agreement_low, high=r.agreement_high,
                                    num_steps=frozen.num_steps, action_transform=frozen.normalize)
+        if r.agreement_filter:
+            candidates = PolicyAgreementFilter(high=r.agreement_high,
+                                               action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
-        agreement_gate=gate, generator=gen,
+        agreement_gate=gate, agreement_filter=candidates, generator=gen,
     )

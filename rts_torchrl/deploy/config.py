@@ -304,7 +304,9 @@ class RtSConfig:
             (:class:`~rts_torchrl.modules.PolicyAgreementGate`, flow samplers): full strength
             up to an RMS distance of ``agreement_low``, none from ``agreement_high``
             (normalised action space), and only where steering saves an Euler step.
-            ``false`` for the paper's pipeline.
+            ``false`` for the paper's pipeline. ``agreement_filter`` also drops each
+            retrieved candidate farther than ``agreement_high`` from that mean action before
+            DTW and aggregation (:class:`~rts_torchrl.modules.PolicyAgreementFilter`).
     """
 
     k: int = 10
@@ -328,6 +330,7 @@ class RtSConfig:
     policy_agreement: bool = True
     agreement_low: float = 0.15
     agreement_high: float = 0.30
+    agreement_filter: bool = False
 
     def __post_init__(self) -> None:
         owner = "rts"

@@ -3,7 +3,11 @@
 from rts_torchrl.modules.actor import ChunkExecutionActor, OnlineSimilarityCalibration
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
-from rts_torchrl.modules.evidence import EvidenceGuidance, PolicyAgreementGate
+from rts_torchrl.modules.evidence import (
+    EvidenceGuidance,
+    PolicyAgreementFilter,
+    PolicyAgreementGate,
+)
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 from rts_torchrl.modules.key_encoder import RetrievalKeyEncoder
 from rts_torchrl.modules.policy import RetrieveThenSteerPolicy
@@ -31,6 +35,7 @@ __all__ = [
     "AdaptiveGuidance",
     "EvidenceGuidance",
     "PolicyAgreementGate",
+    "PolicyAgreementFilter",
     "RetrieveThenSteerPolicy",
     "ChunkExecutionActor",
     "OnlineSimilarityCalibration",

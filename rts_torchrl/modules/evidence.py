@@ -21,6 +21,7 @@ from rts_torchrl.keys import (
     AGREEMENT_KEY,
     CAND_ACTIONS_KEY,
     CAND_INDEX_KEY,
+    CAND_MASK_KEY,
     EVIDENCE_KEY,
     HAS_PRIOR_KEY,
     MEAN_ACTION_KEY,
@@ -33,7 +34,7 @@ from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules._keys import KeyedModule
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 
-__all__ = ["EvidenceGuidance", "PolicyAgreementGate"]
+__all__ = ["EvidenceGuidance", "PolicyAgreementGate", "PolicyAgreementFilter"]
 
 
 class EvidenceGuidance(AdaptiveGuidance):
@@ -259,4 +260,56 @@ class PolicyAgreementGate(KeyedModule):
         evidence = tensordict.get(keys.evidence, None)
         if evidence is not None:
             tensordict.set(keys.evidence, torch.where(has, evidence * strength, torch.zeros_like(evidence)))
+        return tensordict
+
+
+class PolicyAgreementFilter(KeyedModule):
+    r"""Drops retrieved candidates the frozen policy disagrees with, before DTW and aggregation.
+
+    The candidate-level form of :class:`PolicyAgreementGate`: candidate :math:`i` is kept only
+    where :math:`\delta_i = \mathrm{RMS}(a_i - \hat a) < \delta_{high}` (normalised action
+    space, :math:`\hat a` the policy's mean action at ``mean_action``), so the elite prior is
+    built from windows the policy finds typical here, and a decision whose candidates all
+    disagree skips the DTW filter and the aggregation (the base sampler, at its cost).
+
+    Keyword Args:
+        high (float, optional): :math:`\delta_{high}`. Defaults to ``0.30``.
+        action_transform (callable, optional): as for :class:`PolicyAgreementGate`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> f = PolicyAgreementFilter(high=0.3)
+        >>> td = TensorDict({("rts", "cand_actions"): torch.tensor([0.1, 0.5, 0.2]).reshape(1, 3, 1, 1),
+        ...                  ("rts", "cand_mask"): torch.tensor([[True, True, False]]),
+        ...                  ("rts", "mean_action"): torch.zeros(1, 1, 1)}, [1])
+        >>> f(td)["rts", "cand_mask"]
+        tensor([[ True, False, False]])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of :class:`PolicyAgreementFilter`: ``cand_actions`` and ``mean_action`` (read),
+        ``cand_mask`` (read and rewritten)."""
+
+        cand_actions: NestedKey = CAND_ACTIONS_KEY
+        cand_mask: NestedKey = CAND_MASK_KEY
+        mean_action: NestedKey = MEAN_ACTION_KEY
+
+    _in = ("cand_actions", "cand_mask", "mean_action")
+    _out = ("cand_mask",)
+
+    def __init__(self, *, high: float = 0.30, action_transform=None) -> None:
+        check_number(high, "PolicyAgreementFilter", "high", low=0.0, low_open=True)
+        super().__init__()
+        self.high = float(high)
+        self.action_transform = action_transform
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        actions, mean = tensordict.get(keys.cand_actions), tensordict.get(keys.mean_action)
+        if self.action_transform is not None:
+            actions, mean = self.action_transform(actions), self.action_transform(mean)
+        delta = prior_disagreement(actions, mean.unsqueeze(-3).expand_as(actions))
+        tensordict.set(keys.cand_mask, tensordict.get(keys.cand_mask) & (delta < self.high))
         return tensordict

@@ -37,7 +37,11 @@ from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules._keys import KeyedModule
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
-from rts_torchrl.modules.evidence import EvidenceGuidance, PolicyAgreementGate
+from rts_torchrl.modules.evidence import (
+    EvidenceGuidance,
+    PolicyAgreementFilter,
+    PolicyAgreementGate,
+)
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 from rts_torchrl.modules.key_encoder import RetrievalKeyEncoder
 from rts_torchrl.modules.retriever import SuccessRetriever
@@ -97,6 +101,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
             velocity at ``t = 1`` on the decision's noise, which the sampler then reuses as
             the base path's first step, so the gate costs no extra evaluation. Defaults to
             ``None`` (the paper's pipeline).
+        agreement_filter (PolicyAgreementFilter, optional): drops the candidates far from
+            the policy's mean action before DTW and aggregation (flow samplers only, the
+            same free mean action). Defaults to ``None``.
         task (str or int, optional): retrieve only this task's entries.
         generator (torch.Generator, optional): source of the initial noise when the input
             carries none at ``("rts", "noise")``.
@@ -203,6 +210,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         kappa: float = 2.0,
         guidance: AdaptiveGuidance | None = None,
         agreement_gate: PolicyAgreementGate | None = None,
+        agreement_filter: PolicyAgreementFilter | None = None,
         task: str | int | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
@@ -234,13 +242,16 @@ class RetrieveThenSteerPolicy(KeyedModule):
         )
         self.aggregator = EliteAggregator(layout or ActionLayout(policy.action_dim), tau=tau)
         self.guidance = guidance if guidance is not None else AdaptiveGuidance(s_ref=gamma_sim)
-        if agreement_gate is not None and not isinstance(sampler, FlowEulerSampler):
-            raise ValueError(
-                "RetrieveThenSteerPolicy: agreement_gate reads the flow policy's first velocity "
-                f"evaluation; the {type(sampler).__name__} sampler has none. Use a flow "
-                "sampler (prior_guided_flow) or drop the gate."
-            )
+        for name, stage in (("agreement_gate", agreement_gate),
+                            ("agreement_filter", agreement_filter)):
+            if stage is not None and not isinstance(sampler, FlowEulerSampler):
+                raise ValueError(
+                    f"RetrieveThenSteerPolicy: {name} reads the flow policy's first velocity "
+                    f"evaluation; the {type(sampler).__name__} sampler has none. Use a flow "
+                    f"sampler (prior_guided_flow) or drop the {name}."
+                )
         self.agreement_gate = agreement_gate
+        self.agreement_filter = agreement_filter
         self.generator = generator
         self._pull_observation_keys()
         self._forward_stage_keys()
@@ -249,7 +260,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
     # ------------------------------------------------------------------ keys
     def stages(self) -> list[KeyedModule]:
         """The keyed stages in call order (the DTW filter only with ``use_dtw``)."""
-        return [s for s in (self.key_encoder, self.retriever, self.consistency_filter,
+        return [s for s in (self.key_encoder, self.retriever,
+                            getattr(self, "agreement_filter", None), self.consistency_filter,
                             self.aggregator, self.guidance,
                             getattr(self, "agreement_gate", None)) if s is not None]
 
@@ -284,6 +296,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
             names = (*names, "evidence", "source_episodes")
         if getattr(self, "agreement_gate", None) is not None:
             names = (*names, "mean_action", "agreement")
+        elif getattr(self, "agreement_filter", None) is not None:
+            names = (*names, "mean_action")
         return names
 
     def _refresh_keys(self) -> None:
@@ -339,6 +353,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
         td.set(keys.cand_index, torch.zeros(batch, k, dtype=torch.long, device=device))
         td.set(keys.cand_actions, key.new_zeros(batch, k, *shape[1:]))
         td.set(keys.cand_mask, torch.zeros(batch, k, dtype=torch.bool, device=device))
+        self._fill_without_prior(td, shape)
+
+    def _fill_without_prior(self, td: TensorDictBase, shape: tuple[int, int, int]) -> None:
+        """Writes what the stages after retrieval write when no candidate is left."""
+        keys = self.tensor_keys
+        key = td.get(keys.key)
+        batch, k, device = shape[0], self.retriever.k, key.device
         if self.consistency_filter is not None:
             td.set(keys.dtw_r, key.new_zeros(batch, k))
         td.set(keys.weights, key.new_zeros(batch, k))
@@ -349,6 +370,21 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if isinstance(self.guidance, EvidenceGuidance):
             td.set(keys.evidence, key.new_zeros(batch))
             td.set(keys.source_episodes, torch.zeros(batch, dtype=torch.long, device=device))
+
+    def _steer(self, td: TensorDictBase, shape: tuple[int, int, int]) -> None:
+        """Retrieval, candidate filters, aggregation and guidance. Where no candidate is left
+        after retrieval and the agreement filter, the DTW filter and the aggregation do not
+        run (they could not produce a prior); the entries take their no-prior values."""
+        self.retriever(td)
+        if self.agreement_filter is not None:
+            self.agreement_filter(td)
+        if not bool(td.get(self.tensor_keys.cand_mask).any()):
+            self._fill_without_prior(td, shape)
+            return
+        if self.consistency_filter is not None:
+            self.consistency_filter(td)
+        self.aggregator(td)
+        self.guidance(td)
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""
@@ -412,20 +448,6 @@ class RetrieveThenSteerPolicy(KeyedModule):
         self._check_key(key)
         batch = td.shape[0]
         shape = (batch, policy.chunk_size, policy.action_dim)
-        if self.sampler.uses_prior and len(self.memory) > 0:
-            self.retriever(td)
-            if self.consistency_filter is not None:
-                self.consistency_filter(td)
-            self.aggregator(td)
-            self.guidance(td)
-            steer = td.get(keys.steer, None)
-            if steer is not None:  # the env's SteeringGuard: this episode runs unsteered
-                has = td.get(keys.has_prior) & steer.reshape(batch).to(torch.bool)
-                td.set(keys.has_prior, has)
-                td.set(keys.t0, torch.where(has, td.get(keys.t0), torch.ones_like(td.get(keys.t0))))
-        else:
-            # no retrieval: the same entries, with the values of an empty memory
-            self._fill_without_retrieval(td, shape)
         noise = td.get(keys.noise, None)
         if noise is None:
             noise = torch.randn(shape, generator=self.generator, dtype=key.dtype)
@@ -435,12 +457,23 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{shape}, got {tuple(noise.shape)}."
             )
         extra = {}
-        if self.agreement_gate is not None:
+        if self.agreement_gate is not None or self.agreement_filter is not None:
             # the base path's first velocity: the policy's mean action, reused by the sampler
             first = policy.velocity(noise, noise.new_ones(batch), cond)
             td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
-            self.agreement_gate(td)
             extra["first_velocity"] = first
+        if self.sampler.uses_prior and len(self.memory) > 0:
+            self._steer(td, shape)
+            steer = td.get(keys.steer, None)
+            if steer is not None:  # the env's SteeringGuard: this episode runs unsteered
+                has = td.get(keys.has_prior) & steer.reshape(batch).to(torch.bool)
+                td.set(keys.has_prior, has)
+                td.set(keys.t0, torch.where(has, td.get(keys.t0), torch.ones_like(td.get(keys.t0))))
+        else:
+            # no retrieval: the same entries, with the values of an empty memory
+            self._fill_without_retrieval(td, shape)
+        if self.agreement_gate is not None:
+            self.agreement_gate(td)
         has_prior = td.get(keys.has_prior)
         t0 = td.get(keys.t0)
         prior = policy.normalize(td.get(keys.prior))

@@ -19,11 +19,11 @@ from tests._browser import Browser, find_chromium
 
 H, W = 48, 64
 BAR = 14  # caption strip of a 48-row video (side_by_side: max(14, 2 round(H / 20)))
-#: two short episodes per arm; the paper's rule with a fixed open gate, so that the second
+#: two short episodes per arm; the paper's pipeline with a fixed open gate, so that the second
 #: RtS episode is steered from the first one's (unverified) entries
 TINY = {"episodes": 2, "env": {"max_steps": 20}, "progress": False, "logger": "",
         "memory": {"verify": False, "truncate": False}, "guard": {"enabled": False},
-        "rts": {"confidence": "paper", "gamma_sim": -1.0},
+        "rts": {"confidence": "paper", "gamma_sim": -1.0, "policy_agreement": False},
         "video": {"episodes": [0, -1], "size": [H, W], "camera": "top"}}
 
 

@@ -92,3 +92,16 @@ def test_agreement_gate_refuses_bad_bands():
         PolicyAgreementGate(low=0.3, high=0.3)
     with pytest.raises(ValueError, match="num_steps"):
         PolicyAgreementGate(num_steps=0)
+
+
+def test_agreement_filter_keeps_candidates_close_to_the_policy_mean():
+    from rts_torchrl.modules import PolicyAgreementFilter
+
+    f = PolicyAgreementFilter(high=0.3, action_transform=lambda a: 2.0 * a)
+    # normalised: 2 * (a - 0); RMS over [H=2, A=1]: candidate 0 -> 0.2, 1 -> sqrt((0.04+0.36)/2)
+    actions = torch.tensor([[[0.1], [0.1]], [[0.1], [0.3]], [[0.0], [0.0]]]).unsqueeze(0)
+    td = TensorDict({("rts", "cand_actions"): actions,
+                     ("rts", "cand_mask"): torch.tensor([[True, True, False]]),
+                     ("rts", "mean_action"): torch.zeros(1, 2, 1)}, [1])
+    # sqrt(0.2) = 0.447 > 0.3 drops candidate 1; candidate 2 was not kept before
+    assert f(td)["rts", "cand_mask"].tolist() == [[True, False, False]]

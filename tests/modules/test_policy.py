@@ -16,8 +16,10 @@ from rts_torchrl.modules import (
     DDIMSampler,
     DDPMSampler,
     DirectReplay,
+    DTWConsistencyFilter,
     EvidenceGuidance,
     FlowEulerSampler,
+    PolicyAgreementFilter,
     PolicyAgreementGate,
     PriorGuidedDDIMSampler,
     PriorGuidedFlowSampler,
@@ -567,3 +569,47 @@ def test_the_guards_switch_drops_the_prior_whatever_the_guidance():
     base = base_chunk(policy, obs[:1].expand(2, OBS), noise)
     assert torch.equal(td["vla_action", "chunk"][1], base[1])
     assert not torch.equal(td["vla_action", "chunk"][0], base[0])
+
+
+class CountingDTW(DTWConsistencyFilter):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.calls = 0
+
+    def forward(self, tensordict):
+        self.calls += 1
+        return super().forward(tensordict)
+
+
+def test_agreement_filter_drops_far_candidates_and_skips_dtw_when_none_is_left():
+    actor, plain = flow_policy()
+    obs, noise = torch.randn(1, OBS), torch.randn(1, H, A)
+    cond = plain.encode(TensorDict(observation=obs, batch_size=[1]))
+    mean = plain.unnormalize(noise - plain.velocity(noise, torch.ones(1), cond))[0]
+    memory = SuccessMemory(OBS, H, A)
+    # two candidates near the policy's mean action, three far from it
+    chunks = torch.stack([mean, mean + 0.01, mean + 3.0, mean - 3.0, mean + 4.0])
+    memory.extend(obs.expand(5, OBS), chunks, episode=torch.arange(5))
+    rts = RetrieveThenSteerPolicy(
+        plain, memory, k=5, gamma_sim=0.5, agreement_filter=PolicyAgreementFilter(
+            high=0.3, action_transform=plain.normalize),
+        guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=plain.normalize)
+    rts.set_keys()
+    td = decide(rts, obs, noise)
+    kept = td["rts", "cand_actions"][0][td["rts", "cand_mask"][0]]
+    assert kept.shape[0] == 2 and (kept - mean).abs().max() <= 0.01 + 1e-6
+    assert rts.consistency_filter.calls == 1 and td["rts", "has_prior"].item()
+    # a memory whose candidates all disagree: no DTW, no aggregation, the base chunk
+    far = SuccessMemory(OBS, H, A)
+    far.extend(obs.expand(3, OBS), chunks[2:], episode=torch.arange(3))
+    rts = RetrieveThenSteerPolicy(
+        plain, far, k=5, gamma_sim=0.5, agreement_filter=PolicyAgreementFilter(
+            high=0.3, action_transform=plain.normalize),
+        guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=plain.normalize)
+    rts.set_keys()
+    td = decide(rts, obs, noise)
+    assert rts.consistency_filter.calls == 0 and not td["rts", "has_prior"].any()
+    assert not td["rts", "cand_mask"].any() and td["rts", "t0"].item() == 1.0
+    assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
