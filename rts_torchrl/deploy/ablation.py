@@ -97,6 +97,10 @@ def _merge(base: dict, override: Mapping) -> dict:
     return out
 
 
+#: (group, setting, default) of settings added after runs were cached with the ids they have
+_ADDED_LATER = (("rts", "agreement_filter", False),)
+
+
 def _run_id(cfg: DeployConfig, arm: str) -> str:
     """Identical settings share one cached run, whichever study asks for them."""
     import hashlib
@@ -107,6 +111,10 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     # an ablation records no videos (AblateConfig refuses video.episodes); ``False`` is the
     # value the field had before it took settings, so runs cached before keep their ids
     settings["video"] = False
+    # settings added later leave the ids of runs cached before unchanged at their default
+    for group, name, default in _ADDED_LATER:
+        if settings.get(group, {}).get(name, object()) == default:
+            settings[group].pop(name)
     if arm == "base":
         # the frozen base never reads the RtS settings: one cached base run serves them all
         for name in ("sampler", "memory", "rts", "guard"):
