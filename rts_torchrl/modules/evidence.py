@@ -133,18 +133,30 @@ class EvidenceGuidance(AdaptiveGuidance):
         self.spread_low, self.spread_high = float(spread_low), float(spread_high)
         self.action_transform = action_transform
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _source_episodes(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """(distinct source episodes of the kept candidates ``[B]``, the valid mask)."""
         keys = self.tensor_keys
-        super().forward(tensordict)
         mask = tensordict.get(keys.cand_mask)
         rows = tensordict.get(keys.cand_index)
         episodes = torch.zeros_like(rows)
-        if rows.numel() and len(self.memory):
+        if rows.numel() and len(self.memory) and bool(mask.any()):
             valid = mask & (rows >= 0)
             safe = torch.where(valid, rows, torch.zeros_like(rows))
             episodes = self.memory.get(safe.reshape(-1))["episode"].reshape(rows.shape)
             mask = valid
-        n = distinct_count(episodes, mask)
+        return distinct_count(episodes, mask), mask
+
+    def can_steer(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``[B]`` bool: whether the candidates kept so far come from at least
+        ``min_episodes`` distinct episodes. Filters that only drop candidates (DTW) cannot
+        raise that count, so a ``False`` row gets no prior whatever they do: the RtS policy
+        skips them there."""
+        return self._source_episodes(tensordict)[0] >= self.min_episodes
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        super().forward(tensordict)
+        n, mask = self._source_episodes(tensordict)
         actions = tensordict.get(keys.cand_actions)
         if self.action_transform is not None:
             actions = self.action_transform(actions)

@@ -373,12 +373,20 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
     def _steer(self, td: TensorDictBase, shape: tuple[int, int, int]) -> None:
         """Retrieval, candidate filters, aggregation and guidance. Where no candidate is left
-        after retrieval and the agreement filter, the DTW filter and the aggregation do not
-        run (they could not produce a prior); the entries take their no-prior values."""
+        after retrieval and the agreement filter, or (with :class:`EvidenceGuidance`) they come
+        from fewer than ``min_episodes`` distinct episodes, the DTW filter and the aggregation
+        do not run (they could not produce a prior); the entries take their no-prior values."""
         self.retriever(td)
         if self.agreement_filter is not None:
             self.agreement_filter(td)
-        if not bool(td.get(self.tensor_keys.cand_mask).any()):
+        mask = td.get(self.tensor_keys.cand_mask)
+        if bool(mask.any()) and isinstance(self.guidance, EvidenceGuidance):
+            # too few distinct source episodes already: no later stage can make a prior
+            possible = self.guidance.can_steer(td)
+            if not bool(possible.all()):
+                mask = mask & possible.unsqueeze(-1)
+                td.set(self.tensor_keys.cand_mask, mask)
+        if not bool(mask.any()):
             self._fill_without_prior(td, shape)
             return
         if self.consistency_filter is not None:

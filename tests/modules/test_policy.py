@@ -613,3 +613,24 @@ def test_agreement_filter_drops_far_candidates_and_skips_dtw_when_none_is_left()
     assert rts.consistency_filter.calls == 0 and not td["rts", "has_prior"].any()
     assert not td["rts", "cand_mask"].any() and td["rts", "t0"].item() == 1.0
     assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
+
+
+@pytest.mark.parametrize("episodes", [2, 3])
+def test_dtw_is_skipped_when_too_few_source_episodes_are_left(episodes):
+    _, plain = flow_policy()
+    obs, noise = torch.randn(1, OBS), torch.randn(1, H, A)
+    memory = SuccessMemory(OBS, H, A)  # five entries ...
+    chunk = stored_chunk()
+    memory.extend(obs.expand(5, OBS), torch.stack([chunk + 0.01 * i for i in range(5)]),
+                  episode=torch.arange(5) % episodes)  # ... from 2 or 3 episodes
+    rts = RetrieveThenSteerPolicy(
+        plain, memory, k=5, gamma_sim=0.5,
+        guidance=EvidenceGuidance(memory, s_ref=0.5, min_episodes=3, full_episodes=3,
+                                  spread_low=0.0, spread_high=1e6, fixed_t0=0.4))
+    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=plain.normalize)
+    rts.set_keys()
+    td = decide(rts, obs, noise)
+    assert rts.consistency_filter.calls == (1 if episodes == 3 else 0)
+    assert td["rts", "has_prior"].item() == (episodes == 3)
+    if episodes == 2:
+        assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
