@@ -159,13 +159,12 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     else:
         guidance = AdaptiveGuidance(**schedule)
     gate = candidates = None
-    if r.policy_agreement and isinstance(sampler, FlowEulerSampler):
-        # the gate reads the flow sampler's first velocity; other samplers run without it
+    flow = isinstance(sampler, FlowEulerSampler)  # both read the flow sampler's first velocity
+    if r.policy_agreement and flow:
         gate = PolicyAgreementGate(low=r.agreement_low, high=r.agreement_high,
                                    num_steps=frozen.num_steps, action_transform=frozen.normalize)
-        if r.agreement_filter:
-            candidates = PolicyAgreementFilter(high=r.agreement_high,
-                                               action_transform=frozen.normalize)
+    if r.agreement_filter and flow:
+        candidates = PolicyAgreementFilter(high=r.agreement_high, action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,

@@ -375,7 +375,10 @@ class DecisionNoise(_EpisodeTransform):
 
     The entry is ``[*B, H, A]`` at ``noise`` (the policy's ``("rts", "noise")``), written at
     reset and after every step; :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` reads
-    it instead of drawing its own.
+    it instead of drawing its own. Only this initial noise is paired: random numbers a
+    sampler or an adapter draws itself (the stochastic DDPM sampler's per-step noise, the
+    LeRobot adapters' padding noise for ``max_action_dim > action_dim``) still come from
+    their own streams, so with those an unsteered RtS decision is not exactly the base arm's.
 
     Args:
         shape (tuple of int): ``(H, A)``, the policy's normalised chunk shape.

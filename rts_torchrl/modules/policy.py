@@ -152,9 +152,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 ``("rts", "dtw_r")``.
             weights, prior, has_prior: aggregation. Default to ``("rts", <name>)``.
             confidence, t0: guidance. Default to ``("rts", <name>)``.
-            mean_action, agreement: the frozen policy's mean action and the prior's distance
-                from it (written with an ``agreement_gate`` only). Default to
-                ``("rts", <name>)``.
+            mean_action, agreement: the frozen policy's mean action (written with an
+                ``agreement_gate`` or an ``agreement_filter``) and the prior's distance from it
+                (with an ``agreement_gate``). Default to ``("rts", <name>)``.
             evidence, source_episodes: written by an
                 :class:`~rts_torchrl.modules.EvidenceGuidance` only. Default to
                 ``("rts", <name>)``.

@@ -98,13 +98,16 @@ class FlowEulerSampler(Sampler):
                   first_velocity: Tensor | None = None) -> Tensor:
         """Euler from per-element ``t0`` to 0 with the base step ``1/N`` (last step shortened).
 
-        ``ceil(t0 N)`` steps; for ``t0 = 1`` this is exactly the base sampler.
+        ``ceil(t0 N)`` steps; for ``t0 = 1`` this is exactly the base sampler. The rows'
+        schedules are right-aligned: a row with fewer steps starts later, so every row takes
+        its last step in the last iteration and a batch costs ``max ceil(t0 N)`` evaluations.
 
         Keyword Args:
             first_velocity (Tensor, optional): ``[B, H, A]`` :math:`v_\theta(x, 1, z)`, already
-                evaluated on this batch (e.g. by :class:`~rts_torchrl.modules.PolicyAgreementGate`'s
-                caller): elements that start at ``t0 = 1`` take their first step from it
-                instead of evaluating the velocity again, with the same arithmetic.
+                evaluated on this batch (by :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy`
+                for its agreement stages): the elements that start at ``t0 = 1`` take their
+                first step from it instead of evaluating the velocity again, with the same
+                arithmetic, so a batch costs no more evaluations than the base sampler.
         """
         n = policy.num_steps
         t0 = t0.to(x.dtype)
@@ -118,13 +121,16 @@ class FlowEulerSampler(Sampler):
                     f"FlowEulerSampler: first_velocity {tuple(first_velocity.shape)} must have "
                     f"the shape of the state {tuple(x.shape)}."
                 )
-            done_first = steps == n
+            done_first = t0 >= 1.0  # only these rows' first step is at t = 1
             dt = (start / n).clamp(max=base_dt).reshape(-1, *([1] * (x.ndim - 1)))
             x = torch.where(done_first.reshape(dt.shape), x - dt * first_velocity, x)
-        for k in range(int(steps.max())):
+        total = int(steps.max())
+        offset = total - steps  # right-aligned schedules
+        for j in range(total):
+            k = (j - offset).clamp(min=0)  # each row's own step index
             t = (start - k) / n
             dt = t.clamp(max=base_dt)
-            active = (steps > k) & ~(done_first & (k == 0))
+            active = (j >= offset) & ~(done_first & (k == 0))
 
             def step(x_sub, cond_sub, t=t, dt=dt):
                 v = policy.velocity(x_sub, t, cond_sub)

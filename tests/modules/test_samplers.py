@@ -432,3 +432,35 @@ class TestFirstVelocityReuse:
         with pytest.raises(ValueError, match="first_velocity"):
             FlowEulerSampler()(policy, empty_cond(policy, 2), torch.randn(2, H, A),
                                first_velocity=torch.randn(1, H, A))
+
+    def test_a_steered_row_near_t1_does_not_take_the_reused_velocity(self):
+        # t0 = 0.95 takes ceil(9.5) = 10 steps like the base, but its first one is at t = 0.95
+        _, policy = mlp_flow(num_steps=10)
+        obs = torch.randn(2, 4)
+        cond = policy.encode(TensorDict(observation=obs, batch_size=[2]))
+        noise, prior = torch.randn(2, H, A), torch.randn(2, H, A)
+        first = policy.velocity(noise, torch.ones(2), cond)
+        kwargs = dict(prior=prior, t0=torch.tensor([0.95, 1.0]), has_prior=torch.tensor([True, False]))
+        with_first = PriorGuidedFlowSampler()(policy, cond, noise, first_velocity=first, **kwargs)
+        without = PriorGuidedFlowSampler()(policy, cond, noise, **kwargs)
+        assert torch.equal(with_first, without)
+
+    def test_a_mixed_batch_costs_the_base_samplers_evaluations(self):
+        c = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]], dtype=F64)
+        policy = LinearFlow(c, num_steps=10)
+        noise, prior = torch.randn(3, H, A, dtype=F64), torch.randn(3, H, A, dtype=F64)
+        cond = empty_cond(policy, 3)
+        first = policy.velocity(noise, torch.ones(3, dtype=F64), cond)
+        policy.times.clear()
+        t0 = torch.tensor([1.0, 0.4, 0.75], dtype=F64)
+        out = PriorGuidedFlowSampler()(policy, cond, noise, prior=prior, t0=t0,
+                                       has_prior=torch.tensor([False, True, True]),
+                                       first_velocity=first)
+        assert len(policy.times) == 9  # + the given first velocity: 10, as the base sampler
+        # right-aligned: the t0 = 0.4 row's 4 steps are the last 4 iterations
+        assert [round(float(t[1]), 6) for t in policy.times[-4:]] == [0.4, 0.3, 0.2, 0.1]
+        x0 = torch.where(torch.tensor([False, True, True]).reshape(3, 1, 1),
+                         (1 - t0).reshape(3, 1, 1) * prior + t0.reshape(3, 1, 1) * noise, noise)
+        for b in range(3):
+            torch.testing.assert_close(out[b], hand_euler(x0[b], c, flow_dts(t0[b].item(), 10)),
+                                       rtol=1e-10, atol=1e-10)
