@@ -146,12 +146,15 @@ class EvidenceGuidance(AdaptiveGuidance):
             mask = valid
         return distinct_count(episodes, mask), mask
 
+    def source_episode_count(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``[B]`` distinct source episodes of the candidates kept so far. Filters that only
+        drop candidates (DTW) cannot raise it, so a row below ``min_episodes`` gets no prior
+        whatever they do: the RtS policy skips the DTW filter and the aggregation there."""
+        return self._source_episodes(tensordict)[0]
+
     def can_steer(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``[B]`` bool: whether the candidates kept so far come from at least
-        ``min_episodes`` distinct episodes. Filters that only drop candidates (DTW) cannot
-        raise that count, so a ``False`` row gets no prior whatever they do: the RtS policy
-        skips them there."""
-        return self._source_episodes(tensordict)[0] >= self.min_episodes
+        """``[B]`` bool: :meth:`source_episode_count` ``>= min_episodes``."""
+        return self.source_episode_count(tensordict) >= self.min_episodes
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
@@ -228,7 +231,7 @@ class PolicyAgreementGate(KeyedModule):
             prior, mean_action: read, ``[B, H, A]`` (environment action space).
             has_prior, t0: read and rewritten, ``[B]``.
             evidence: optional, scaled by the agreement where present.
-            agreement: written, :math:`\delta` ``[B]``.
+            agreement: written, :math:`\delta` ``[B]`` (``0`` where no prior came in).
         """
 
         prior: NestedKey = PRIOR_KEY
@@ -266,9 +269,11 @@ class PolicyAgreementGate(KeyedModule):
         has = tensordict.get(keys.has_prior) & (strength > 0)
         if self.num_steps is not None:
             has = has & (torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps)
+        # a decision that came without a prior has no distance to report
+        incoming = tensordict.get(keys.has_prior)
         tensordict.set(keys.has_prior, has)
         tensordict.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
-        tensordict.set(keys.agreement, delta)
+        tensordict.set(keys.agreement, torch.where(incoming, delta, torch.zeros_like(delta)))
         evidence = tensordict.get(keys.evidence, None)
         if evidence is not None:
             tensordict.set(keys.evidence, torch.where(has, evidence * strength, torch.zeros_like(evidence)))

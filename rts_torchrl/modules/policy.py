@@ -379,20 +379,27 @@ class RetrieveThenSteerPolicy(KeyedModule):
         self.retriever(td)
         if self.agreement_filter is not None:
             self.agreement_filter(td)
-        mask = td.get(self.tensor_keys.cand_mask)
+        keys = self.tensor_keys
+        mask = td.get(keys.cand_mask)
+        counted = None  # (rows skipped, their distinct source episodes) for the log
         if bool(mask.any()) and isinstance(self.guidance, EvidenceGuidance):
             # too few distinct source episodes already: no later stage can make a prior
-            possible = self.guidance.can_steer(td)
+            n = self.guidance.source_episode_count(td)
+            possible = n >= self.guidance.min_episodes
             if not bool(possible.all()):
+                counted = (~possible, n)
                 mask = mask & possible.unsqueeze(-1)
-                td.set(self.tensor_keys.cand_mask, mask)
+                td.set(keys.cand_mask, mask)
         if not bool(mask.any()):
             self._fill_without_prior(td, shape)
-            return
-        if self.consistency_filter is not None:
-            self.consistency_filter(td)
-        self.aggregator(td)
-        self.guidance(td)
+        else:
+            if self.consistency_filter is not None:
+                self.consistency_filter(td)
+            self.aggregator(td)
+            self.guidance(td)
+        if counted is not None:
+            skipped, n = counted
+            td.set(keys.source_episodes, torch.where(skipped, n, td.get(keys.source_episodes)))
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""

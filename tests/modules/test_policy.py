@@ -632,5 +632,6 @@ def test_dtw_is_skipped_when_too_few_source_episodes_are_left(episodes):
     td = decide(rts, obs, noise)
     assert rts.consistency_filter.calls == (1 if episodes == 3 else 0)
     assert td["rts", "has_prior"].item() == (episodes == 3)
+    assert td["rts", "source_episodes"].item() == episodes  # logged also where skipped
     if episodes == 2:
         assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
