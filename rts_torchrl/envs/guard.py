@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Categorical
 
-from rts_torchrl.envs.episodes import _EpisodeTransform
+from rts_torchrl.envs.episodes import _EpisodeTransform, _reset_envs
 from rts_torchrl.keys import STEER_KEY
 
 __all__ = ["SteeringGuard", "steering_worse_probability"]
@@ -194,9 +194,7 @@ class SteeringGuard(_EpisodeTransform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         n = max(1, tensordict_reset.batch_size.numel())
-        mask = None if tensordict is None else tensordict.get(self.tensor_keys.reset, None)
-        envs = range(n) if mask is None else mask.reshape(-1).nonzero().reshape(-1).tolist()
-        for b in envs:
+        for b in _reset_envs(self, tensordict, n):
             self.start_episode(b)
         self._flag(tensordict_reset)
         return tensordict_reset

@@ -11,6 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Transform
 
+from rts_torchrl.envs.episodes import _reset_envs
 from rts_torchrl.keys import KEY_KEY, rename_keys
 from rts_torchrl.memory import CommitResult, SuccessMemory
 
@@ -317,12 +318,7 @@ class SuccessMemoryWriter(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         n = len(self.memory.buffers)
-        mask = None if tensordict is None else tensordict.get(self.tensor_keys.reset, None)
-        if mask is None:
-            envs = range(n)
-        else:
-            envs = mask.reshape(-1).nonzero().reshape(-1).tolist()
-        for b in envs:
+        for b in _reset_envs(self, tensordict, n):
             if b < n and self.memory.buffers[b].num_decisions:
                 self.memory.discard(b)
         return tensordict_reset

@@ -266,13 +266,13 @@ class PolicyAgreementGate(KeyedModule):
         delta = prior_disagreement(prior, mean)
         strength = agreement_strength(delta, low=self.low, high=self.high)
         t0 = evidence_t0(tensordict.get(keys.t0), strength)
-        has = tensordict.get(keys.has_prior) & (strength > 0)
+        incoming = tensordict.get(keys.has_prior)
+        has = incoming & (strength > 0)
         if self.num_steps is not None:
             has = has & (torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps)
-        # a decision that came without a prior has no distance to report
-        incoming = tensordict.get(keys.has_prior)
         tensordict.set(keys.has_prior, has)
         tensordict.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
+        # a decision that came without a prior has no distance to report
         tensordict.set(keys.agreement, torch.where(incoming, delta, torch.zeros_like(delta)))
         evidence = tensordict.get(keys.evidence, None)
         if evidence is not None:

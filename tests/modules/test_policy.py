@@ -581,6 +581,13 @@ class CountingDTW(DTWConsistencyFilter):
         return super().forward(tensordict)
 
 
+def counting_dtw(rts, policy):
+    """``rts`` with its DTW filter replaced by a :class:`CountingDTW` (same settings)."""
+    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=policy.normalize)
+    rts.set_keys()
+    return rts
+
+
 def test_agreement_filter_drops_far_candidates_and_skips_dtw_when_none_is_left():
     actor, plain = flow_policy()
     obs, noise = torch.randn(1, OBS), torch.randn(1, H, A)
@@ -590,12 +597,14 @@ def test_agreement_filter_drops_far_candidates_and_skips_dtw_when_none_is_left()
     # two candidates near the policy's mean action, three far from it
     chunks = torch.stack([mean, mean + 0.01, mean + 3.0, mean - 3.0, mean + 4.0])
     memory.extend(obs.expand(5, OBS), chunks, episode=torch.arange(5))
-    rts = RetrieveThenSteerPolicy(
-        plain, memory, k=5, gamma_sim=0.5, agreement_filter=PolicyAgreementFilter(
-            high=0.3, action_transform=plain.normalize),
-        guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
-    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=plain.normalize)
-    rts.set_keys()
+
+    def filtered(memory):
+        return counting_dtw(RetrieveThenSteerPolicy(
+            plain, memory, k=5, gamma_sim=0.5, agreement_filter=PolicyAgreementFilter(
+                high=0.3, action_transform=plain.normalize),
+            guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4)), plain)
+
+    rts = filtered(memory)
     td = decide(rts, obs, noise)
     kept = td["rts", "cand_actions"][0][td["rts", "cand_mask"][0]]
     assert kept.shape[0] == 2 and (kept - mean).abs().max() <= 0.01 + 1e-6
@@ -603,12 +612,7 @@ def test_agreement_filter_drops_far_candidates_and_skips_dtw_when_none_is_left()
     # a memory whose candidates all disagree: no DTW, no aggregation, the base chunk
     far = SuccessMemory(OBS, H, A)
     far.extend(obs.expand(3, OBS), chunks[2:], episode=torch.arange(3))
-    rts = RetrieveThenSteerPolicy(
-        plain, far, k=5, gamma_sim=0.5, agreement_filter=PolicyAgreementFilter(
-            high=0.3, action_transform=plain.normalize),
-        guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
-    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=plain.normalize)
-    rts.set_keys()
+    rts = filtered(far)
     td = decide(rts, obs, noise)
     assert rts.consistency_filter.calls == 0 and not td["rts", "has_prior"].any()
     assert not td["rts", "cand_mask"].any() and td["rts", "t0"].item() == 1.0
@@ -623,12 +627,10 @@ def test_dtw_is_skipped_when_too_few_source_episodes_are_left(episodes):
     chunk = stored_chunk()
     memory.extend(obs.expand(5, OBS), torch.stack([chunk + 0.01 * i for i in range(5)]),
                   episode=torch.arange(5) % episodes)  # ... from 2 or 3 episodes
-    rts = RetrieveThenSteerPolicy(
+    rts = counting_dtw(RetrieveThenSteerPolicy(
         plain, memory, k=5, gamma_sim=0.5,
         guidance=EvidenceGuidance(memory, s_ref=0.5, min_episodes=3, full_episodes=3,
-                                  spread_low=0.0, spread_high=1e6, fixed_t0=0.4))
-    rts.consistency_filter = CountingDTW(kappa=2.0, action_transform=plain.normalize)
-    rts.set_keys()
+                                  spread_low=0.0, spread_high=1e6, fixed_t0=0.4)), plain)
     td = decide(rts, obs, noise)
     assert rts.consistency_filter.calls == (1 if episodes == 3 else 0)
     assert td["rts", "has_prior"].item() == (episodes == 3)
