@@ -13,13 +13,17 @@ drawn once in float64 with ``--seed``:
   single-threaded by default) on the float64 numpy array.
 
 All three are warmed up first (our C++ kernel builds on first use; tslearn JIT-compiles)
-and checked to agree numerically. Each call is timed alone with ``time.perf_counter``,
+and checked to agree numerically. Everything is timed twice: on an otherwise idle machine,
+and with a second process of our own spinning on the other core (``--no-load`` skips that
+pass), the condition of a deployment beside another job. Each call is timed alone with ``time.perf_counter``,
 the methods interleaved in ``--rounds`` blocks (so bursts of load on a shared machine hit
 them alike), each block after one untimed call; the table reports medians and
 interquartile ranges. The design target
 (docs/DESIGN "Numbers we hold ourselves to") is "faster than both": the script exits
 with status 1, after writing its section, if ours at either dtype (default threads) is
-not faster than both baselines (their defaults) at every K, or if the methods disagree.
+not faster than both baselines (their defaults) at every K in both conditions, or if ours
+at one thread is not faster than dtaidistance's ``parallel=False``, or if the methods
+disagree.
 
 Run from the repository root::
 
@@ -31,7 +35,10 @@ It prints the table and replaces the "Pairwise DTW" section of docs/benchmarks.m
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import sys
+import time
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -88,10 +95,38 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--no-write", action="store_true", help="print only; leave docs/benchmarks.md alone"
     )
+    parser.add_argument(
+        "--no-load", action="store_true", help="skip the pass with the other core kept busy"
+    )
     return parser.parse_args()
 
 
-def measure(k: int, x64: np.ndarray, args: argparse.Namespace):
+def _spin(stop) -> None:
+    """Busy loop until ``stop`` is set (the competing process)."""
+    x = 0
+    while not stop.is_set():
+        for _ in range(100_000):
+            x += 1
+
+
+@contextmanager
+def busy_core():
+    """A second process spinning (one core busy) for the duration of the block."""
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    proc = ctx.Process(target=_spin, args=(stop,), daemon=True)
+    proc.start()
+    time.sleep(0.5)  # let it reach its loop
+    try:
+        yield
+    finally:
+        stop.set()
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+
+
+def measure(k: int, x64: np.ndarray, args: argparse.Namespace, condition: str = "idle"):
     """Agreement and timings at one ``K``: ``(table rows, agreement rows, verdicts)``."""
     t32 = torch.from_numpy(x64).to(torch.float32)
     t64 = torch.from_numpy(x64).clone()
@@ -132,6 +167,7 @@ def measure(k: int, x64: np.ndarray, args: argparse.Namespace):
         rows.append(
             [
                 name,
+                condition,
                 k,
                 k * (k - 1) // 2,
                 f"{t.median:.3f}",
@@ -141,7 +177,9 @@ def measure(k: int, x64: np.ndarray, args: argparse.Namespace):
             ]
         )
         if name in (OURS32, OURS64):  # the target: our defaults vs their defaults
-            verdicts.append((name, k, t.median < dtai and t.median < tsl))
+            verdicts.append((name, condition, k, t.median < dtai and t.median < tsl))
+        elif name == OURS32_1T:  # and one thread vs their single-threaded kernel
+            verdicts.append((name, condition, k, t.median < dtai))
     return rows, agreement, verdicts
 
 
@@ -159,8 +197,14 @@ def main() -> int:
         rows += r
         agreement += a
         verdicts += v
+    if not args.no_load:
+        with busy_core():
+            for k in KS:
+                r, _, v = measure(k, data[k], args, "other core busy")
+                rows += r
+                verdicts += v
 
-    headers = ["method", "K", "pairs", "median ms", "IQR ms", "vs dtaidistance", "vs tslearn"]
+    headers = ["method", "load", "K", "pairs", "median ms", "IQR ms", "vs dtaidistance", "vs tslearn"]
     print()
     print_table(headers, rows)
     print()
@@ -172,12 +216,14 @@ def main() -> int:
 
     all_agree = all(ok for *_, ok in agreement)
     faster = all(ok for *_, ok in verdicts)
+    conditions = "idle and with the other core busy" if not args.no_load else "idle"
     verdict = (
         "PASS: ours (float32 and float64, default threads) is faster than both "
-        "baselines at every K."
+        f"baselines at every K, {conditions}; ours at one thread is faster than "
+        "dtaidistance parallel=False."
         if faster
-        else "FAIL: ours is not faster than both baselines at "
-        + ", ".join(f"{name} K={k}" for name, k, ok in verdicts if not ok)
+        else "FAIL: ours is not faster at "
+        + ", ".join(f"{name} ({cond}) K={k}" for name, cond, k, ok in verdicts if not ok)
         + "."
     )
     if not all_agree:
@@ -203,7 +249,11 @@ method, each block after one untimed call.
 Speedup = baseline median / our median, same run; each of our rows is compared with
 the dtaidistance row of the same threading (default vs default, 1 thread vs
 `parallel=False`) and with tslearn. The target is judged on our default rows against
-the baselines' defaults.
+the baselines' defaults, and the one-thread row against `parallel=False`. The
+"other core busy" rows repeat the measurement while a second Python process spins on the
+other core (started by the benchmark itself). Our kernel splits pairs over threads only
+in groups of 256 pairs, so at `K <= 20` (at most 190 pairs) it runs on the calling thread
+whatever `torch.get_num_threads()` says: a busy core cannot stall it.
 
 {format_table(headers, rows, markdown=True)}
 

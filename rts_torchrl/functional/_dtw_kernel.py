@@ -51,10 +51,10 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["kernel_available", "kernel_info", "cache_key", "dtw_pairs", "dtw_pairs_torch"]
+__all__ = ["kernel_available", "kernel_info", "kernel_threads", "cache_key", "dtw_pairs", "dtw_pairs_torch"]
 
 SOURCE = Path(__file__).with_name("csrc") / "dtw.cpp"
-ABI_VERSION = 1
+ABI_VERSION = 2
 FLAGS = ("-O3", "-march=native", "-pthread", "-shared", "-fPIC", "-std=c++17")
 DEFAULT_BUILD_TIMEOUT = 120.0
 # A private build directory older than this belongs to a killed build (a live one is
@@ -218,6 +218,8 @@ def _open(path: Path) -> ctypes.CDLL:
     for name in ("rts_dtw_pairs_f32", "rts_dtw_pairs_f64"):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, None
+    lib.rts_dtw_workers.argtypes = [ctypes.c_int64] * 4
+    lib.rts_dtw_workers.restype = ctypes.c_int64
     _self_test(lib)
     return lib
 
@@ -287,6 +289,37 @@ def _load_kernel() -> ctypes.CDLL | None:
 def kernel_available() -> bool:
     """Whether the compiled DTW recursion is in use (builds or loads it on first call)."""
     return _load_kernel() is not None
+
+
+def kernel_threads(pairs: int, rows: int, cols: int, threads: int | None = None) -> int:
+    """Threads the compiled kernel uses for ``pairs`` pairs of ``rows x cols`` steps.
+
+    The kernel splits work over threads only above about two million DTW cells
+    (``pairs * rows * cols``) per thread, so one decision's candidates (``K <= 20``,
+    ``H = 50``: 475,000 cells) run on the calling thread whatever the thread setting: a
+    second process busy on the other cores cannot stall them.
+
+    Args:
+        pairs (int): number of sequence pairs.
+        rows (int): steps of the first sequences.
+        cols (int): steps of the second sequences.
+        threads (int, optional): the cap (what :func:`dtw_pairs` passes:
+            ``torch.get_num_threads()``). Defaults to ``torch.get_num_threads()``.
+
+    Returns:
+        the number of threads, ``>= 1``; ``1`` when the compiled kernel is unavailable (the
+        pure-torch fallback then follows torch's own intra-op threading).
+
+    Examples:
+        >>> kernel_threads(190, 50, 50, threads=2)
+        1
+    """
+    lib = _load_kernel()
+    if threads is None:
+        threads = torch.get_num_threads()
+    if lib is None:
+        return 1
+    return int(lib.rts_dtw_workers(int(pairs), int(rows), int(cols), int(threads)))
 
 
 def kernel_info() -> dict:

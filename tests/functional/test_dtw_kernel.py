@@ -220,3 +220,36 @@ def test_bad_build_timeout_is_an_error(tmp_path):
         "of seconds, got 'soon'." in proc.stderr
     )
 
+
+
+def test_kernel_threads_by_problem_size():
+    """One decision's DTW (K <= 20 candidates of H = 50) runs on the calling thread
+    whatever the thread cap; large batches use up to the cap, never more groups of 8 pairs
+    than exist."""
+    from rts_torchrl.functional._dtw_kernel import kernel_available, kernel_threads
+
+    if not kernel_available():
+        pytest.skip("no C++ compiler here: the pure-torch recursion is in use")
+    for k in (10, 20):
+        pairs = k * (k - 1) // 2
+        assert kernel_threads(pairs, 50, 50, threads=2) == 1
+        assert kernel_threads(pairs, 50, 50, threads=16) == 1
+    # 2016 pairs x 2500 cells = 5.04M cells: 3 threads' worth of work
+    assert kernel_threads(2016, 50, 50, threads=2) == 2
+    assert kernel_threads(2016, 50, 50, threads=16) == 3
+    assert kernel_threads(9, 10_000, 10_000, threads=16) == 2  # 2 groups of 8 pairs
+    assert kernel_threads(2016, 50, 50, threads=1) == 1
+    # the values stay exact across thread counts
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.randn(2016, 50, 3, generator=gen), torch.randn(2016, 50, 3, generator=gen)
+    from rts_torchrl.functional._dtw_kernel import dtw_pairs
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = dtw_pairs(a, b)
+        torch.set_num_threads(2)
+        two = dtw_pairs(a, b)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one, two)

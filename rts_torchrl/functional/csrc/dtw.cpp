@@ -19,10 +19,18 @@
 namespace {
 
 constexpr int64_t LANES = 8;
-// Groups of LANES pairs per thread: small problems (one decision's K <= 20 candidates,
-// at most 24 groups) stay on the calling thread, which is faster than waking a pool and
-// does not stall when another process holds the cores.
-constexpr int64_t GRAIN = 32;
+// Work per thread, in DTW cells (pairs * rows * cols): a problem below it stays on the
+// calling thread, which is faster than starting threads and cannot stall behind another
+// process holding the other cores. One decision's K <= 20 candidates of H = 50 steps are
+// 190 * 2500 = 475,000 cells: one thread. 2^21 cells take ~2-3 ms on one core.
+constexpr int64_t CELLS_PER_THREAD = int64_t(1) << 21;
+
+int64_t dtw_workers(int64_t pairs, int64_t rows, int64_t cols, int64_t threads) {
+  const int64_t groups = (pairs + LANES - 1) / LANES;
+  const int64_t cells = pairs * rows * cols;
+  const int64_t by_work = (cells + CELLS_PER_THREAD - 1) / CELLS_PER_THREAD;
+  return std::max<int64_t>(1, std::min<int64_t>({threads, by_work, groups}));
+}
 
 template <typename scalar_t>
 void dtw_group(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t first,
@@ -86,8 +94,7 @@ template <typename scalar_t>
 void dtw_pairs_impl(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t pairs,
                     int64_t rows, int64_t cols, int64_t dims, int threads) {
   const int64_t groups = (pairs + LANES - 1) / LANES;
-  const int64_t workers =
-      std::max<int64_t>(1, std::min<int64_t>(threads, (groups + GRAIN - 1) / GRAIN));
+  const int64_t workers = dtw_workers(pairs, rows, cols, threads);
   if (workers == 1) {
     dtw_range<scalar_t>(a, b, out, pairs, rows, cols, dims, 0, groups);
     return;
@@ -107,7 +114,12 @@ void dtw_pairs_impl(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t
 extern "C" {
 
 // Bumped whenever a signature below changes; the loader refuses a library of another version.
-int rts_dtw_abi_version() { return 1; }
+int rts_dtw_abi_version() { return 2; }
+
+// Threads the kernel uses for `pairs` pairs of rows x cols steps given at most `threads`.
+int64_t rts_dtw_workers(int64_t pairs, int64_t rows, int64_t cols, int64_t threads) {
+  return dtw_workers(pairs, rows, cols, threads);
+}
 
 // DTW distances of `pairs` pairs: a [pairs, rows, dims], b [pairs, cols, dims] (C-contiguous)
 // -> out [pairs]; rows, cols >= 1. `threads` caps the threads used for big batches.
