@@ -98,7 +98,9 @@ def _merge(base: dict, override: Mapping) -> dict:
 
 
 #: (group, setting, default) of settings added after runs were cached with the ids they have
-_ADDED_LATER = (("rts", "agreement_filter", False),)
+_ADDED_LATER = (("rts", "agreement_filter", False), ("memory", "index", "auto"),
+                ("memory", "index_min_size", 100_000), ("memory", "index_nprobe", 32),
+                ("memory", "key_dim", None), ("memory", "key_seed", 0))
 
 
 def _run_id(cfg: DeployConfig, arm: str) -> str:

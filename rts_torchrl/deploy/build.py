@@ -32,11 +32,12 @@ def make_shifts(env: EnvConfig):
     return _make(env.task, env.shift, seed=int(env.shift_seed))
 
 
-def key_dim_of(policy) -> int:
-    """Size of the retrieval keys of ``policy`` (its token shape under the key encoder)."""
+def key_dim_of(policy, dim: int | None = None) -> int:
+    """Size of the retrieval keys of ``policy`` (its token shape under the key encoder,
+    or the compact size ``dim``)."""
     from rts_torchrl.modules import RetrievalKeyEncoder
 
-    return RetrievalKeyEncoder.key_dim(policy.token_shape)
+    return RetrievalKeyEncoder.key_dim(policy.token_shape, dim=dim)
 
 
 def base_sampler_name(cfg: DeployConfig, policy) -> str:
@@ -68,14 +69,17 @@ def env_cameras(policy, memory=None) -> tuple[str, ...]:
 
 def make_memory(cfg: DeployConfig, policy, num_envs: int):
     """The success memory ``cfg.memory`` describes (its estimator built once)."""
-    from rts_torchrl.memory import SuccessMemory
+    from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory
 
     m = cfg.memory
+    index = None
+    if m.index == "auto":
+        index = ApproximateKeyIndex(min_size=m.index_min_size, nprobe=m.index_nprobe)
     return SuccessMemory(
-        key_dim_of(policy), policy.chunk_size, policy.action_dim,
+        key_dim_of(policy, m.key_dim), policy.chunk_size, policy.action_dim,
         capacity=m.capacity, directory=m.dir, num_envs=num_envs,
         estimator=make_estimator(m, cfg.env.task), interval=m.interval, eta=m.eta,
-        verify=m.verify, truncate=m.truncate,
+        verify=m.verify, truncate=m.truncate, index=index,
     )
 
 
@@ -133,7 +137,7 @@ def make_layout(env: EnvConfig):
 
 def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     """The arm's policy: the frozen base sampler, or RtS with ``cfg``'s settings."""
-    from rts_torchrl.modules import AdaptiveGuidance, RetrieveThenSteerPolicy
+    from rts_torchrl.modules import AdaptiveGuidance, RetrievalKeyEncoder, RetrieveThenSteerPolicy
     from rts_torchrl.modules.evidence import (
         EvidenceGuidance,
         PolicyAgreementFilter,
@@ -142,9 +146,10 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     from rts_torchrl.modules.samplers import FlowEulerSampler, make_sampler
 
     gen = torch.Generator().manual_seed(int(cfg.seed))
+    key_encoder = RetrievalKeyEncoder(dim=cfg.memory.key_dim, seed=cfg.memory.key_seed)
     if arm == "base":
         return RetrieveThenSteerPolicy(frozen, memory, sampler=base_sampler_name(cfg, frozen),
-                                       generator=gen)
+                                       generator=gen, key_encoder=key_encoder)
     r = cfg.rts
     kwargs = {k: v for k, v in cfg.sampler.items() if k != "name"}
     sampler = make_sampler(cfg.sampler["name"], kind=frozen.kind, **kwargs)
@@ -167,6 +172,7 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
         candidates = PolicyAgreementFilter(high=r.agreement_high, action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
+        key_encoder=key_encoder,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
         agreement_gate=gate, agreement_filter=candidates, generator=gen,
     )

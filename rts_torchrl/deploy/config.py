@@ -226,6 +226,12 @@ class MemoryConfig:
         estimator: ``stage`` (env stage signal), ``success`` (env success label) or
             ``critic`` (the learned progress critic at ``critic``).
         dir: persist (and continue) the memory in this directory.
+        index: ``auto`` answers retrieval from an approximate (faiss IVF) index once the
+            memory holds ``index_min_size`` entries, exactly below; ``exact`` always scans.
+        index_min_size / index_nprobe: where the index takes over; IVF cells scanned per
+            query.
+        key_dim: size of a compact retrieval key (a fixed random projection of the pooled
+            key, seeded by ``key_seed``); ``None`` keeps the full key.
     """
 
     capacity: int | None = None
@@ -236,9 +242,19 @@ class MemoryConfig:
     estimator: str = "stage"
     critic: str | None = None
     dir: str | None = None
+    index: str = "auto"
+    index_min_size: int = 100_000
+    index_nprobe: int = 32
+    key_dim: int | None = None
+    key_seed: int = 0
 
     def __post_init__(self) -> None:
         owner = "memory"
+        if self.index not in ("auto", "exact"):
+            _fail(owner, f"index must be 'auto' or 'exact', got {self.index!r}.")
+        _check_range(owner, "index_min_size", self.index_min_size, 0)
+        _check_range(owner, "index_nprobe", self.index_nprobe, 1)
+        _check_range(owner, "key_dim", self.key_dim, 1, optional=True)
         _check_range(owner, "capacity", self.capacity, 0, optional=True)
         _check_range(owner, "interval", self.interval, 1)
         _check_range(owner, "eta", self.eta, 0.0, 1.0)

@@ -103,8 +103,8 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     owned = memory is None or arm == "base"  # a memory built here is closed here
     if arm == "base":
         # an empty memory: the policy is exactly the base sampler and never touches one
-        memory = SuccessMemory(key_dim_of(frozen), frozen.chunk_size, frozen.action_dim,
-                               num_envs=num_envs)
+        memory = SuccessMemory(key_dim_of(frozen, cfg.memory.key_dim), frozen.chunk_size,
+                               frozen.action_dim, num_envs=num_envs)
     elif memory is None:
         memory = make_memory(cfg, frozen, num_envs)
     actor = ChunkExecutionActor(make_policy(cfg, frozen, memory, arm), cfg.execute, keep=keep)

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from rts_torchrl.functional._checks import check_finite
 
-__all__ = ["cosine_topk"]
+__all__ = ["cosine_topk", "projection_matrix", "project_keys"]
 
 
 def cosine_topk(
@@ -100,3 +100,65 @@ def cosine_topk(
     mask = torch.isfinite(sims) & (sims >= threshold)
     indices = indices.masked_fill(~torch.isfinite(sims), 0)
     return sims, indices, mask
+
+
+def projection_matrix(in_dim: int, out_dim: int, seed: int = 0) -> Tensor:
+    r"""A fixed random projection ``[out_dim, in_dim]`` with orthonormal rows.
+
+    The rows are the first ``out_dim`` columns of the ``Q`` factor of a Gaussian
+    ``[in_dim, out_dim]`` matrix drawn from ``torch.Generator().manual_seed(seed)``, so the
+    same ``(in_dim, out_dim, seed)`` always gives the same matrix on every machine. Scaled by
+    :math:`\sqrt{D / d}`, a unit key keeps its norm in expectation and, by the
+    Johnson-Lindenstrauss lemma, cosine similarities are preserved up to
+    :math:`O(\sqrt{(1 - s^2) / d})`; :func:`project_keys` renormalises anyway.
+
+    Args:
+        in_dim (int): ``D``, the size of the full key.
+        out_dim (int): ``d <= D``, the size of the compact key.
+        seed (int, optional): seed of the Gaussian draw. Defaults to ``0``.
+
+    Returns:
+        ``[out_dim, in_dim]`` float32 matrix with ``P P^T = (D / d) I``.
+
+    Raises:
+        ValueError: unless ``1 <= out_dim <= in_dim``.
+
+    Examples:
+        >>> p = projection_matrix(8, 3)
+        >>> torch.allclose(p @ p.T, torch.eye(3) * 8 / 3, atol=1e-5)
+        True
+    """
+    in_dim, out_dim = int(in_dim), int(out_dim)
+    if not 1 <= out_dim <= in_dim:
+        raise ValueError(
+            f"projection_matrix: out_dim must be in [1, in_dim={in_dim}], got {out_dim}."
+        )
+    gen = torch.Generator().manual_seed(int(seed))
+    gauss = torch.randn(in_dim, out_dim, generator=gen, dtype=torch.float64)
+    q, r = torch.linalg.qr(gauss)
+    q = q * torch.sign(torch.diagonal(r))  # a unique Q (positive diagonal of R)
+    return (q.T * math.sqrt(in_dim / out_dim)).to(torch.float32).contiguous()
+
+
+def project_keys(keys: Tensor, matrix: Tensor) -> Tensor:
+    r"""Compact unit keys :math:`\hat k = P k / \lVert P k \rVert_2`.
+
+    Args:
+        keys (Tensor): ``[*B, D]`` keys.
+        matrix (Tensor): ``[d, D]`` projection (:func:`projection_matrix`).
+
+    Returns:
+        ``[*B, d]`` L2-normalised keys, in the dtype of ``keys``.
+
+    Examples:
+        >>> keys = torch.nn.functional.normalize(torch.randn(4, 64), dim=-1)
+        >>> project_keys(keys, projection_matrix(64, 16)).norm(dim=-1)
+        tensor([1.0000, 1.0000, 1.0000, 1.0000])
+    """
+    if keys.shape[-1] != matrix.shape[-1]:
+        raise ValueError(
+            f"project_keys: keys have size {keys.shape[-1]} but the projection takes "
+            f"{matrix.shape[-1]} ([d, D] = {tuple(matrix.shape)})."
+        )
+    out = keys @ matrix.to(keys).T
+    return torch.nn.functional.normalize(out, dim=-1)

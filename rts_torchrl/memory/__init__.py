@@ -1,6 +1,7 @@
 """Online success memory and progress calibration."""
 
 from rts_torchrl.memory.calibration import calibrate_similarity
+from rts_torchrl.memory.index import ApproximateKeyIndex
 from rts_torchrl.memory.progress import (
     EnvStageProgress,
     KalmanProgressSmoother,
@@ -13,6 +14,7 @@ from rts_torchrl.memory.success_memory import CommitResult, EpisodeBuffer, Succe
 
 __all__ = [
     "SuccessMemory",
+    "ApproximateKeyIndex",
     "EpisodeBuffer",
     "CommitResult",
     "ProgressEstimator",

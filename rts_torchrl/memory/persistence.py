@@ -57,7 +57,9 @@ FORMAT_VERSION = 2
 LEGACY_STORAGE_FILES = ("storage_metadata.json", "meta.json")  # TorchRL's, never read
 _JOURNAL_MAGIC = b"RTSUNDO1"
 _STORAGE_RE = re.compile(r"^storage_(\d+)$")
-_TMP_RE = re.compile(r"^\.(memory\.json|memory\.journal|layout\.json)\..*\.tmp$")
+_TMP_RE = re.compile(
+    r"^\.(memory\.json|memory\.journal|layout\.json|index\.json|index_\d+\.faiss)\..*\.tmp$")
+INDEX_FILES_RE = re.compile(r"^(index\.json|index_\d+\.faiss)$")  # ApproximateKeyIndex's
 REQUIRED_META = ("format_version", "key_dim", "horizon", "action_dim", "capacity",
                  "generation", "max_size", "length", "counters", "tasks")
 
@@ -371,7 +373,8 @@ def unknown_files(directory: Path, generation: int, fields: dict) -> list[str]:
     known = {META, LOCK, JOURNAL}
     out = []
     for p in sorted(directory.iterdir()):
-        if p.name in known or _TMP_RE.match(p.name) or (_STORAGE_RE.match(p.name) and p.is_dir()):
+        if (p.name in known or _TMP_RE.match(p.name) or INDEX_FILES_RE.match(p.name)
+                or (_STORAGE_RE.match(p.name) and p.is_dir())):
             continue
         out.append(p.name)
     current = storage_dir(directory, generation)

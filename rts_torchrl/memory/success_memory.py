@@ -17,7 +17,9 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, RoundRobinWriter, Tens
 from torchrl.envs.transforms import ActionChunkTransform
 
 from rts_torchrl._io import atomic_write_json
+from rts_torchrl.functional.retrieval import cosine_topk
 from rts_torchrl.memory import persistence as files
+from rts_torchrl.memory.index import ApproximateKeyIndex
 from rts_torchrl.memory.progress import (
     EnvStageProgress,
     ProgressCalibration,
@@ -159,6 +161,9 @@ class SuccessMemory:
             ``1024``.
         read_only (bool, optional): serve a persisted memory without the writer lock; every
             write raises ``RuntimeError``. Defaults to ``False``.
+        index (ApproximateKeyIndex, optional): approximate retrieval above its ``min_size``
+            entries (kept in sync with every write, saved beside a persisted memory's
+            entries); ``None`` keeps :meth:`search` exact. Defaults to ``None``.
 
     Examples:
         >>> import torch
@@ -194,6 +199,7 @@ class SuccessMemory:
         truncate: bool = True,
         initial_size: int = 1024,
         read_only: bool = False,
+        index: ApproximateKeyIndex | None = None,
     ) -> None:
         for name, value in (("key_dim", key_dim), ("horizon", horizon), ("action_dim", action_dim),
                             ("num_envs", num_envs), ("interval", interval)):
@@ -231,6 +237,11 @@ class SuccessMemory:
         self._checksums: list[int] = []  # CRC32 per block of rows, as in memory.json
         self._dirty: set[int] = set()  # blocks written since the last commit record
         self._journaled = False
+        if index is not None and not isinstance(index, ApproximateKeyIndex):
+            raise TypeError(
+                f"SuccessMemory: index must be an ApproximateKeyIndex or None, got "
+                f"{type(index).__name__}.")
+        self.index = index
         if self.directory is None:
             if self.read_only:
                 raise ValueError("SuccessMemory: read_only=True needs the directory to read.")
@@ -238,6 +249,8 @@ class SuccessMemory:
             return
         try:
             self._open_directory()
+            if self.index is not None:
+                self.index.load(self)
         except BaseException:
             self.close()
             raise
@@ -348,7 +361,11 @@ class SuccessMemory:
         return files.repair_directory(directory)
 
     def close(self) -> None:
-        """Releases the writer lock; the memory stays readable, writes raise afterwards."""
+        """Saves the index (if any) and releases the writer lock; the memory stays readable,
+        writes raise afterwards."""
+        index = getattr(self, "index", None)
+        if index is not None and getattr(self, "_lock", None) is not None and not self._closed:
+            index.save(self)
         lock, self._lock = getattr(self, "_lock", None), None
         if lock is not None:
             lock.release()
@@ -439,6 +456,8 @@ class SuccessMemory:
         On disk it is a new generation of new files, committed by ``memory.json``; the old
         generation is removed afterwards.
         """
+        if getattr(self, "index", None) is not None:
+            self.index._reset()  # rebuilt from the new content by the next sync
         if self.directory is None or self.read_only:
             self._rb, self._arrays = self._ram_buffer(size), None
             self._fill(entries, order)
@@ -742,6 +761,7 @@ class SuccessMemory:
         self._counters["next_episode"] += 1
         buf.clear()
         self._flush()
+        self._sync_index()
         return CommitResult(episode=episode, accepted=accepted, written=written,
                             evicted=evicted, calibration=cal)
 
@@ -884,6 +904,79 @@ class SuccessMemory:
         )
         self._write(entries)
         self._flush()
+        self._sync_index()
+
+    def _sync_index(self) -> None:
+        """Brings the attached index up to the committed rows (and saves it now and then)."""
+        if self.index is None:
+            return
+        self.index.sync(self)
+        self.index.maybe_save(self)
+
+    def search(self, query: Tensor, k: int, threshold: float = float("-inf"),
+               valid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Top-``k`` entries by cosine similarity: the contract of
+        :func:`~rts_torchrl.functional.cosine_topk` over :meth:`keys`.
+
+        Exact, unless an attached :class:`~rts_torchrl.memory.ApproximateKeyIndex` is
+        :meth:`~rts_torchrl.memory.ApproximateKeyIndex.ready` (the memory holds at least its
+        ``min_size`` entries): then the index finds the candidates (their similarities are
+        exact). With ``valid`` (e.g. :meth:`task_mask`), the index is asked for ``4 k``
+        candidates and a query left with fewer than ``k`` valid ones falls back to the exact
+        search over the valid rows.
+
+        Args:
+            query (Tensor): ``[B, D]`` query keys (normalised here).
+            k (int): candidates per query.
+            threshold (float, optional): similarity gate. Defaults to ``-inf``.
+            valid (Tensor, optional): ``[N]`` usable rows. Defaults to ``None`` (all).
+
+        Returns:
+            ``(sims [B, k], rows [B, k], mask [B, k])`` as :func:`cosine_topk` returns them.
+
+        Examples:
+            >>> import torch
+            >>> memory = SuccessMemory(2, 1, 1)
+            >>> memory.extend(torch.tensor([[1.0, 0.0], [0.6, 0.8]]), torch.zeros(2, 1, 1))
+            >>> sims, rows, mask = memory.search(torch.tensor([[1.0, 0.0]]), k=3, threshold=0.5)
+            >>> rows.tolist(), mask.tolist()
+            ([[0, 1, 0]], [[True, True, False]])
+        """
+        if query.ndim != 2 or query.shape[-1] != self.key_dim:
+            raise ValueError(
+                f"SuccessMemory.search: query must be [B, {self.key_dim}], got "
+                f"{tuple(query.shape)}.")
+        if k < 1:
+            raise ValueError(f"SuccessMemory.search: k must be >= 1, got {k}.")
+        if threshold != threshold:
+            raise ValueError("SuccessMemory.search: threshold must not be NaN (use -inf).")
+        if not torch.isfinite(query).all():
+            raise ValueError("SuccessMemory.search: the query contains NaN or Inf.")
+        query = torch.nn.functional.normalize(query, dim=-1)
+        if self.index is None or not self.index.ready(self):
+            return cosine_topk(query, self.keys(), k, threshold, valid=valid, normalized=True)
+        fetch = k if valid is None else min(len(self), 4 * k)
+        sims, rows = self.index.search(query, fetch)
+        if valid is not None:
+            valid = valid.to(torch.bool)
+            ok = (rows >= 0) & valid[rows.clamp_min(0)]
+            sims = sims.masked_fill(~ok, float("-inf"))
+            sims, order = sims.sort(dim=-1, descending=True)
+            rows = rows.gather(-1, order)
+            short = torch.isinf(sims[:, k - 1]) if fetch >= k else torch.ones(
+                sims.shape[0], dtype=torch.bool)
+            short &= valid.sum() > torch.isfinite(sims).sum(-1)
+            if bool(short.any()):  # too few valid candidates found: exact over the valid rows
+                exact = cosine_topk(query[short], self.keys(), max(k, fetch), valid=valid,
+                                    normalized=True)
+                sims[short], rows[short] = exact[0][:, :fetch], exact[1][:, :fetch]
+        if sims.shape[-1] < k:
+            pad = k - sims.shape[-1]
+            sims = torch.cat([sims, sims.new_full((sims.shape[0], pad), float("-inf"))], -1)
+            rows = torch.cat([rows, rows.new_full((rows.shape[0], pad), -1)], -1)
+        sims, rows = sims[:, :k], rows[:, :k]
+        mask = torch.isfinite(sims) & (sims >= threshold)
+        return sims, rows.masked_fill(~torch.isfinite(sims), 0), mask
 
     def _data(self) -> TensorDict | None:
         if len(self) == 0:
@@ -1138,6 +1231,7 @@ class SuccessMemory:
         for buf in self.buffers:
             buf.clear()
         self._replace_buffer(max(self._start_size(), order.numel()), entries if n else None, order)
+        self._sync_index()
 
     def __repr__(self) -> str:
         where = "RAM" if self.directory is None else str(self.directory)

@@ -107,6 +107,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
         task (str or int, optional): retrieve only this task's entries.
         generator (torch.Generator, optional): source of the initial noise when the input
             carries none at ``("rts", "noise")``.
+        key_encoder (RetrievalKeyEncoder, optional): how observations become retrieval keys
+            (e.g. ``RetrievalKeyEncoder(dim=256)`` for compact keys); its key size must be the
+            memory's ``key_dim``. Defaults to ``RetrievalKeyEncoder()``.
 
     Examples:
         >>> import torch
@@ -213,6 +216,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         agreement_filter: PolicyAgreementFilter | None = None,
         task: str | int | None = None,
         generator: torch.Generator | None = None,
+        key_encoder: RetrievalKeyEncoder | None = None,
     ) -> None:
         if not isinstance(policy, GenerativePolicy):
             raise TypeError(
@@ -235,7 +239,20 @@ class RetrieveThenSteerPolicy(KeyedModule):
             sampler = make_sampler(sampler, kind=policy.kind)
         sampler._check(policy)
         self.sampler = sampler
-        self.key_encoder = RetrievalKeyEncoder()
+        self.key_encoder = key_encoder if key_encoder is not None else RetrievalKeyEncoder()
+        try:
+            token_shape = policy.token_shape
+        except NotImplementedError:  # adapters that only know it after one encode
+            token_shape = None
+        if token_shape is not None:
+            key_dim = RetrievalKeyEncoder.key_dim(token_shape, pool=self.key_encoder.pool,
+                                                  dim=self.key_encoder.dim)
+            if key_dim != memory.key_dim:
+                raise ValueError(
+                    f"RetrieveThenSteerPolicy: the key encoder gives keys of {key_dim} values "
+                    f"but the memory stores keys of {memory.key_dim}. Size the memory with "
+                    f"RetrievalKeyEncoder.key_dim(policy.token_shape, dim=...) "
+                    f"(memory.key_dim in a deployment config).")
         self.retriever = SuccessRetriever(memory, k=k, gamma_sim=gamma_sim, task=task)
         self.consistency_filter = (
             DTWConsistencyFilter(kappa=kappa, action_transform=policy.normalize) if use_dtw else None

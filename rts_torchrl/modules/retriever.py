@@ -8,7 +8,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from rts_torchrl.functional import cosine_topk
 from rts_torchrl.functional._checks import check_finite
 from rts_torchrl.keys import CAND_ACTIONS_KEY, CAND_INDEX_KEY, CAND_MASK_KEY, KEY_KEY, SIMS_KEY
 from rts_torchrl.memory import SuccessMemory
@@ -19,6 +18,10 @@ __all__ = ["SuccessRetriever"]
 
 class SuccessRetriever(KeyedModule):
     """Retrieves the top-``k`` memory entries by cosine similarity, gated by ``gamma_sim``.
+
+    The search is :meth:`SuccessMemory.search <rts_torchrl.memory.SuccessMemory.search>`:
+    exact, or approximate above the ``min_size`` of an
+    :class:`~rts_torchrl.memory.ApproximateKeyIndex` attached to the memory.
 
     Writes the candidates' similarities, memory rows, executed action windows and the gate
     mask; with an empty memory every candidate is masked out.
@@ -93,14 +96,9 @@ class SuccessRetriever(KeyedModule):
             mask = torch.zeros(batch, self.k, dtype=torch.bool, device=query.device)
             actions = query.new_zeros(batch, self.k, horizon, adim)
         else:
-            sims, index, mask = cosine_topk(
-                query,
-                memory.keys(),
-                self.k,
-                self.gamma_sim,
-                valid=memory.task_mask(self.task),
-                normalized=True,
-            )
+            # exact, or the memory's approximate index once it is large enough
+            sims, index, mask = memory.search(
+                query, self.k, self.gamma_sim, valid=memory.task_mask(self.task))
             actions = memory.get(index.reshape(-1)).get("actions")
             actions = actions.reshape(batch, self.k, horizon, adim).to(query)
         tensordict.set(self.tensor_keys.sims, sims)

@@ -300,3 +300,24 @@ def test_paired_noise_makes_every_unsteered_rts_episode_the_base_arms_episode(tm
         if not s:
             assert (b.success, b.max_stage, b.completion, b.control_steps) == \
                 (r.success, r.max_stage, r.completion, r.control_steps)
+
+
+def test_deploy_with_compact_keys_and_the_approximate_index(tmp_path):
+    """memory.key_dim projects the keys (the memory stores 64 values per key) and
+    index_min_size=0 answers every retrieval from the IVF index, persisted beside the
+    entries; the retrieved candidates are the exact search's on this small memory."""
+    mem = tmp_path / "mem"
+    cfg = config(tmp_path, episodes=3, report=False, logger="",
+                 memory={"verify": False, "truncate": False, "key_dim": 64,
+                         "index_min_size": 0, "index_nprobe": 1000, "dir": str(mem)})
+    result = run_deployment(cfg)
+    assert [r.memory_size for r in result["records"]["rts"]] == [3, 6, 9]
+    with SuccessMemory.open(mem, read_only=True) as memory:
+        assert memory.key_dim == 64 and len(memory) == 9
+        torch.testing.assert_close(memory.keys().norm(dim=-1), torch.ones(9))
+    meta = json.loads((mem / "index.json").read_text())
+    assert meta["length"] == 9 and meta["key_dim"] == 64
+    with pytest.raises(ValueError, match="key_dim must be >= 1"):
+        config(tmp_path, memory={"key_dim": 0})
+    with pytest.raises(ValueError, match="index must be 'auto' or 'exact'"):
+        config(tmp_path, memory={"index": "hnsw"})

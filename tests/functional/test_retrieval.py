@@ -162,3 +162,38 @@ def test_float64_query_is_not_downcast_by_float32_keys():
 def test_bad_arguments_raise(q_shape, k_shape, k):
     with pytest.raises(ValueError):
         cosine_topk(torch.randn(q_shape), torch.randn(k_shape), k=k)
+
+
+def test_projection_matrix_is_fixed_orthonormal_and_checked():
+    from rts_torchrl.functional import projection_matrix
+
+    p = projection_matrix(1152, 256, seed=3)
+    assert p.shape == (256, 1152) and p.dtype == torch.float32
+    torch.testing.assert_close(p @ p.T, torch.eye(256) * 1152 / 256, atol=1e-4, rtol=0)
+    assert torch.equal(p, projection_matrix(1152, 256, seed=3))  # the same on every call
+    assert not torch.equal(p, projection_matrix(1152, 256, seed=4))
+    for bad in (0, 1153):
+        with pytest.raises(ValueError, match=r"out_dim must be in \[1, in_dim=1152\]"):
+            projection_matrix(1152, bad)
+
+
+def test_projected_cosines_follow_johnson_lindenstrauss():
+    """cos(Pa, Pb) - cos(a, b) has standard deviation ~ (1 - s^2) / sqrt(d) for a random
+    orthonormal projection; near-duplicates (s ~ 0.95, the gate's range) move by ~0.01."""
+    from rts_torchrl.functional import project_keys, projection_matrix
+
+    gen = torch.Generator().manual_seed(0)
+    d_full, d = 1152, 256
+    a = torch.nn.functional.normalize(torch.randn(400, d_full, generator=gen), dim=-1)
+    noise = torch.nn.functional.normalize(torch.randn(400, d_full, generator=gen), dim=-1)
+    b = torch.nn.functional.normalize(a + 0.33 * noise, dim=-1)  # cosine ~0.95
+    s = (a * b).sum(-1)
+    p = projection_matrix(d_full, d)
+    pa, pb = project_keys(a, p), project_keys(b, p)
+    torch.testing.assert_close(pa.norm(dim=-1), torch.ones(400))
+    err = (pa * pb).sum(-1) - s
+    expected = ((1 - s**2) / math.sqrt(d)).mean()
+    assert err.abs().mean() < 1.5 * expected  # |N(0, sigma)| has mean 0.8 sigma
+    assert err.abs().max() < 6 * expected
+    with pytest.raises(ValueError, match="keys have size 10 but the projection takes 1152"):
+        project_keys(torch.zeros(2, 10), p)

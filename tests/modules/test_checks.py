@@ -11,6 +11,7 @@ from rts_torchrl.modules import (
     AdaptiveGuidance,
     DTWConsistencyFilter,
     EliteAggregator,
+    RetrievalKeyEncoder,
     RetrieveThenSteerPolicy,
     SuccessRetriever,
 )
@@ -166,9 +167,10 @@ class TestPolicy:
             ("observation", "image", "wrist"): torch.rand(1, 3, h, w),
             ("observation", "state"): torch.randn(1, cfg.state_dim),
         }, [1])
-        probe = RetrieveThenSteerPolicy(policy, SuccessMemory(1, cfg.chunk_size, cfg.action_dim),
-                                        sampler="flow_euler")
-        key_dim = probe.retrieval_key(td).shape[-1]
+        with pytest.raises(ValueError, match="the key encoder gives keys of 768 values but the "
+                           "memory stores keys of 1"):
+            RetrieveThenSteerPolicy(policy, SuccessMemory(1, cfg.chunk_size, cfg.action_dim))
+        key_dim = RetrievalKeyEncoder.key_dim(policy.token_shape)
         memory = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
         rts = RetrieveThenSteerPolicy(policy, memory, sampler="flow_euler")
         bad = td.clone()

@@ -133,3 +133,21 @@ def test_key_dim_bad_shape():
         RetrievalKeyEncoder.key_dim((1, 0, 4, 3))
     with pytest.raises(ValueError, match="pool"):
         RetrievalKeyEncoder.key_dim((1, 4, 4, 3), pool=0)
+
+
+def test_compact_key_is_the_fixed_projection_of_the_pooled_key():
+    from rts_torchrl.functional import project_keys, projection_matrix
+
+    tokens = torch.randn(3, 2, 7, 7, 16, generator=torch.Generator().manual_seed(0))
+    full = RetrievalKeyEncoder().encode(tokens)  # [3, 512]
+    compact = RetrievalKeyEncoder(dim=64, seed=5).encode(tokens)
+    torch.testing.assert_close(compact, project_keys(full, projection_matrix(512, 64, seed=5)))
+    # any process with the same (D, dim, seed) computes the same keys
+    assert torch.equal(compact, RetrievalKeyEncoder(dim=64, seed=5).encode(tokens))
+    assert RetrievalKeyEncoder.key_dim(tokens.shape, dim=64) == 64
+    with pytest.raises(ValueError, match=r"dim must be in \[1, 512\] for these tokens"):
+        RetrievalKeyEncoder.key_dim(tokens.shape, dim=513)
+    with pytest.raises(ValueError, match="dim=600 is larger than the pooled key"):
+        RetrievalKeyEncoder(dim=600).encode(tokens)
+    with pytest.raises(ValueError, match="dim must be >= 1"):
+        RetrievalKeyEncoder(dim=0)
