@@ -68,6 +68,14 @@ STUDIES: dict[str, list[tuple[str, dict | None]]] = {
         ("fixed t0=0.8", {"rts": {"fixed_t0": 0.8}}),
         ("direct replay", {"sampler": {"name": "direct_replay"}}),
     ],
+    # compact keys and the approximate index against the exact fp32 path (issue 12)
+    "retrieval": [
+        ("base", None),
+        ("exact, full keys (D=1152, fp32)", {}),
+        ("compact keys (d=256)", {"memory": {"key_dim": 256}}),
+        ("IVF index, full keys", {"memory": {"index_min_size": 0}}),
+        ("compact keys (d=256) + IVF index", {"memory": {"key_dim": 256, "index_min_size": 0}}),
+    ],
     "sensitivity": [
         ("K=5", {"rts": {"k": 5}}),
         ("K=20", {"rts": {"k": 20}}),

@@ -914,7 +914,8 @@ class SuccessMemory:
         self.index.maybe_save(self)
 
     def search(self, query: Tensor, k: int, threshold: float = float("-inf"),
-               valid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+               valid: Tensor | None = None, *,
+               normalized: bool = False) -> tuple[Tensor, Tensor, Tensor]:
         """Top-``k`` entries by cosine similarity: the contract of
         :func:`~rts_torchrl.functional.cosine_topk` over :meth:`keys`.
 
@@ -930,6 +931,10 @@ class SuccessMemory:
             k (int): candidates per query.
             threshold (float, optional): similarity gate. Defaults to ``-inf``.
             valid (Tensor, optional): ``[N]`` usable rows. Defaults to ``None`` (all).
+
+        Keyword Args:
+            normalized (bool, optional): the query is already L2-normalised (it is used as
+                given, bit for bit). Defaults to ``False``.
 
         Returns:
             ``(sims [B, k], rows [B, k], mask [B, k])`` as :func:`cosine_topk` returns them.
@@ -952,7 +957,8 @@ class SuccessMemory:
             raise ValueError("SuccessMemory.search: threshold must not be NaN (use -inf).")
         if not torch.isfinite(query).all():
             raise ValueError("SuccessMemory.search: the query contains NaN or Inf.")
-        query = torch.nn.functional.normalize(query, dim=-1)
+        if not normalized:
+            query = torch.nn.functional.normalize(query, dim=-1)
         if self.index is None or not self.index.ready(self):
             return cosine_topk(query, self.keys(), k, threshold, valid=valid, normalized=True)
         fetch = k if valid is None else min(len(self), 4 * k)

@@ -98,7 +98,8 @@ class SuccessRetriever(KeyedModule):
         else:
             # exact, or the memory's approximate index once it is large enough
             sims, index, mask = memory.search(
-                query, self.k, self.gamma_sim, valid=memory.task_mask(self.task))
+                query, self.k, self.gamma_sim, valid=memory.task_mask(self.task),
+                normalized=True)
             actions = memory.get(index.reshape(-1)).get("actions")
             actions = actions.reshape(batch, self.k, horizon, adim).to(query)
         tensordict.set(self.tensor_keys.sims, sims)
