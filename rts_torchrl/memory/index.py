@@ -231,9 +231,17 @@ class ApproximateKeyIndex:
         positions = (self._rows + np.arange(new, dtype=np.int64)) % memory.max_size
         positions = np.unique(positions)
         faiss = _faiss()
-        self._index.remove_ids(faiss.IDSelectorArray(positions.size, faiss.swig_ptr(positions)))
-        keys = memory.keys()[torch.from_numpy(positions)].numpy()
-        self._index.add_with_ids(np.ascontiguousarray(keys, dtype=np.float32), positions)
+        previous = faiss.omp_get_max_threads()
+        # one episode's rows: OpenMP threads only cost here (and spin when the cores are
+        # busy); large catch-ups use the configured threads
+        faiss.omp_set_num_threads(1 if positions.size < 4096 else (self.threads or previous))
+        try:
+            self._index.remove_ids(
+                faiss.IDSelectorArray(positions.size, faiss.swig_ptr(positions)))
+            keys = memory.keys()[torch.from_numpy(positions)].numpy()
+            self._index.add_with_ids(np.ascontiguousarray(keys, dtype=np.float32), positions)
+        finally:
+            faiss.omp_set_num_threads(previous)
         self._rows = memory._rows
 
     # ---------------------------------------------------------------- queries
