@@ -4,7 +4,8 @@ First an RtS deployment of ``--episodes`` episodes (shipped transfer-cube checkp
 shift ``--layout``) fills a success memory through the Collector and the memory writer, with
 the online gate calibration of ``rts deploy``. Then the observations of fresh episodes
 (steered by RtS, as in the deployment) are replayed, and each decision is timed
-interleaved in one run for
+interleaved call by call in one run (``rts_torchrl.deploy.latency.time_decisions``, the
+replay ``rts deploy`` reports as ``results.json`` -> ``latency``) for
 
 - ``base``: the frozen policy's own sampler (10 Euler steps from noise);
 - ``full RtS``: key, retrieval over that memory, DTW filter, aggregation, adaptive t0 and the
@@ -25,11 +26,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
+from _report import command_line, format_table, machine_info, write_section  # noqa: E402
 
 from rts_torchrl.deploy.build import make_env, make_memory, make_policy  # noqa: E402
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
 from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
+from rts_torchrl.deploy.latency import time_decisions  # noqa: E402
 from rts_torchrl.modules import (
     AdaptiveGuidance,  # noqa: E402
     OnlineSimilarityCalibration,  # noqa: E402
@@ -79,25 +81,22 @@ def main() -> int:
             td = env.reset()
     env.close()
     gen = torch.Generator().manual_seed(0)
-    noises = [torch.randn(frozen.chunk_size, frozen.action_dim, generator=gen) for _ in observations]
-    t0s = [float(rts(o.clone().set(("rts", "noise"), n))["rts", "t0"]) for o, n in zip(observations, noises)]
-
-    def replay(policy):
-        def run():
-            for o, n in zip(observations, noises):
-                policy(o.clone().set(("rts", "noise"), n))
-        return run
-
-    timings = timeit_interleaved(
-        {"base": replay(base), "full RtS": replay(rts), "full RtS, t0 forced to 1": replay(forced)},
-        repeats=args.repeats, warmup=1, rounds=args.repeats, settle=0,
-    )
+    observations = [o.set(("rts", "noise"), torch.randn(frozen.chunk_size, frozen.action_dim,
+                                                         generator=gen)) for o in observations]
+    timings = time_decisions({"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced},
+                             observations, repeats=args.repeats, warmup=1)
+    t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)
-    base_ms = timings["base"].median / per
-    headers = ["path", "median ms / decision", "ratio vs base"]
-    rows = [[k, f"{v.median / per:.2f}", f"{v.median / per / base_ms:.3f}x"] for k, v in timings.items()]
+
+    def paired(name: str) -> float:  # median over decisions of path / base on the same one
+        return statistics.median(p / b for p, b in zip(timings.per_decision(name),
+                                                       timings.per_decision("base")))
+
+    headers = ["path", "median ms / decision", "ratio vs base (median of paired ratios)"]
+    rows = [[k, f"{1e3 * statistics.median(timings.per_decision(k)):.2f}", f"{paired(k):.3f}x"]
+            for k in timings.seconds]
     print(format_table(headers, rows))
-    ratio = timings["full RtS"].median / timings["base"].median
+    ratio = paired("full RtS")
     with_prior = sum(t < 1.0 for t in t0s)
     detail = (f"memory: {memory_stats['size']} entries from {memory_stats['episodes_committed']} "
               f"successful of {args.episodes} episodes (layout {args.layout}, seed {args.seed}); "
@@ -111,7 +110,9 @@ def main() -> int:
     if not args.no_write:
         md = "\n".join([
             f"Command: `{command_line()}`; each path replays the same {per} decisions "
-            f"{args.repeats} times, interleaved.", "", f"Machine: {machine_info()}", "",
+            f"{args.repeats} times, interleaved call by call (order rotated), each call timed "
+            "alone; per decision the median of its calls, ratios the median over decisions of "
+            "path / base on the same decision.", "", f"Machine: {machine_info()}", "",
             format_table(headers, rows, markdown=True), "", detail + ".", "",
             f"Target full RtS <= 1.05x the base sampler: **{'met' if ok else 'not met'}**.",
         ])

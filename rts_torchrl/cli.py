@@ -344,7 +344,10 @@ def _deploy(cfg) -> int:
         print(f"\nrts deploy: interrupted; every episode committed before the interruption is "
               f"kept{where}, rerun with the same memory.dir to continue.", file=sys.stderr)
         return 130
-    print(summary_table(result["summary"]))
+    print(summary_table(result["summary"], latency=result.get("latency")))
+    if "latency" not in result and "rts" in cfg.arms:
+        print("decision latency RtS / base: not measured (latency.decisions=0); "
+              "latency.decisions=20 times both paths on the same replayed decisions")
     out = Path(cfg.out_dir)
     n = len(result.get("videos", []))
     videos = f", {n} recorded episode{'s' if n != 1 else ''} in {out / 'videos'}" if n else ""

@@ -97,8 +97,10 @@ def _merge(base: dict, override: Mapping) -> dict:
     return out
 
 
-#: (group, setting, default) of settings added after runs were cached with the ids they have
-_ADDED_LATER = (("rts", "agreement_filter", False),)
+#: (group, setting, default) of settings added after runs were cached with the ids they have;
+#: a group left empty (all its settings added later, e.g. ``latency``) is dropped too
+_ADDED_LATER = (("rts", "agreement_filter", False), ("latency", "decisions", 20),
+                ("latency", "repeats", 3))
 
 
 def _run_id(cfg: DeployConfig, arm: str) -> str:
@@ -115,9 +117,12 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     for group, name, default in _ADDED_LATER:
         if settings.get(group, {}).get(name, object()) == default:
             settings[group].pop(name)
+            if not settings[group]:
+                settings.pop(group)
     if arm == "base":
-        # the frozen base never reads the RtS settings: one cached base run serves them all
-        for name in ("sampler", "memory", "rts", "guard"):
+        # the frozen base never reads the RtS settings (nor replays an RtS arm's decisions):
+        # one cached base run serves them all
+        for name in ("sampler", "memory", "rts", "guard", "latency"):
             settings.pop(name, None)
     text = json.dumps(settings, sort_keys=True, default=str)
     return f"{arm}-{hashlib.sha1(text.encode()).hexdigest()[:12]}"
@@ -182,9 +187,9 @@ def run_ablation(
     unique = {p[5] for p in plan if p[4] != "base"}
     bar = tqdm(total=(len(unique) + len(seeds)) * episodes, disable=not progress,
                desc="rts ablate")
-    results: dict[str, dict[str, dict[int, list]]] = {}
+    results: dict[str, dict[str, dict[int, tuple[list, dict]]]] = {}
     base: dict[int, list] = {}
-    done: dict[Path, list] = {}
+    done: dict[Path, tuple[list, dict]] = {}
     start = time.perf_counter()
     # the base runs first for every seed (a study without a base row still needs it)
     for seed in seeds:
@@ -194,26 +199,40 @@ def run_ablation(
         bar.set_description(f"base (seed {seed})")
         if cached_only and not path.exists():
             continue
-        base[seed] = done[path] = _run_cached(path, cfg, frozen, "base", bar)[0]
+        done[path] = _run_cached(path, cfg, frozen, "base", bar)
+        base[seed] = done[path][0]
     for study, name, seed, cfg, arm, path in plan:
         bar.set_description(f"{study}: {name} (seed {seed})")
         if cached_only and (not path.exists() or seed not in base):
             continue
         if path not in done:
-            done[path] = _run_cached(path, cfg, frozen, arm, bar)[0]
+            done[path] = _run_cached(path, cfg, frozen, arm, bar)
         results.setdefault(study, {}).setdefault(name, {})[seed] = done[path]
     bar.close()
-    summary = {study: {name: _summarize_variant(runs, base) for name, runs in variants_.items()}
+    is_base = {(study, name) for study in studies for name, o in study_variants(study) if o is None}
+    summary = {study: {name: _summarize_variant({s: r for s, (r, _) in runs.items()}, base,
+                                                {s: i for s, (_, i) in runs.items()},
+                                                is_base=(study, name) in is_base)
+                       for name, runs in variants_.items()}
                for study, variants_ in results.items()}
     return {"summary": summary, "seeds": list(seeds), "episodes": episodes,
             "wall_s": time.perf_counter() - start}
 
 
-def _summarize_variant(runs: Mapping[int, list], base: Mapping[int, list]) -> dict[str, Any]:
+def _summarize_variant(runs: Mapping[int, list], base: Mapping[int, list],
+                       infos: Mapping[int, Mapping] | None = None, *,
+                       is_base: bool = False) -> dict[str, Any]:
+    """One variant's row. ``latency_ratio`` is the mean over seeds of each RtS run's replayed
+    paired ratio (``info["latency"]``, :func:`~rts_torchrl.deploy.latency.compare_latency`;
+    ``latency_seeds`` says how many seeds had one: runs cached before it have none), exactly
+    1 for the base itself and ``None`` when no seed measured it; ``in_episode_latency_ratio``
+    compares the arms' in-episode means, taken in different runs (not comparable)."""
     per_seed = {seed: sum(r.success for r in recs) / len(recs) for seed, recs in runs.items()}
     rates = list(per_seed.values())
     lat_v = [statistics.mean(r.latency_s for r in recs) for recs in runs.values()]
     lat_b = [statistics.mean(r.latency_s for r in base[seed]) for seed in runs]
+    replayed = [info["latency"]["paired_ratio"] for info in (infos or {}).values()
+                if isinstance(info, Mapping) and isinstance(info.get("latency"), Mapping)]
     # pairs are (seed, env, env_episode): one seed's episode k is paired with its own base
     steered = [_seeded(r, seed) for seed, recs in runs.items() for r in recs]
     frozen = [_seeded(r, seed) for seed in runs for r in base[seed]]
@@ -228,7 +247,10 @@ def _summarize_variant(runs: Mapping[int, list], base: Mapping[int, list]) -> di
         "pairs": cmp["pairs"],
         "prior_fraction": statistics.mean(r.prior_fraction for r in allrecs),
         "mean_t0": statistics.mean(r.mean_t0 for r in allrecs),
-        "latency_ratio": statistics.mean(lat_v) / statistics.mean(lat_b),
+        "latency_ratio": 1.0 if is_base else (statistics.mean(replayed) if replayed else None),
+        "latency_seeds": len(replayed),
+        "in_episode_latency_ratio": (statistics.mean(lat_v) / statistics.mean(lat_b)
+                                     if statistics.mean(lat_b) > 0 else None),
         "final_memory_size": statistics.mean(recs[-1].memory_size for recs in runs.values()),
     }
 

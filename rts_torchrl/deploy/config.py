@@ -24,6 +24,7 @@ __all__ = [
     "RtSConfig",
     "GuardConfig",
     "VideoConfig",
+    "LatencyConfig",
     "DeployConfig",
     "AblateConfig",
     "EvaluateConfig",
@@ -405,6 +406,45 @@ class VideoConfig:
             _fail(owner, f"size must be [H, W] with both >= 8, got {self.size!r}.")
 
 
+@dataclass
+class LatencyConfig:
+    """The comparable decision latency of ``rts deploy``
+    (:func:`~rts_torchrl.deploy.latency.measure_arm_latency`).
+
+    The arms run one after the other, so their in-episode latencies are taken under
+    different machine load. After the RtS arm's last episode, ``decisions`` of its decisions
+    (a uniform sample over the deployment) are replayed through the frozen base sampler and
+    the RtS policy with its final memory, interleaved call by call in one process; the
+    median paired ratio RtS / base is ``summary.latency_ratio`` and ``results.json`` →
+    ``latency`` says how it was measured.
+
+    Attributes:
+        decisions: decisions replayed; ``0`` turns the replay off (then only the in-episode
+            latencies are reported, marked as not comparable).
+        repeats: timed calls per replayed decision and path (the median is kept).
+
+    Examples:
+        >>> LatencyConfig().decisions, LatencyConfig(decisions=0).decisions
+        (20, 0)
+        >>> LatencyConfig(decisions=-1)
+        Traceback (most recent call last):
+        ...
+        ValueError: latency: decisions must be an integer >= 0 (0 turns the replay off), got -1.
+    """
+
+    decisions: int = 20
+    repeats: int = 3
+
+    def __post_init__(self) -> None:
+        owner = "latency"
+        if isinstance(self.decisions, bool) or not isinstance(self.decisions, int) or \
+                self.decisions < 0:
+            _fail(owner, "decisions must be an integer >= 0 (0 turns the replay off), got "
+                         f"{self.decisions!r}.")
+        if isinstance(self.repeats, bool) or not isinstance(self.repeats, int) or self.repeats < 1:
+            _fail(owner, f"repeats must be an integer >= 1, got {self.repeats!r}.")
+
+
 def _check_sampler(owner: str, name: str | None, what: str = "sampler") -> None:
     from rts_torchrl.modules.samplers import SAMPLERS
 
@@ -439,6 +479,8 @@ class DeployConfig:
     guard: GuardConfig = field(default_factory=GuardConfig)
     logger: str = "csv"
     video: VideoConfig = field(default_factory=VideoConfig)
+    #: the comparable latency measurement (:class:`LatencyConfig`; ``latency.decisions=0``: off)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)
     report: bool = True  #: write ``report.html`` (:func:`~rts_torchrl.deploy.report.write_report`)
     progress: bool = True
     out_dir: str = "outputs/deploy"
@@ -452,7 +494,8 @@ class DeployConfig:
     def __post_init__(self) -> None:
         owner = self._owner
         for name, cls in (("env", EnvConfig), ("memory", MemoryConfig), ("rts", RtSConfig),
-                          ("guard", GuardConfig), ("video", VideoConfig)):
+                          ("guard", GuardConfig), ("video", VideoConfig),
+                          ("latency", LatencyConfig)):
             value = getattr(self, name)
             if isinstance(value, Mapping):
                 setattr(self, name, _build(cls, value, f"{owner}: {name}"))
@@ -471,6 +514,9 @@ class DeployConfig:
             _fail(owner, f"logger must be one of {list(LOGGERS)}, got {self.logger!r}.")
         if not isinstance(self.video, VideoConfig):
             _fail(owner, f"video takes settings such as video.episodes=[0,-1], got {self.video!r}.")
+        if not isinstance(self.latency, LatencyConfig):
+            _fail(owner, "latency takes settings such as latency.decisions=20, got "
+                         f"{self.latency!r}.")
         if self.video.episodes:
             from rts_torchrl.envs import resolve_episodes
 

@@ -75,6 +75,12 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
     ``video_dir`` and ``cfg.video.episodes``, an :class:`~rts_torchrl.envs.EpisodeVideo`
     writes those episodes as ``{video_dir}/{arm}_env{b}_ep{k:04d}.mp4`` at the control rate
     (``info["videos"]``: their sidecars).
+
+    With ``cfg.latency.decisions > 0``, the RtS arm keeps a uniform sample of the inputs its
+    actor decided on (:class:`~rts_torchrl.deploy.latency.DecisionSample`) and, after its
+    last episode, replays them through the frozen base sampler and its own policy (final
+    memory and gates), interleaved call by call: ``info["latency"]``
+    (:func:`~rts_torchrl.deploy.latency.measure_arm_latency`), the latency that compares.
     """
     from rts_torchrl.envs import SuccessMemoryWriter, get_task, run_episodes
     from rts_torchrl.memory import SuccessMemory
@@ -151,6 +157,14 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
             info["guard"] = {"history": guard.history}
         env = make_env(cfg, frozen, transforms=[writer, guard, video, *transforms],
                        cameras=_union(env_cameras(frozen, memory), extra), video_episodes=filmed)
+    sample = None
+    if arm != "base" and cfg.latency.decisions > 0:
+        from rts_torchrl.deploy.latency import DecisionSample
+
+        policy_keys = actor.policy.tensor_keys
+        sample = DecisionSample(cfg.latency.decisions, seed=cfg.seed,
+                                keys=[*actor.policy.in_keys, policy_keys.noise, policy_keys.steer])
+        hook = sample.attach(actor)  # before the actor's latency timer: not in latency_s
     start = time.perf_counter()
     try:
         run = run_episodes(env, actor, episodes_per_env=episodes_per_env(cfg.episodes, num_envs),
@@ -164,6 +178,13 @@ def run_arm(cfg: DeployConfig, frozen, arm: str, *, bar=None, logger=None, csv_w
             info["memory"] = memory.stats()
             if "guard" in info:
                 info["guard"].update(counts=guard.counts(), backed_off=guard.backed_off)
+        if sample is not None:
+            from rts_torchrl.deploy.latency import measure_arm_latency
+
+            hook.remove()
+            latency = measure_arm_latency(cfg, frozen, actor.policy, sample, rename=rename)
+            if latency is not None:
+                info["latency"] = latency
     finally:  # also on Ctrl-C or an error: the env closed, the memory's lock released now
         env.close()
         if owned:
@@ -249,6 +270,11 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     """Runs every arm of ``cfg`` and writes ``results.json``, ``episodes.csv``, the plot, the
     videos asked for (``cfg.video``, under ``videos/``) and ``report.html`` (``cfg.report``).
 
+    ``results.json`` → ``latency`` is the RtS arm's replayed timing (``cfg.latency``; see
+    :func:`run_arm`) and ``summary.latency_ratio`` its paired ratio RtS / base; the per-arm
+    ``summary.<arm>.in_episode_latency_ms`` are the latencies the episodes saw, taken one arm
+    after the other (not comparable between arms).
+
     Every run has a ``run_id`` (:func:`new_run_id`). ``episodes.csv`` is appended to, one row
     per episode as it ends, tagged with the run id (:func:`open_episodes_csv`); the
     ``results.json`` and the plot of an earlier run are removed before the first episode
@@ -295,14 +321,18 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
                                                csv_writer=write_row, video_dir=video_dir)
     bar.close()
     shift = cfg.env.resolved_shift()
+    # the one comparable latency measurement (the RtS arm's replay); absent when turned off
+    latency = infos.get("rts", {}).pop("latency", None)
     result = {
         "run_id": run_id,
         "config": config_json(cfg),
         "shift": shift,
-        "summary": summarize(records, seed=cfg.seed),
+        "summary": summarize(records, seed=cfg.seed, latency=latency),
         "arms": infos,
         "policy_unchanged": parameter_hash(frozen) == frozen_hash,
     }
+    if latency is not None:
+        result["latency"] = latency
     if video_dir is not None:
         from rts_torchrl.deploy.videos import pair_videos
 

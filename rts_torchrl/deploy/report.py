@@ -2,8 +2,9 @@
 
 A deployment directory (``rts deploy``: ``results.json`` + ``episodes.csv``) gives the
 summary table with its CIs, the cumulative-success plot, every episode's outcome in both
-arms, the share of steered decisions and ``t0`` over the deployment, the similarity-gate
-calibrations and the guard's decisions, the memory's growth and the videos
+arms, the replayed (comparable) decision latency, the share of steered decisions and ``t0``
+over the deployment, the similarity-gate calibrations and the guard's decisions, the
+memory's growth and the videos
 (``video.episodes=...``). An ablation directory (``rts ablate``: ``ablation_<name>.json``)
 gives every study's and grid's table and plot. Plots are matplotlib PNGs inlined as data
 URIs, the page is a Jinja2 template with inline CSS and no script; videos are relative links,
@@ -188,6 +189,16 @@ def deploy_report_html(out_dir: str | Path, *, page_dir: str | Path | None = Non
         for v in info.get("videos", []):
             fps = f"{v['fps']:g}"
     rts_info = result["arms"].get("rts", {})
+    summary = result["summary"]
+    latency = result.get("latency")
+    # results.json written before the replayed latency: the arm means under other names, and
+    # their ratio (then summary.latency_ratio) is the in-episode one
+    arm_latency = {arm: f"summary.{arm}.in_episode_latency_ms"
+                   if "in_episode_latency_ms" in summary.get(arm, {})
+                   else f"summary.{arm}.latency_ms" for arm in arms}
+    in_episode_ratio = ("summary.in_episode_latency_ratio" if "in_episode_latency_ratio" in summary
+                        else "summary.latency_ratio" if latency is None and "latency_ratio" in summary
+                        else None)
     context = {
         **_common(title, f"rts report {out}", "; videos are relative links: keep the page beside "
                   "its videos/ folder" if result.get("videos") else ""),
@@ -195,7 +206,8 @@ def deploy_report_html(out_dir: str | Path, *, page_dir: str | Path | None = Non
         "paired": "paired" in result["summary"], "num": num, "plots": plots,
         "pairs": [pairs[k] for k in sorted(pairs)], "videos": videos, "fps": fps,
         "gate": rts_info.get("gate_history", []), "guard": rts_info.get("guard"),
-        "memory": rts_info.get("memory"),
+        "memory": rts_info.get("memory"), "latency": latency, "arm_latency": arm_latency,
+        "in_episode_ratio": in_episode_ratio,
         "config_json": json.dumps(cfg, indent=2),
     }
     return _env().get_template("deploy.html").render(**context)

@@ -31,8 +31,16 @@ def paired_difference(steered: Sequence[EpisodeRecord], base: Sequence[EpisodeRe
     }
 
 
-def summarize(records: Mapping[str, Sequence[EpisodeRecord]], seed: int = 0) -> dict[str, Any]:
-    """Success with bootstrap CIs per arm, and the paired RtS - base difference."""
+def summarize(records: Mapping[str, Sequence[EpisodeRecord]], seed: int = 0,
+              latency: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Success with bootstrap CIs per arm, the paired RtS - base difference and the latencies.
+
+    Each arm's ``in_episode_latency_ms`` is the mean decision latency its episodes saw; the
+    arms run one after the other, so ``in_episode_latency_ratio`` (RtS / base of those) mixes
+    the cost of steering with whatever else the machine did meanwhile. ``latency_ratio``, the
+    comparable one, comes only from ``latency``: the replayed measurement of
+    :func:`~rts_torchrl.deploy.latency.compare_latency` (its ``paired_ratio``).
+    """
     gen = torch.Generator().manual_seed(seed)
     out: dict[str, Any] = {}
     for arm, recs in records.items():
@@ -44,13 +52,17 @@ def summarize(records: Mapping[str, Sequence[EpisodeRecord]], seed: int = 0) -> 
             "success_rate": float(est["estimate"]),
             "success_ci": [float(est["ci_low"]), float(est["ci_high"])],
             "mean_max_stage": sum(r.max_stage for r in recs) / n,
-            "latency_ms": 1e3 * sum(r.latency_s for r in recs) / n,
+            "in_episode_latency_ms": 1e3 * sum(r.latency_s for r in recs) / n,
             "prior_fraction": sum(r.prior_fraction for r in recs) / n,
             "mean_t0": sum(r.mean_t0 for r in recs) / n,
         }
     if "base" in records and "rts" in records:
         out["paired"] = paired_difference(records["rts"], records["base"], gen)
-        out["latency_ratio"] = out["rts"]["latency_ms"] / out["base"]["latency_ms"]
+        base_ms = out["base"]["in_episode_latency_ms"]
+        if base_ms > 0:
+            out["in_episode_latency_ratio"] = out["rts"]["in_episode_latency_ms"] / base_ms
+    if latency is not None:
+        out["latency_ratio"] = float(latency["paired_ratio"])
     return out
 
 
@@ -60,8 +72,10 @@ def format_table(rows: Sequence[tuple[str, str]]) -> str:
     return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
 
 
-def summary_table(summary: Mapping[str, Any], extra: Sequence[tuple[str, str]] = ()) -> str:
-    """The printable table of :func:`summarize`'s result (plus ``extra`` rows)."""
+def summary_table(summary: Mapping[str, Any], extra: Sequence[tuple[str, str]] = (),
+                  latency: Mapping[str, Any] | None = None) -> str:
+    """The printable table of :func:`summarize`'s result (plus ``extra`` rows); ``latency``
+    (``results.json`` → ``latency``) details the comparable latency line."""
     rows = []
     for arm in ARMS:
         if arm in summary:
@@ -75,11 +89,21 @@ def summary_table(summary: Mapping[str, Any], extra: Sequence[tuple[str, str]] =
         rows.append(("paired diff (RtS - base)", f"{p['difference']:+.3f}  95% CI [{lo:+.3f}, {hi:+.3f}]"
                      f"  ({p['pairs']} pairs)"))
         rows.append(("P(improvement)", f"{p['probability_of_improvement']:.3f}"))
+    if "latency_ratio" in summary:
+        detail = ""
+        if latency is not None:
+            detail = (f"  (median of {latency['decisions']} replayed decisions x "
+                      f"{latency['repeats']}, interleaved; base {latency['base_ms']:.1f} ms, "
+                      f"RtS {latency['rts_ms']:.1f} ms)")
+        rows.append(("latency RtS / base", f"{summary['latency_ratio']:.2f}x{detail}"))
     for arm in ARMS:
         if arm in summary:
-            rows.append((f"{arm} decision latency", f"{summary[arm]['latency_ms']:.1f} ms"))
-    if "latency_ratio" in summary:
-        rows.append(("latency RtS / base", f"{summary['latency_ratio']:.2f}x"))
+            rows.append((f"{arm} latency in episodes",
+                         f"{summary[arm]['in_episode_latency_ms']:.1f} ms"))
+    if "in_episode_latency_ratio" in summary:
+        rows.append(("in-episode latency RtS / base",
+                     f"{summary['in_episode_latency_ratio']:.2f}x  (arms run one after the "
+                     "other, not comparable)"))
     if "rts" in summary:
         rows.append(("RtS decisions with a prior", f"{summary['rts']['prior_fraction']:.3f}"))
         rows.append(("RtS mean t0", f"{summary['rts']['mean_t0']:.3f}"))

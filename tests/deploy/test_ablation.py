@@ -37,6 +37,20 @@ def test_ablation_runs_pairs_and_caches(tmp_path):
     assert again["summary"]["t0"]["adaptive t0"] == summary["full RtS"]
     table = ablation_table("component", summary)
     assert table.count("\n") == 4 and "| full RtS | " in table and "(2 seeds)" in table
+    # latency: each RtS run's replayed paired ratio (both seeds), the base itself exactly 1;
+    # the in-episode ratio of arms run apart is kept beside it, under its own name
+    assert summary["full RtS"]["latency_seeds"] == 2 and summary["full RtS"]["latency_ratio"] > 0
+    assert summary["base"]["latency_ratio"] == 1.0 and "in_episode_latency_ratio" in summary["base"]
+    # runs cached before the replayed latency (no "latency" in their info) still load
+    for path in out.glob("runs/rts-*/*.json"):
+        data = json.loads(path.read_text())
+        assert data["info"].pop("latency")["calls"]["rts"] > 0
+        path.write_text(json.dumps(data))
+    old = run_ablation(deploy_config(), ["component"], [5, 6], out_dir=out, variants=variants,
+                       progress=False, cached_only=True)["summary"]["component"]["full RtS"]
+    assert old["latency_ratio"] is None and old["latency_seeds"] == 0
+    assert old["paired_difference"] == summary["full RtS"]["paired_difference"]
+    assert old["in_episode_latency_ratio"] == summary["full RtS"]["in_episode_latency_ratio"]
 
 
 def test_cli_writes_tables_and_rejects_unknown_names(tmp_path, capsys):
@@ -68,3 +82,9 @@ def test_run_ids_ignore_videos_and_the_report_so_cached_runs_stay_valid():
         for arm in ("base", "rts"):
             assert _run_id(other, arm) == _run_id(plain, arm)
     assert _run_id(DeployConfig(episodes=5), "rts") != _run_id(plain, "rts")
+    # settings added later (rts.agreement_filter, latency.*) keep the ids runs were cached
+    # under at their defaults: these are the ids of before either existed
+    assert (_run_id(plain, "rts"), _run_id(plain, "base")) == ("rts-2e03fd98c467",
+                                                               "base-a2496f68dd6f")
+    off = DeployConfig(episodes=4, latency={"decisions": 0})
+    assert _run_id(off, "rts") != _run_id(plain, "rts") and _run_id(off, "base") == _run_id(plain, "base")

@@ -43,6 +43,14 @@ def test_deploy_runs_both_arms_on_the_same_initial_states(tmp_path):
     assert result["policy_unchanged"] is True
     saved = json.loads((out / "results.json").read_text())
     assert saved["summary"]["base"]["episodes"] == 2 and saved["shift"] == {"layout": 0.3}
+    # the comparable latency: all 6 RtS decisions (fewer than latency.decisions=20) replayed
+    # through both paths, 3 timed calls each; the headline ratio is its paired ratio
+    latency = saved["latency"]
+    assert (latency["decisions"], latency["sampled_from"], latency["requested"]) == (6, 6, 20)
+    assert latency["calls"] == {"base": 18, "rts": 18} and latency["memory_entries"] == 6
+    assert saved["summary"]["latency_ratio"] == latency["paired_ratio"]
+    assert "latency" not in saved["arms"]["rts"]  # one home: results.json -> latency
+    assert {"in_episode_latency_ms"} <= set(saved["summary"]["rts"])
     rows = list(csv.DictReader(open(out / "episodes.csv")))
     assert [r["arm"] for r in rows] == ["base", "base", "rts", "rts"]
     assert {r["run_id"] for r in rows} == {saved["run_id"]} == {result["run_id"]}
