@@ -279,7 +279,8 @@ def measure_arm_latency(cfg, frozen, policy, sample: DecisionSample, *,
 
     if not sample.inputs:
         return None
-    empty = SuccessMemory(key_dim_of(frozen), frozen.chunk_size, frozen.action_dim)
+    empty = SuccessMemory(key_dim_of(frozen, cfg.memory.key_dim), frozen.chunk_size,
+                          frozen.action_dim)
     try:
         base = ChunkExecutionActor(make_policy(cfg, frozen, empty, "base"), cfg.execute)
         if rename:
