@@ -75,6 +75,10 @@ STUDIES: dict[str, list[tuple[str, dict | None]]] = {
         ("compact keys (d=256)", {"memory": {"key_dim": 256}}),
         ("IVF index, full keys", {"memory": {"index_min_size": 0}}),
         ("compact keys (d=256) + IVF index", {"memory": {"key_dim": 256, "index_min_size": 0}}),
+        # a deployment memory has < 1,000 entries: nlist = sqrt(N) < 32 cells, all of them
+        # scanned at the default nprobe; 4 cells make the search really approximate
+        ("compact keys (d=256) + IVF index, nprobe=4",
+         {"memory": {"key_dim": 256, "index_min_size": 0, "index_nprobe": 4}}),
     ],
     "sensitivity": [
         ("K=5", {"rts": {"k": 5}}),
