@@ -251,9 +251,13 @@ the dtaidistance row of the same threading (default vs default, 1 thread vs
 `parallel=False`) and with tslearn. The target is judged on our default rows against
 the baselines' defaults, and the one-thread row against `parallel=False`. The
 "other core busy" rows repeat the measurement while a second Python process spins on the
-other core (started by the benchmark itself). Our kernel splits pairs over threads only
-in groups of 256 pairs, so at `K <= 20` (at most 190 pairs) it runs on the calling thread
-whatever `torch.get_num_threads()` says: a busy core cannot stall it.
+other core (started by the benchmark itself). Our kernel splits work over threads only
+above ~2M DTW cells (pairs x H x W) per thread, and below that the torch ops around it
+(gathering the pairs, the finiteness check) also run on one thread
+(`rts_torchrl.functional._dtw_kernel.small_problem_threads`): at `K <= 20` (at most
+190 x 50 x 50 cells) nothing waits for a thread the other process holds. Before that change
+the default-thread rows took ~20 ms with the other core busy (torch split the ~10^5-element
+gathers over 2 threads), 0.6x dtaidistance.
 
 {format_table(headers, rows, markdown=True)}
 

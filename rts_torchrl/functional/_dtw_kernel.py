@@ -33,6 +33,7 @@ Build ahead of time (an image, an install step) with
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import json
@@ -51,7 +52,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["kernel_available", "kernel_info", "kernel_threads", "cache_key", "dtw_pairs", "dtw_pairs_torch"]
+__all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
+           "cache_key", "dtw_pairs", "dtw_pairs_torch"]
 
 SOURCE = Path(__file__).with_name("csrc") / "dtw.cpp"
 ABI_VERSION = 2
@@ -289,6 +291,37 @@ def _load_kernel() -> ctypes.CDLL | None:
 def kernel_available() -> bool:
     """Whether the compiled DTW recursion is in use (builds or loads it on first call)."""
     return _load_kernel() is not None
+
+
+#: DTW cells (pairs x rows x cols) per thread, as in csrc/dtw.cpp (CELLS_PER_THREAD)
+CELLS_PER_THREAD = 1 << 21
+
+
+@contextlib.contextmanager
+def small_problem_threads(pairs: int, rows: int, cols: int):
+    """Runs the block with one torch intra-op thread when the DTW problem is small.
+
+    One decision's DTW (``K <= 20`` chunks of ``H = 50`` steps) is a few hundred thousand
+    cells: the compiled kernel runs it on the calling thread, but the torch ops around it
+    (gathering the pairs, the finiteness check) would still split their ~10^5 elements over
+    torch's threads, and with another process on the other core such a split waits for a
+    descheduled thread: ~20 ms instead of ~0.3 ms (bench_dtw's "other core busy" rows).
+    Above :data:`CELLS_PER_THREAD` cells per thread nothing changes.
+
+    Examples:
+        >>> with small_problem_threads(45, 50, 50):
+        ...     torch.get_num_threads()
+        1
+    """
+    threads = torch.get_num_threads()
+    if threads == 1 or pairs * rows * cols >= CELLS_PER_THREAD:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def kernel_threads(pairs: int, rows: int, cols: int, threads: int | None = None) -> int:

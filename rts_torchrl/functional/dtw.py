@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from rts_torchrl.functional._checks import check_finite, check_number
-from rts_torchrl.functional._dtw_kernel import dtw_pairs
+from rts_torchrl.functional._dtw_kernel import dtw_pairs, small_problem_threads
 from rts_torchrl.functional._masked import masked_median
 
 __all__ = ["dtw", "pairwise_dtw", "inconsistency_scores", "dtw_keep_mask"]
@@ -82,6 +82,13 @@ def pairwise_dtw(chunks: Tensor, mask: Tensor | None = None) -> Tensor:
         raise ValueError(
             f"pairwise_dtw: expected chunks [..., K, H, D], got {tuple(chunks.shape)}."
         )
+    *batch, k, h, _ = chunks.shape
+    pairs = max(1, chunks[..., 0, 0, 0].numel()) * k * (k - 1) // 2
+    with small_problem_threads(pairs, h, h):  # one decision's DTW: no thread split
+        return _pairwise_dtw(chunks, mask)
+
+
+def _pairwise_dtw(chunks: Tensor, mask: Tensor | None) -> Tensor:
     *batch, k, h, d = chunks.shape
     if mask is not None:
         mask = mask.to(torch.bool)

@@ -172,6 +172,9 @@ class ApproximateKeyIndex:
         index.own_fields = True
         quantizer.this.disown()
         index.set_direct_map_type(faiss.DirectMap.Hashtable)  # remove / reconstruct by id
+        # sqrt(N) cells of a small memory have < 39 training points each, by design: no
+        # warning on stderr for it (k-means still needs >= 1 point per cell: nlist <= N)
+        index.cp.min_points_per_centroid = 1
         return index
 
     def build(self, memory: SuccessMemory, reason: str | None = None) -> None:

@@ -253,3 +253,23 @@ def test_kernel_threads_by_problem_size():
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(one, two)
+
+
+def test_small_dtw_runs_its_torch_ops_on_one_thread_and_restores_the_setting():
+    from rts_torchrl.functional import pairwise_dtw
+    from rts_torchrl.functional._dtw_kernel import small_problem_threads
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        chunks = torch.randn(20, 50, 14, generator=torch.Generator().manual_seed(1))
+        with small_problem_threads(190, 50, 50):
+            assert torch.get_num_threads() == 1
+        with small_problem_threads(2016, 50, 50):  # 5M cells: a batch worth splitting
+            assert torch.get_num_threads() == 2
+        two = pairwise_dtw(chunks)
+        assert torch.get_num_threads() == 2
+        torch.set_num_threads(1)
+        assert torch.equal(two, pairwise_dtw(chunks))
+    finally:
+        torch.set_num_threads(threads)
