@@ -32,6 +32,7 @@ import errno
 import fcntl
 import gc
 import json
+import mmap
 import os
 import re
 import shutil
@@ -39,6 +40,7 @@ import struct
 import warnings
 import weakref
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +55,7 @@ LOCK = "memory.lock"
 JOURNAL = "memory.journal"
 LAYOUT = "layout.json"
 BLOCK_ROWS = 1024
+_PARALLEL_BLOCKS = 64  # blocks from which a checksum pass runs on several threads
 FORMAT_VERSION = 2
 LEGACY_STORAGE_FILES = ("storage_metadata.json", "meta.json")  # TorchRL's, never read
 _JOURNAL_MAGIC = b"RTSUNDO1"
@@ -237,10 +240,43 @@ def map_generation(path: Path, fields: dict, max_size: int, *, writable: bool) -
     }
 
 
-def flush(arrays: dict[str, np.ndarray]) -> None:
+def _mapping(arr: np.ndarray):
+    """The ``mmap`` under a memmap of a whole file (``None`` otherwise)."""
+    mm = getattr(arr, "_mmap", None)
+    return mm if isinstance(arr, np.memmap) and mm is not None and arr.offset == 0 else None
+
+
+def flush(arrays: dict[str, np.ndarray], blocks=None) -> None:
+    """Writes the arrays' dirty pages to their files (``msync``): all of them, or only the
+    rows of ``blocks`` (block indices of :data:`BLOCK_ROWS` rows) — a commit of one episode
+    into a memory of millions of rows then syncs a few MB, not a walk over every page."""
     for arr in arrays.values():
-        if isinstance(arr, np.memmap):
+        if not isinstance(arr, np.memmap):
+            continue
+        mm = _mapping(arr)
+        if blocks is None or mm is None:
             arr.flush()
+            continue
+        row = arr.strides[0] if arr.ndim else arr.itemsize
+        total = len(mm)
+        for b in sorted(blocks):
+            start = (b * BLOCK_ROWS * row) // mmap.PAGESIZE * mmap.PAGESIZE
+            stop = min(total, (b + 1) * BLOCK_ROWS * row)
+            if stop > start:
+                mm.flush(start, stop - start)
+
+
+def release_pages(arrays: dict[str, np.ndarray]) -> None:
+    """Unmaps the resident pages of the arrays from this process (``MADV_DONTNEED``) after
+    a full read (the checksum pass on open): the files stay in the page cache, the process's
+    resident set no longer counts them, and later reads fault in only what they touch."""
+    for arr in arrays.values():
+        mm = _mapping(arr)
+        if mm is not None and hasattr(mm, "madvise") and len(mm):
+            try:
+                mm.madvise(mmap.MADV_DONTNEED)
+            except (OSError, ValueError):  # pragma: no cover - an OS without it
+                pass
 
 
 def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
@@ -257,12 +293,21 @@ def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
         out = list(previous[:kept]) + [0] * (count - kept)
         todo = sorted({b for b in blocks if b < count} | set(range(kept, count))
                       | ({count - 1} if count else set()))
-    for b in todo:
+    def one(b: int) -> int:
         r0, r1 = b * BLOCK_ROWS, min((b + 1) * BLOCK_ROWS, length)
         crc = 0
         for arr in arrays.values():
             crc = zlib.crc32(np.ascontiguousarray(arr[r0:r1]).view(np.uint8), crc)
-        out[b] = crc
+        return crc
+
+    if len(todo) >= _PARALLEL_BLOCKS and (os.cpu_count() or 1) > 1:
+        # zlib releases the GIL on large buffers: a full pass (reopen) uses the cores
+        with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+            for b, crc in zip(todo, pool.map(one, todo)):
+                out[b] = crc
+    else:
+        for b in todo:
+            out[b] = one(b)
     return out
 
 

@@ -1071,7 +1071,7 @@ class SuccessMemory:
         if self.directory is None:
             return
         self._check_writable("commit")
-        files.flush(self._arrays)
+        files.flush(self._arrays, self._dirty)  # only the rows this commit wrote
         self._checksums = files.block_checksums(self._arrays, len(self), self._dirty,
                                                 self._checksums)
         self._dirty.clear()
@@ -1151,9 +1151,11 @@ class SuccessMemory:
                                     self._layout(size, generation))
         arrays = self._map(generation, size)
         journal = files.read_journal(path, self._fields)
+        rolled_back_privately = False
         if journal is not None:
             if journal["commit"] == self._commit and journal["generation"] == generation:
                 files.apply_journal(arrays, journal)  # the interrupted commit never happened
+                rolled_back_privately = self.read_only  # in this reader's copy-on-write pages
                 if not self.read_only:
                     files.flush(arrays)
             if not self.read_only:
@@ -1176,6 +1178,8 @@ class SuccessMemory:
                     path, f"{rows} of {length} entries in storage_{generation}/ do not match the "
                     f"checksums {_META} records (commit {self._commit})")
             self._checksums = list(blocks)
+        if not rolled_back_privately:  # (a reader's rolled-back rows live in its own pages)
+            files.release_pages(arrays)  # the checksum pass read every row: unmap them again
         if not self.read_only:
             files.remove_stale(path, generation)
         files.warn_unknown(path, files.unknown_files(path, generation, self._fields))

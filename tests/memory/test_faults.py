@@ -294,3 +294,24 @@ def test_readers_and_check_during_live_commits_see_a_committed_state(tmp_path):
         proc.kill()
         proc.wait()
     assert seen[-1] > 0
+
+
+def test_commit_syncs_only_its_blocks_and_open_unmaps_the_checksum_pass(tmp_path):
+    """flush(blocks) writes those rows' bytes to the file (read back with a plain file
+    read); release_pages leaves the values readable (they fault back in from the cache)."""
+    from rts_torchrl.memory import persistence
+
+    fields = persistence.schema(3, 2, 1)
+    path = tmp_path / "storage_0"
+    persistence.create_generation(path, fields, 3000, {"max_size": 3000})
+    arrays = persistence.map_generation(path, fields, 3000, writable=True)
+    arrays["episode"][2050:2060] = 7  # rows of block 2
+    persistence.flush(arrays, {2})
+    on_disk = np.fromfile(path / "episode.memmap", dtype=arrays["episode"].dtype)
+    assert (on_disk[2050:2060] == 7).all() and (on_disk[:2050] == 0).all()
+    persistence.release_pages(arrays)
+    assert (arrays["episode"][2050:2060] == 7).all()
+    with SuccessMemory(3, 2, 1, directory=tmp_path / "m") as memory:
+        memory.extend(torch.ones(2100, 3), torch.zeros(2100, 2, 1), episode=5)
+    with SuccessMemory.open(tmp_path / "m", read_only=True) as again:
+        assert len(again) == 2100 and bool((again.get(slice(0, 2100))["episode"] == 5).all())
