@@ -110,7 +110,7 @@ def timed(fn, repeats):
     return 1e3 * float(np.median(times))
 
 
-def search_rows(name, keys, queries, repeats):
+def search_rows(name, keys, queries, repeats, nprobes=NPROBES):
     """Exact and IVF rows of the search table for one key set."""
     memory = SuccessMemory(DIM, 1, 1, index=ApproximateKeyIndex(min_size=0))
     t = time.perf_counter()
@@ -126,7 +126,7 @@ def search_rows(name, keys, queries, repeats):
 
     rows = [[name, "exact (cosine_topk)", "", f"{timed(exact_one, min(repeats, 30)):.2f}",
              "1.000", ""]]
-    for nprobe in NPROBES:
+    for nprobe in nprobes:
         index.nprobe = nprobe
         got = memory.search(queries, K, normalized=True)[1]
         recall = float(np.mean([len(set(a) & set(b)) / K
@@ -144,8 +144,9 @@ CHILD = """
 import json, sys, time, torch
 sys.path.insert(0, {repo!r})
 from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory
+index = ApproximateKeyIndex(nprobe=32)  # imports faiss (outside the timed open)
 t = time.perf_counter()
-memory = SuccessMemory.open({d!r}, read_only=True, index=ApproximateKeyIndex(nprobe=32))
+memory = SuccessMemory.open({d!r}, read_only=True, index=index)
 opened = time.perf_counter() - t
 q = torch.load({q!r})
 for i in range(q.shape[0]):
@@ -214,7 +215,10 @@ def main() -> int:
     real, dirs = real_keys(args.real_keys)
     dep_keys, dep_queries, nn, sigma = deployment_like(args.n, real)
     print(f"real keys: {real.shape[0]} from {dirs}; median NN cosine {nn:.4f}, jitter {sigma:.3f}")
-    rows = search_rows("deployment-like", dep_keys, dep_queries, args.repeats)
+    q = max(50, real.shape[0] // 10)
+    rows = search_rows(f"real ({real.shape[0] - q:,} keys)", real[q:], real[:q], args.repeats,
+                       nprobes=(1, 2, 4, 8))
+    rows += search_rows("deployment-like", dep_keys, dep_queries, args.repeats)
     rnd_keys, rnd_queries = random_keys(args.n, 200)
     rows += search_rows("random", rnd_keys, rnd_queries, args.repeats)
     del rnd_keys
@@ -264,8 +268,10 @@ unverified memories of 40 episodes each at layout 0.1, nominal and layout 0.3), 
 the queries, the rest repeated with Gaussian jitter to {args.n:,} keys (copy-to-source cosine
 {nn:.4f}, the real keys' median nearest-neighbour cosine) — only the real keys are real.
 *Random*: unit Gaussian keys and queries, the structure-free worst case. recall@10 = share of
-the exact top-10 rows found (over {dep_queries.shape[0]} / 200 queries). Medians of
-{args.repeats} calls (exact: 30).
+the exact top-10 rows found (over {dep_queries.shape[0]} / 200 queries). *Real*: the recorded
+keys alone at their own size (the first {q} as queries against the others, no jitter; an index
+of `sqrt(N)` cells), the only test of the index on real structure. Medians of {args.repeats}
+calls (exact: 30).
 
 {format_table(headers, rows, markdown=True)}
 

@@ -279,11 +279,29 @@ def release_pages(arrays: dict[str, np.ndarray]) -> None:
                 pass
 
 
+def _release_rows(arrays: dict[str, np.ndarray], r0: int, r1: int) -> None:
+    """``MADV_DONTNEED`` on the whole pages of rows ``[r0, r1)`` of every mapped field."""
+    for arr in arrays.values():
+        mm = _mapping(arr)
+        if mm is None or not hasattr(mm, "madvise"):
+            continue
+        row = arr.strides[0] if arr.ndim else arr.itemsize
+        start = -(-(r0 * row) // mmap.PAGESIZE) * mmap.PAGESIZE
+        stop = min(len(mm), (r1 * row) // mmap.PAGESIZE * mmap.PAGESIZE)
+        if stop > start:
+            try:
+                mm.madvise(mmap.MADV_DONTNEED, start, stop - start)
+            except (OSError, ValueError):  # pragma: no cover
+                return
+
+
 def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
-                    previous: list[int] | None = None) -> list[int]:
+                    previous: list[int] | None = None, *, release: bool = False) -> list[int]:
     """CRC32 of each block of :data:`BLOCK_ROWS` rows of ``[0, length)`` over every field.
 
-    Only ``blocks`` are recomputed when ``previous`` is given (the others are kept).
+    Only ``blocks`` are recomputed when ``previous`` is given (the others are kept). With
+    ``release``, the pages of each block are unmapped from this process once read (a full
+    pass over a large memory then never holds it all resident).
     """
     count = -(-length // BLOCK_ROWS)
     if previous is None or blocks is None:
@@ -298,6 +316,8 @@ def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
         crc = 0
         for arr in arrays.values():
             crc = zlib.crc32(np.ascontiguousarray(arr[r0:r1]).view(np.uint8), crc)
+        if release:
+            _release_rows(arrays, r0, r1)
         return crc
 
     if len(todo) >= _PARALLEL_BLOCKS and (os.cpu_count() or 1) > 1:
@@ -311,8 +331,9 @@ def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
     return out
 
 
-def bad_blocks(arrays: dict[str, np.ndarray], length: int, recorded: list[int]) -> list[int]:
-    actual = block_checksums(arrays, length)
+def bad_blocks(arrays: dict[str, np.ndarray], length: int, recorded: list[int], *,
+               release: bool = False) -> list[int]:
+    actual = block_checksums(arrays, length, release=release)
     if len(recorded) != len(actual):
         return list(range(len(actual)))
     return [b for b, (x, y) in enumerate(zip(actual, recorded)) if x != y]

@@ -1171,7 +1171,7 @@ class SuccessMemory:
                 raise files.damaged(
                     path, f"{_META} records {length} entries but its checksums cover "
                     f"{recorded.get('length')!r}")
-            bad = files.bad_blocks(arrays, length, blocks)
+            bad = files.bad_blocks(arrays, length, blocks, release=not rolled_back_privately)
             if bad:
                 rows = sum(min(files.BLOCK_ROWS, length - b * files.BLOCK_ROWS) for b in bad)
                 raise files.damaged(
