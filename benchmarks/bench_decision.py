@@ -165,6 +165,11 @@ def main() -> int:
     print(detail)
     ok = ratio_full <= 1.05 and ratio_guided < 1.0
     print(f"targets (full <= 1.05x, sampler alone < 1.0x): {'met' if ok else 'NOT met'}")
+    # DESIGN.md: the pipeline's own cost (t0 forced to 1) <= 1.03x, full RtS <= 1.0x
+    ratio_t1 = timings["full RtS, t0 forced to 1"].median / base_ms
+    pipeline = [("t0 forced to 1 <= 1.03x", ratio_t1 <= 1.03), ("full <= 1.0x", ratio_full <= 1.0)]
+    print("pipeline-cost targets: " + "; ".join(
+        f"{name}: {'met' if met else 'NOT met'}" for name, met in pipeline))
     if not args.no_write:
         md = "\n".join(
             [
@@ -180,7 +185,9 @@ def main() -> int:
                 "Policy: `ReferenceVLA` (3 cameras 96x128, chunk 50 x 14, 10 Euler steps, 2-layer "
                 "d=128 action expert, random weights), batch 1. Paper (pi0.5 on LIBERO): sampler "
                 "alone 0.95x, full 1.10x. Targets here: full <= 1.05x, sampler alone < 1.0x: "
-                f"**{'met' if ok else 'not met'}**.",
+                f"**{'met' if ok else 'not met'}**. Pipeline-cost targets (DESIGN.md): "
+                + "; ".join(f"{name}: **{'met' if met else 'not met'}**" for name, met in pipeline)
+                + ".",
             ]
         )
         write_section("Decision overhead", md)

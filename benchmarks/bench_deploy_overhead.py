@@ -9,7 +9,13 @@ interleaved in one run for
 - ``base``: the frozen policy's own sampler (10 Euler steps from noise);
 - ``full RtS``: key, retrieval over that memory, DTW filter, aggregation, adaptive t0 and the
   prior-guided sampler, on the same observation and noise;
-- ``full RtS, t0 forced to 1``: the same pipeline running every Euler step (its pure cost).
+- ``full RtS, t0 forced to 1``: the same pipeline running every Euler step. With the
+  policy-agreement gate (the default) a start time of 1 saves no Euler step, so the gate would
+  drop every prior: the pipeline sees that from the guidance's ``t0_floor`` before DTW and
+  runs retrieval only;
+- ``full RtS, t0 forced to 1, every stage``: the same with the gate's step rule off
+  (``num_steps=None``), so DTW, guidance, aggregation and the gate run on every decision
+  with a candidate and the sampler starts from the prior at t0 = 1: the pipeline's own cost.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_deploy_overhead.py`` (target: full <= 1.05x).
 """
@@ -64,6 +70,12 @@ def main() -> int:
     p = dict(rts.guidance.params)
     forced.guidance = AdaptiveGuidance(s_ref=p["s_ref"], s_scale=p["s_scale"], fixed_t0=1.0)
     forced.set_keys()  # the replaced stage takes the policy's keys
+    every = make_policy(cfg, frozen, memory, "rts")
+    every.retriever.gamma_sim = rts.retriever.gamma_sim
+    every.guidance = AdaptiveGuidance(s_ref=p["s_ref"], s_scale=p["s_scale"], fixed_t0=1.0)
+    if every.agreement_gate is not None:
+        every.agreement_gate.num_steps = None  # no step rule: priors that agree are kept
+    every.set_keys()
 
     # observations of fresh episodes (new seeds), decided by RtS as in the deployment
     env = make_env(cfg, frozen)
@@ -89,7 +101,8 @@ def main() -> int:
         return run
 
     timings = timeit_interleaved(
-        {"base": replay(base), "full RtS": replay(rts), "full RtS, t0 forced to 1": replay(forced)},
+        {"base": replay(base), "full RtS": replay(rts), "full RtS, t0 forced to 1": replay(forced),
+         "full RtS, t0 forced to 1, every stage": replay(every)},
         repeats=args.repeats, warmup=1, rounds=args.repeats, settle=0,
     )
     per = len(observations)
@@ -107,13 +120,23 @@ def main() -> int:
               f"candidate filter {'on' if rts.agreement_filter is not None else 'off'}")
     print(detail)
     ok = ratio <= 1.05
-    print(f"target (full <= 1.05x): {'met' if ok else 'NOT met'}")
+    # DESIGN.md: the pipeline's own cost <= 1.03x the base sampler, full RtS <= 1.0x
+    pipeline = timings["full RtS, t0 forced to 1, every stage"].median / timings["base"].median
+    verdicts = [("full RtS <= 1.05x", ok), ("full RtS <= 1.0x", ratio <= 1.0),
+                ("every stage at t0 = 1 <= 1.03x", pipeline <= 1.03)]
+    line = "; ".join(f"{name}: {'met' if met else 'NOT met'}" for name, met in verdicts)
+    print(f"targets: {line}")
     if not args.no_write:
         md = "\n".join([
             f"Command: `{command_line()}`; each path replays the same {per} decisions "
             f"{args.repeats} times, interleaved.", "", f"Machine: {machine_info()}", "",
             format_table(headers, rows, markdown=True), "", detail + ".", "",
-            f"Target full RtS <= 1.05x the base sampler: **{'met' if ok else 'not met'}**.",
+            "Targets against the base sampler: "
+            + "; ".join(f"{name}: **{'met' if met else 'not met'}**" for name, met in verdicts)
+            + ". With the policy-agreement gate, a t0 forced to 1 saves no Euler step, so the "
+            "gate would drop every prior: the pipeline drops them before DTW (guidance "
+            "`t0_floor`), and the row *every stage* turns the gate's step rule off to time "
+            "the whole pipeline.",
         ])
         write_section("Decision overhead in a real deployment", md)
     return 0 if ok else 1

@@ -12,13 +12,13 @@ def masked_median(x: Tensor, mask: Tensor, dim: int = -1) -> Tensor:
     An even count averages the two middle values. Rows without a ``True`` entry give NaN.
     """
     mask = mask.to(torch.bool).expand_as(x)
-    filled = x.masked_fill(~mask, float("inf"))
-    ordered = filled.sort(dim=dim).values
+    ordered = torch.where(mask, x, float("inf")).sort(dim=dim).values
     count = mask.sum(dim=dim, keepdim=True)
-    lo = ((count - 1).clamp_min(0)) // 2
-    hi = torch.minimum(count // 2, (count - 1).clamp_min(0))
+    last = (count - 1).clamp_min(0)  # index of the largest masked value
+    lo = last // 2
+    hi = last - lo  # = count // 2 for count >= 1 (lo for an empty row)
     med = 0.5 * (ordered.gather(dim, lo) + ordered.gather(dim, hi))
-    med = torch.where(count > 0, med, torch.full_like(med, float("nan")))
+    med = torch.where(count > 0, med, float("nan"))
     return med.squeeze(dim)
 
 

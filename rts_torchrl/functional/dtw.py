@@ -57,7 +57,8 @@ def dtw(a: Tensor, b: Tensor) -> Tensor:
 def pairwise_dtw(chunks: Tensor, mask: Tensor | None = None) -> Tensor:
     """Symmetric matrix of DTW distances between the ``K`` chunks of each batch element.
 
-    Only the ``K (K - 1) / 2`` pairs above the diagonal are computed.
+    Only the ``K (K - 1) / 2`` pairs above the diagonal are computed; with ``mask``, only
+    those of two valid chunks.
 
     Args:
         chunks (Tensor): ``[..., K, H, D]`` action chunks (normalised actions).
@@ -91,11 +92,22 @@ def pairwise_dtw(chunks: Tensor, mask: Tensor | None = None) -> Tensor:
     out = chunks.new_zeros(*batch, k, k)
     if k > 1:
         rows, cols = torch.triu_indices(k, k, offset=1, device=chunks.device)
-        first = chunks[..., rows, :, :].reshape(-1, h, d)
-        second = chunks[..., cols, :, :].reshape(-1, h, d)
-        dist = dtw_pairs(first, second).reshape(*batch, rows.numel())
-        out[..., rows, cols] = dist
-        out[..., cols, rows] = dist
+        if mask is None:
+            first = chunks[..., rows, :, :].reshape(-1, h, d)
+            second = chunks[..., cols, :, :].reshape(-1, h, d)
+            dist = dtw_pairs(first, second).reshape(*batch, rows.numel())
+            out[..., rows, cols] = dist
+            out[..., cols, rows] = dist
+        else:
+            # only the pairs of two valid chunks (the others are set to inf below)
+            flat, grid = chunks.reshape(-1, k, h, d), out.view(-1, k, k)
+            both = (mask[..., rows] & mask[..., cols]).reshape(-1, rows.numel())
+            element, pair = both.nonzero(as_tuple=True)
+            if element.numel():
+                i, j = rows[pair], cols[pair]
+                dist = dtw_pairs(flat[element, i], flat[element, j])
+                grid[element, i, j] = dist
+                grid[element, j, i] = dist
     if mask is not None:
         pair_ok = mask.unsqueeze(-1) & mask.unsqueeze(-2)
         eye = torch.eye(k, dtype=torch.bool, device=chunks.device)
@@ -193,8 +205,30 @@ def consistency_filter(chunks: Tensor, mask: Tensor, kappa: float) -> tuple[Tens
     """
     mask = mask.to(torch.bool)
     dist = pairwise_dtw(chunks, mask)
-    r = _scores(dist, _peers(mask, dist.shape[-1]))
-    return r, _keep(r, mask, kappa)
+    # The two steps with the masks folded in (bit for bit the same medians, in fewer ops):
+    # ``dist`` is already inf at every pair with an invalid chunk, so an inf diagonal leaves
+    # exactly each valid row's valid peers finite; every valid row has n - 1 of them.
+    dist.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
+    n = mask.sum(-1, keepdim=True)  # [..., 1]
+    peers = (n - 1).clamp_min(0)
+    r = _middle(dist.sort(-1).values, peers.unsqueeze(-1).expand(*dist.shape[:-1], 1))
+    r = torch.where(mask & (peers > 0), r.squeeze(-1), 0.0)
+    if bool((n < 3).all()):
+        return r, mask  # fewer than 3 valid candidates everywhere: nothing is removed
+    inf = float("inf")
+    med = _middle(torch.where(mask, r, inf).sort(-1).values, n)  # [..., 1]
+    mad = _middle(torch.where(mask, (r - med).abs(), inf).sort(-1).values, n)
+    keep = mask & (r <= med + kappa * mad)
+    # rows with fewer than 3 (or no) valid candidates keep them all (med / mad inf there)
+    return r, torch.where(n < 3, mask, keep)
+
+
+def _middle(ordered: Tensor, count: Tensor) -> Tensor:
+    """Numpy-convention median of the first ``count`` values of rows sorted ascending
+    (:func:`~rts_torchrl.functional._masked.masked_median`'s arithmetic), keepdim."""
+    last = (count - 1).clamp_min(0)
+    lo = last // 2
+    return 0.5 * (ordered.gather(-1, lo) + ordered.gather(-1, last - lo))
 
 
 def _keep(r: Tensor, mask: Tensor, kappa: float) -> Tensor:

@@ -34,15 +34,12 @@ def distinct_count(ids: Tensor, mask: Tensor) -> Tensor:
         raise ValueError(f"distinct_count: ids {tuple(ids.shape)} and mask {tuple(mask.shape)} differ.")
     if ids.numel() == 0:
         return torch.zeros(ids.shape[:-1], dtype=torch.int64)
-    ordered, order = ids.sort(dim=-1)
-    kept = mask.gather(-1, order)
-    # a kept id counts once: where it differs from every kept id before it in sorted order
-    masked = torch.where(kept, ordered, torch.full_like(ordered, torch.iinfo(ordered.dtype).min))
-    prev = torch.cat([torch.full_like(masked[..., :1], torch.iinfo(ordered.dtype).min),
-                      masked[..., :-1]], -1)
-    # the previous *kept* value: carry the running max of kept ids (sorted, so max == last kept)
-    prev = torch.cummax(prev, dim=-1).values
-    return (kept & (masked != prev)).sum(-1)
+    mask = mask.to(torch.bool)
+    # a kept id counts once, at its first kept position: no kept j < i holds the same id
+    same = (ids.unsqueeze(-1) == ids.unsqueeze(-2)) & mask.unsqueeze(-2)  # [*B, i, j]
+    k = ids.shape[-1]
+    earlier = torch.ones(k, k, dtype=torch.bool, device=ids.device).tril(-1)
+    return (mask & ~(same & earlier).any(-1)).sum(-1)
 
 
 def evidence_strength(n_episodes: Tensor, *, min_episodes: int, full_episodes: int) -> Tensor:

@@ -140,7 +140,14 @@ def quat_mul(a: Tensor, b: Tensor) -> Tensor:
         tensor([0.0000, 0.0000, 3.1416])
     """
     # One small matmul instead of 28 elementwise ops: (a * b)_k = sum_ij T[i, j, k] a_i b_j.
-    table = _QUAT_MUL_TABLE.to(dtype=torch.promote_types(a.dtype, b.dtype), device=a.device)
+    table = _mul_table(torch.promote_types(a.dtype, b.dtype), a.device)
+    return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2) @ table
+
+
+def _quat_conj_mul(a: Tensor, b: Tensor) -> Tensor:
+    """``quat_mul(quat_conj(a), b)`` bit for bit, the conjugation folded into the table (the
+    signs flip products exactly, and the matmul sums the same terms in the same order)."""
+    table = _mul_table(torch.promote_types(a.dtype, b.dtype), a.device, conj_left=True)
     return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2) @ table
 
 
@@ -158,6 +165,20 @@ def _hamilton_table() -> Tensor:
 
 
 _QUAT_MUL_TABLE = _hamilton_table()
+# the table with the left factor conjugated: rows (i, j) of i = x, y, z negated
+_QUAT_CONJ_MUL_TABLE = _QUAT_MUL_TABLE * torch.tensor([1.0, -1.0, -1.0, -1.0],
+                                                      dtype=torch.float64).repeat_interleave(4)[:, None]
+_TABLES: dict = {}
+
+
+def _mul_table(dtype: torch.dtype, device: torch.device, conj_left: bool = False) -> Tensor:
+    """The Hamilton table in ``dtype`` on ``device``, converted once (not at every product)."""
+    key = (dtype, device, conj_left)
+    table = _TABLES.get(key)
+    if table is None:
+        table = (_QUAT_CONJ_MUL_TABLE if conj_left else _QUAT_MUL_TABLE).to(dtype=dtype, device=device)
+        _TABLES[key] = table
+    return table
 
 
 def _quat_log(q: Tensor) -> Tensor:
@@ -331,7 +352,7 @@ def _karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float, max_iter: int) -
     start = weights.argmax(-1)
     mean = quats.gather(-2, start[..., None, None].expand(*start.shape, 1, 4)).squeeze(-2)
     for _ in range(max_iter):
-        rel = _quat_log(_quat_mul(_quat_conj(mean).unsqueeze(-2), quats))  # [..., K, 3]
+        rel = _quat_log(_quat_conj_mul(mean.unsqueeze(-2), quats))  # [..., K, 3]
         step = (norm_w.unsqueeze(-1) * rel).sum(-2)
         mean = torch.nn.functional.normalize(_quat_mul(mean, _quat_exp(step)), dim=-1)
         if step.norm(dim=-1).max() < tol:

@@ -132,19 +132,37 @@ class EvidenceGuidance(AdaptiveGuidance):
         self.min_episodes, self.full_episodes = int(min_episodes), int(full_episodes)
         self.spread_low, self.spread_high = float(spread_low), float(spread_high)
         self.action_transform = action_transform
+        # The RtS policy counts the candidates' source episodes several times per decision
+        # (before DTW, for t0_floor, in forward): the last gather of their episode ids (per
+        # cand_index tensor and memory size) and the last count (per cand_mask tensor) are kept.
+        self._episodes_of = None
+        self._count_of = None
+
+    def _candidate_episodes(self, rows: torch.Tensor) -> torch.Tensor:
+        """Source episode of every candidate row (``rows`` clipped to valid rows first)."""
+        cached = self._episodes_of
+        if cached is not None and cached[0] is rows and cached[1] == len(self.memory):
+            return cached[2]
+        episodes = self.memory.get(rows.clamp_min(0).reshape(-1))["episode"].reshape(rows.shape)
+        self._episodes_of = (rows, len(self.memory), episodes)
+        return episodes
 
     def _source_episodes(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """(distinct source episodes of the kept candidates ``[B]``, the valid mask)."""
         keys = self.tensor_keys
         mask = tensordict.get(keys.cand_mask)
         rows = tensordict.get(keys.cand_index)
-        episodes = torch.zeros_like(rows)
+        cached = self._count_of
+        if (cached is not None and cached[1] is rows and cached[2] == len(self.memory)
+                and (cached[0] is mask or torch.equal(cached[0], mask))):
+            return cached[3]  # the same candidates (e.g. none dropped by DTW since)
+        episodes, valid = torch.zeros_like(rows), mask
         if rows.numel() and len(self.memory) and bool(mask.any()):
             valid = mask & (rows >= 0)
-            safe = torch.where(valid, rows, torch.zeros_like(rows))
-            episodes = self.memory.get(safe.reshape(-1))["episode"].reshape(rows.shape)
-            mask = valid
-        return distinct_count(episodes, mask), mask
+            episodes = self._candidate_episodes(rows)
+        out = distinct_count(episodes, valid), valid
+        self._count_of = (mask, rows, len(self.memory), out)
+        return out
 
     def source_episode_count(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``[B]`` distinct source episodes of the candidates kept so far. Filters that only
@@ -156,10 +174,45 @@ class EvidenceGuidance(AdaptiveGuidance):
         """``[B]`` bool: :meth:`source_episode_count` ``>= min_episodes``."""
         return self.source_episode_count(tensordict) >= self.min_episodes
 
+    def t0_floor(self, tensordict: TensorDictBase) -> torch.Tensor:
+        r"""``[B]`` a lower bound of the ``t0`` :meth:`forward` will write, whichever of the
+        candidates a later filter keeps (see :meth:`AdaptiveGuidance.t0_floor`):
+        :math:`1 - \lambda_n (1 - t_0^{floor})` with :math:`\lambda_n` from the distinct source
+        episodes of the candidates kept so far (a filter that drops candidates cannot raise
+        it), :math:`\lambda_d \le 1` and :math:`t_0^{floor}` the floor of the paper's
+        schedule; ``1`` where the steering switch is off.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> memory = SuccessMemory(key_dim=2, horizon=1, action_dim=1)
+            >>> memory.extend(torch.eye(2).repeat(2, 1), torch.zeros(4, 1, 1),
+            ...               episode=torch.tensor([0, 1, 2, 3]))
+            >>> g = EvidenceGuidance(memory, s_ref=0.9, min_episodes=2, full_episodes=5, fixed_t0=0.3)
+            >>> td = TensorDict({("rts", "sims"): torch.ones(1, 3),
+            ...                  ("rts", "cand_index"): torch.tensor([[0, 1, 2]]),
+            ...                  ("rts", "cand_mask"): torch.tensor([[True, True, True]])}, [1])
+            >>> g.t0_floor(td)  # 3 episodes: lambda_n = 2/4, so t0 >= 1 - 0.5 * 0.7
+            tensor([0.6500])
+        """
+        if type(self).forward is not EvidenceGuidance.forward:
+            return tensordict.get(self.tensor_keys.sims).new_zeros(tensordict.shape[:1])
+        floor = self._schedule_floor(tensordict)
+        strength = evidence_strength(self.source_episode_count(tensordict),
+                                     min_episodes=self.min_episodes,
+                                     full_episodes=self.full_episodes)
+        floor = evidence_t0(floor, strength.to(floor.dtype))
+        steer = tensordict.get(self.tensor_keys.steer, None)
+        if steer is not None:
+            floor = torch.where(steer.reshape(floor.shape).to(torch.bool), floor,
+                                torch.ones_like(floor))
+        return floor
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         super().forward(tensordict)
         n, mask = self._source_episodes(tensordict)
+        self._episodes_of = self._count_of = None  # the decision's last use of them
         actions = tensordict.get(keys.cand_actions)
         if self.action_transform is not None:
             actions = self.action_transform(actions)
@@ -258,18 +311,47 @@ class PolicyAgreementGate(KeyedModule):
         self.num_steps = None if num_steps is None else int(num_steps)
         self.action_transform = action_transform
 
+    def saves_a_step(self, t0: torch.Tensor) -> torch.Tensor:
+        r"""``[B]`` bool: whether starting at ``t0`` saves an Euler step of ``num_steps``
+        (:math:`\lceil t_0 N \rceil < N`; always ``True`` without ``num_steps``).
+
+        The gate's start time :math:`t_0' = 1 - \lambda_a (1 - t_0) \ge t_0` (in float
+        arithmetic too for :math:`t_0 \ge 0.5`, where :math:`1 - t_0` is exact; with
+        :math:`N \ge 2` a start time that saves no step is above 0.5), so a decision whose
+        incoming ``t0``, or a lower bound of it, saves no step is dropped by the gate whatever
+        its prior:
+        :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` then skips the stages that
+        would build that prior.
+
+        Examples:
+            >>> PolicyAgreementGate(num_steps=10).saves_a_step(torch.tensor([0.85, 0.9, 0.95, 1.0]))
+            tensor([ True,  True, False, False])
+        """
+        if self.num_steps is None:
+            return torch.ones(t0.shape, dtype=torch.bool, device=t0.device)
+        return torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
+        incoming = tensordict.get(keys.has_prior)
+        if not bool(incoming.any()):
+            # no prior came in: nothing to measure, the values the full computation gives
+            t0 = tensordict.get(keys.t0)
+            tensordict.set(keys.t0, torch.ones_like(t0))
+            tensordict.set(keys.agreement, torch.zeros_like(t0))
+            evidence = tensordict.get(keys.evidence, None)
+            if evidence is not None:
+                tensordict.set(keys.evidence, torch.zeros_like(evidence))
+            return tensordict
         prior, mean = tensordict.get(keys.prior), tensordict.get(keys.mean_action)
         if self.action_transform is not None:
             prior, mean = self.action_transform(prior), self.action_transform(mean)
         delta = prior_disagreement(prior, mean)
         strength = agreement_strength(delta, low=self.low, high=self.high)
         t0 = evidence_t0(tensordict.get(keys.t0), strength)
-        incoming = tensordict.get(keys.has_prior)
         has = incoming & (strength > 0)
         if self.num_steps is not None:
-            has = has & (torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps)
+            has = has & self.saves_a_step(t0)
         tensordict.set(keys.has_prior, has)
         tensordict.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
         # a decision that came without a prior has no distance to report

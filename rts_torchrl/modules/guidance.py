@@ -96,6 +96,56 @@ class AdaptiveGuidance(KeyedModule):
         self.fixed_t0 = fixed_t0
         super().__init__()
 
+    def t0_floor(self, tensordict: TensorDictBase) -> torch.Tensor:
+        r"""``[B]`` a lower bound of the ``t0`` :meth:`forward` will write for the candidates
+        in ``tensordict`` (``sims``, ``cand_mask``), whichever of them a later filter keeps
+        (the DTW filter only drops candidates) and whatever their DTW spread.
+
+        ``fixed_t0`` where it is set; otherwise the schedule at the highest kept similarity
+        (raised by a float slack that covers the rounding of a mean) and no spread: with
+        :math:`\alpha, \beta, \gamma \ge 0`, :math:`t_0` falls with the mean similarity and
+        rises with :math:`\sigma_{DTW}` (``t_min`` when a coefficient is negative). A margin
+        of ``1e-6`` below the bound covers the rounding of the sigmoid.
+        :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` uses it to drop, before the
+        DTW filter, decisions whose start time cannot save an Euler step under its
+        :class:`~rts_torchrl.modules.PolicyAgreementGate`. A subclass that computes ``t0``
+        differently gets zeros (no bound) unless it overrides this method.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> td = TensorDict({("rts", "sims"): torch.tensor([[0.9, 0.95]]),
+            ...                  ("rts", "cand_mask"): torch.tensor([[True, False]])}, [1])
+            >>> AdaptiveGuidance(s_ref=0.9, fixed_t0=0.95).t0_floor(td)
+            tensor([0.9500])
+            >>> g = AdaptiveGuidance(s_ref=0.9)
+            >>> bool(g.t0_floor(td) <= g(td.set(("rts", "has_prior"), torch.tensor([True])))["rts", "t0"])
+            True
+        """
+        if type(self).forward is not AdaptiveGuidance.forward:
+            return tensordict.get(self.tensor_keys.sims).new_zeros(tensordict.shape[:1])
+        return self._schedule_floor(tensordict)
+
+    def _schedule_floor(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """:meth:`t0_floor` of this class's schedule, for subclasses that build on it."""
+        sims = tensordict.get(self.tensor_keys.sims)
+        mask = tensordict.get(self.tensor_keys.cand_mask)
+        kept = mask.any(-1)  # rows without a kept candidate get no prior: t0 = 1
+        p = self.params
+        if self.fixed_t0 is not None:
+            floor = torch.full_like(sims[..., 0], self.fixed_t0)
+        elif min(p["alpha"], p["beta"], p["gamma"]) < 0:
+            floor = torch.full_like(sims[..., 0], p["t_min"])
+        else:
+            top = torch.where(mask, sims, torch.full_like(sims, float("-inf"))).amax(-1)
+            top = torch.where(kept, top, torch.zeros_like(top))  # no -inf into the slack
+            # a mean of at most K kept values exceeds their maximum by a few ulps at most
+            slack = 4 * (sims.shape[-1] + 1) * torch.finfo(sims.dtype).eps * (1 + top.abs())
+            confidence = _confidence(top + slack, torch.zeros_like(top), p["s_ref"], p["s_scale"],
+                                     p["c_max"], p["alpha"], 0.0)
+            floor = (_t0(confidence, p["gamma"], p["t_min"]) - 1e-6).clamp_min(p["t_min"])
+        return torch.where(kept, floor, torch.ones_like(floor))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         sims = tensordict.get(self.tensor_keys.sims)
         mask = tensordict.get(self.tensor_keys.cand_mask)

@@ -56,18 +56,28 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
     Per decision: ``policy.encode`` (once) -> :class:`RetrievalKeyEncoder` ->
     :class:`SuccessRetriever` -> :class:`DTWConsistencyFilter` (optional) ->
-    :class:`EliteAggregator` -> :class:`AdaptiveGuidance` -> sampler, which writes the chunk
+    :class:`EliteAggregator` and :class:`AdaptiveGuidance` -> sampler, which writes the chunk
     at ``("vla_action", "chunk")`` ``[*B, H, A]`` (environment action space). All
     intermediate results land under ``"rts"``. The policy is frozen on construction and its
     parameters are never touched. With an empty memory, or when nothing passes the gates,
     the chunk is exactly the base sampler's for the same noise.
 
+    A stage runs only where its result can still reach the chunk, and the chunks are those of
+    the full pipeline (see :meth:`_steer`): decisions that cannot get a prior whatever the DTW
+    filter keeps (steering switch off, too few source episodes, or a start time that saves no
+    Euler step under the agreement gate) skip DTW, guidance and aggregation; the guidance,
+    which reads only the candidates, runs before the aggregation, and the aggregation only
+    where a prior is kept; with the steering switch off everywhere no retrieval runs.
+
     Every decision writes the same entries, :attr:`out_keys`: the chunk, ``tokens``, ``key``,
     the candidates (``sims``, ``cand_index``, ``cand_actions``, ``cand_mask``), ``dtw_r``
     (with ``use_dtw``), ``weights``, ``prior``, ``has_prior``, ``confidence`` and ``t0``;
-    where no retrieval runs (empty memory, or a sampler that uses no prior) they hold what an
-    empty memory gives (no candidate, ``has_prior = False``, ``t0 = 1``). Keys are renamed with
-    :meth:`set_keys`, which forwards each rename to every stage that reads or writes the entry.
+    where no retrieval runs (empty memory, a sampler that uses no prior, or the steering switch
+    off) they hold what an empty memory gives (no candidate, ``has_prior = False``,
+    ``t0 = 1``), and where a stage is skipped its entries hold their no-prior values (no
+    kept candidate, zero ``dtw_r`` / ``weights`` / ``prior`` / ``confidence``). Keys are
+    renamed with :meth:`set_keys`, which forwards each rename to every stage that reads or
+    writes the entry.
 
     Bad numbers stop at the door: a NaN/Inf in a floating observation entry the frozen
     policy reads (:attr:`in_keys`: state, float images, ...) or in the given noise raises a
@@ -259,7 +269,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
     # ------------------------------------------------------------------ keys
     def stages(self) -> list[KeyedModule]:
-        """The keyed stages in call order (the DTW filter only with ``use_dtw``)."""
+        """The keyed stages in the paper's order (the DTW filter only with ``use_dtw``); a
+        decision runs the guidance before the aggregation (see :meth:`_steer`)."""
         return [s for s in (self.key_encoder, self.retriever,
                             getattr(self, "agreement_filter", None), self.consistency_filter,
                             self.aggregator, self.guidance,
@@ -371,35 +382,88 @@ class RetrieveThenSteerPolicy(KeyedModule):
             td.set(keys.evidence, key.new_zeros(batch))
             td.set(keys.source_episodes, torch.zeros(batch, dtype=torch.long, device=device))
 
-    def _steer(self, td: TensorDictBase, shape: tuple[int, int, int]) -> None:
-        """Retrieval, candidate filters, aggregation and guidance. Where no candidate is left
-        after retrieval and the agreement filter, or (with :class:`EvidenceGuidance`) they come
-        from fewer than ``min_episodes`` distinct episodes, the DTW filter and the aggregation
-        do not run (they could not produce a prior); the entries take their no-prior values."""
+    def _hopeless(self, td: TensorDictBase, steer: torch.Tensor | None) -> torch.Tensor:
+        """``[B]`` bool: rows that get no prior whatever the DTW filter keeps: the steering
+        switch is off, no candidate is kept, (with :class:`EvidenceGuidance`) the candidates
+        come from fewer than ``min_episodes`` distinct source episodes (a filter that only
+        drops candidates cannot raise the count), or (with an agreement gate) the guidance's
+        :meth:`~AdaptiveGuidance.t0_floor` already saves no Euler step (the gate never starts
+        earlier than the guidance)."""
+        hopeless = ~td.get(self.tensor_keys.cand_mask).any(-1)
+        if steer is not None:
+            hopeless = hopeless | ~steer
+        if isinstance(self.guidance, EvidenceGuidance):
+            hopeless = hopeless | ~self.guidance.can_steer(td)
+        gate = self._step_rule()
+        if gate is not None and not bool(hopeless.all()):
+            hopeless = hopeless | ~gate.saves_a_step(self.guidance.t0_floor(td))
+        return hopeless
+
+    def _step_rule(self) -> PolicyAgreementGate | None:
+        """The agreement gate where its step rule holds before its own scaling of ``t0``
+        (``num_steps >= 2``: a start time that saves no step is above 0.5, where the gate's
+        start time is never earlier in float arithmetic either), else ``None``."""
+        gate = self.agreement_gate
+        if gate is None or gate.num_steps is None or gate.num_steps < 2:
+            return None
+        return gate
+
+    def _steer(self, td: TensorDictBase, shape: tuple[int, int, int],
+               steer: torch.Tensor | None) -> None:
+        """Retrieval, candidate filters, guidance and aggregation, each run only where a prior
+        can still come out of it (the chunks are those of the full pipeline):
+
+        * rows that are :meth:`_hopeless` after retrieval and the agreement filter lose their
+          candidates before the DTW filter; where no row is left, the DTW filter, the guidance
+          and the aggregation do not run and the entries take their no-prior values (with
+          :class:`EvidenceGuidance`, ``source_episodes`` logs the count before DTW);
+        * the guidance reads only the candidates (similarities, DTW scores, source episodes),
+          not the prior, so it runs before the aggregation; rows it leaves without a prior,
+          or (with an agreement gate) whose ``t0`` saves no Euler step, get no prior, and the
+          aggregation runs only where a row keeps one (their ``weights`` and ``prior`` are
+          zero, as without candidates).
+        """
         self.retriever(td)
         if self.agreement_filter is not None:
             self.agreement_filter(td)
         keys = self.tensor_keys
         mask = td.get(keys.cand_mask)
-        counted = None  # (rows skipped, their distinct source episodes) for the log
-        if bool(mask.any()) and isinstance(self.guidance, EvidenceGuidance):
-            # too few distinct source episodes already: no later stage can make a prior
-            n = self.guidance.source_episode_count(td)
-            possible = n >= self.guidance.min_episodes
-            if not bool(possible.all()):
-                counted = (~possible, n)
-                mask = mask & possible.unsqueeze(-1)
+        skipped = None  # (rows dropped before DTW, their source-episode count), for the log
+        if bool(mask.any()):
+            hopeless = self._hopeless(td, steer)
+            if bool(hopeless.any()):
+                if isinstance(self.guidance, EvidenceGuidance):
+                    skipped = (hopeless, self.guidance.source_episode_count(td))
+                mask = mask & ~hopeless.unsqueeze(-1)
                 td.set(keys.cand_mask, mask)
         if not bool(mask.any()):
             self._fill_without_prior(td, shape)
         else:
             if self.consistency_filter is not None:
                 self.consistency_filter(td)
-            self.aggregator(td)
+                mask = td.get(keys.cand_mask)
+            td.set(keys.has_prior, mask.any(-1))  # what the aggregation writes
             self.guidance(td)
-        if counted is not None:
-            skipped, n = counted
-            td.set(keys.source_episodes, torch.where(skipped, n, td.get(keys.source_episodes)))
+            has, t0 = td.get(keys.has_prior), td.get(keys.t0)
+            if self._step_rule() is not None:
+                has = has & self._step_rule().saves_a_step(t0)
+            if bool(has.any()):
+                self.aggregator(td)
+                if not bool(has.all()):
+                    keep = has.unsqueeze(-1)
+                    weights, prior = td.get(keys.weights), td.get(keys.prior)
+                    td.set(keys.weights, torch.where(keep, weights, torch.zeros_like(weights)))
+                    td.set(keys.prior, torch.where(keep.unsqueeze(-1), prior,
+                                                   torch.zeros_like(prior)))
+            else:
+                key = td.get(keys.key)
+                td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
+                td.set(keys.prior, key.new_zeros(shape))
+            td.set(keys.has_prior, has)
+            td.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
+        if skipped is not None:
+            rows, n = skipped
+            td.set(keys.source_episodes, torch.where(rows, n, td.get(keys.source_episodes)))
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""
@@ -477,11 +541,14 @@ class RetrieveThenSteerPolicy(KeyedModule):
             first = policy.velocity(noise, noise.new_ones(batch), cond)
             td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
             extra["first_velocity"] = first
-        if self.sampler.uses_prior and len(self.memory) > 0:
-            self._steer(td, shape)
-            steer = td.get(keys.steer, None)
-            if steer is not None:  # the env's SteeringGuard: this episode runs unsteered
-                has = td.get(keys.has_prior) & steer.reshape(batch).to(torch.bool)
+        steer = td.get(keys.steer, None)  # the env's SteeringGuard: False runs unsteered
+        if steer is not None:
+            steer = steer.reshape(batch).to(torch.bool)
+        if (self.sampler.uses_prior and len(self.memory) > 0
+                and (steer is None or bool(steer.any()))):
+            self._steer(td, shape, steer)
+            if steer is not None:
+                has = td.get(keys.has_prior) & steer
                 td.set(keys.has_prior, has)
                 td.set(keys.t0, torch.where(has, td.get(keys.t0), torch.ones_like(td.get(keys.t0))))
         else:
@@ -504,6 +571,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 "weights and normalisation statistics."
             ) from None
         td.set(keys.action_chunk, chunk)
-        if unbatched:
-            tensordict.update(td.squeeze(0))
+        if unbatched:  # only the written entries go back (the inputs are unchanged)
+            for key in self.out_keys:
+                tensordict.set(key, td.get(key).squeeze(0))
         return tensordict

@@ -159,7 +159,8 @@ class PriorGuidedFlowSampler(FlowEulerSampler):
     def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
                  first_velocity=None):
         self._check(policy)
-        if prior is None or t0 is None or has_prior is None:
+        if prior is None or t0 is None or has_prior is None or not bool(has_prior.any()):
+            # no element steers: the base sampler (the same arithmetic, without the prior)
             return super().__call__(policy, cond, noise, first_velocity=first_velocity)
         t0 = torch.where(has_prior, t0.to(noise.dtype), torch.ones_like(t0, dtype=noise.dtype))
         x = torch.where(has_prior.reshape(-1, 1, 1), prior_init(prior, noise, t0), noise)

@@ -359,3 +359,20 @@ class TestDTWKeepMask:
         out = dtw_keep_mask(r, torch.ones(5, dtype=torch.bool, device=device))
         assert out.dtype == torch.bool and out.device == device
         assert out.tolist() == [True, True, True, True, False]
+
+
+@pytest.mark.parametrize("valid", [0.2, 0.5, 0.9])
+def test_consistency_filter_equals_its_three_steps(valid):
+    # the module path: only the pairs of valid chunks are computed, and rows with fewer than
+    # 3 valid candidates skip the outlier rule; the result is the three public steps bit for bit
+    from rts_torchrl.functional.dtw import consistency_filter
+
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(20):
+        chunks = torch.randn(3, 8, 6, 2, generator=gen)
+        mask = torch.rand(3, 8, generator=gen) < valid
+        r, keep = consistency_filter(chunks, mask, 2.0)
+        full = pairwise_dtw(chunks, mask)
+        expected = inconsistency_scores(full, mask)
+        assert torch.equal(r, expected)
+        assert torch.equal(keep, dtw_keep_mask(expected, mask, 2.0))

@@ -333,6 +333,15 @@ class TestQuaternions:
         tiny = torch.tensor([1e-9, 0.0, 0.0], dtype=torch.float64)
         torch.testing.assert_close(quat_to_rotvec(quat_from_rotvec(tiny)), tiny)
 
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_conjugate_product_is_the_product_of_the_conjugate_bit_for_bit(self, dtype):
+        # the Karcher iteration's conj(mean) * q_i with the conjugation folded into the table
+        from rts_torchrl.functional.so3 import _quat_conj_mul, quat_conj, quat_from_rotvec, quat_mul
+
+        a = quat_from_rotvec(self.rotvecs(seed=4)).to(dtype)[:8].reshape(8, 1, 4)  # means
+        b = quat_from_rotvec(self.rotvecs(seed=5)).to(dtype).reshape(8, 8, 4)  # 8 rotations each
+        assert torch.equal(_quat_conj_mul(a, b), quat_mul(quat_conj(a), b))
+
     def test_slerp_moves_at_constant_speed_along_the_short_arc(self):
         from rts_torchrl.functional.so3 import quat_from_rotvec, quat_slerp, quat_to_rotvec
 
