@@ -991,10 +991,37 @@ class SuccessMemory:
 
     def keys(self) -> Tensor:
         """``[N, D]`` unit-norm keys of the stored entries (a view of the storage)."""
-        data = self._data()
-        if data is None:
+        if len(self) == 0:
             return torch.empty(0, self.key_dim)
-        return data.get("key").as_tensor() if hasattr(data.get("key"), "as_tensor") else data.get("key")
+        return self.column("key")
+
+    def column(self, name: str, rows: Tensor | slice | None = None) -> Tensor:
+        """One field of the stored entries, read from the storage directly.
+
+        What a decision needs (the candidates' ``actions``, their ``episode`` ids) without
+        building a TensorDict of every field first (:meth:`get`): ~8 us instead of ~100 us.
+
+        Args:
+            name (str): a field of the entries (``key``, ``actions``, ``pad_mask``,
+                ``episode``, ``step``, ``task``, ``progress``, ``score``, ``time``).
+            rows (Tensor or slice, optional): storage rows; ``None`` = all stored rows (a
+                view). Defaults to ``None``.
+
+        Examples:
+            >>> import torch
+            >>> memory = SuccessMemory(2, 1, 1)
+            >>> memory.extend(torch.eye(2), torch.tensor([[[5.0]], [[7.0]]]), episode=3)
+            >>> memory.column("actions", torch.tensor([1, 0]))[:, 0, 0], memory.column("episode")
+            (tensor([7., 5.]), tensor([3, 3]))
+        """
+        if name not in self._fields:
+            raise KeyError(f"SuccessMemory.column: no field {name!r}; fields: {list(self._fields)}.")
+        if len(self) == 0:
+            raise IndexError("SuccessMemory: the memory is empty.")
+        values = self._rb.storage._storage.get(name)  # the storage's own TensorDict
+        if hasattr(values, "as_tensor"):
+            values = values.as_tensor()
+        return values[: len(self)] if rows is None else values[: len(self)][rows]
 
     def get(self, index: int | Tensor | slice) -> TensorDict:
         """Entries at storage rows ``index``."""

@@ -143,7 +143,7 @@ class EvidenceGuidance(AdaptiveGuidance):
         cached = self._episodes_of
         if cached is not None and cached[0] is rows and cached[1] == len(self.memory):
             return cached[2]
-        episodes = self.memory.get(rows.clamp_min(0).reshape(-1))["episode"].reshape(rows.shape)
+        episodes = self.memory.column("episode", rows.clamp_min(0).reshape(-1)).reshape(rows.shape)
         self._episodes_of = (rows, len(self.memory), episodes)
         return episodes
 

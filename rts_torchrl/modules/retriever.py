@@ -100,7 +100,7 @@ class SuccessRetriever(KeyedModule):
             sims, index, mask = memory.search(
                 query, self.k, self.gamma_sim, valid=memory.task_mask(self.task),
                 normalized=True)
-            actions = memory.get(index.reshape(-1)).get("actions")
+            actions = memory.column("actions", index.reshape(-1))
             actions = actions.reshape(batch, self.k, horizon, adim).to(query)
         tensordict.set(self.tensor_keys.sims, sims)
         tensordict.set(self.tensor_keys.cand_index, index)
