@@ -16,6 +16,10 @@ noisy copies of the query's key (so retrieval finds similar entries and builds p
 whose chunks are smooth random trajectories; the similarity gate and scale come from
 :func:`rts_torchrl.memory.calibrate_similarity` on that memory, as in the shipped configs.
 
+With ``--key-dim 256 --index-min-size 0`` the memory holds compact keys and retrieval goes
+through the approximate index (:class:`rts_torchrl.memory.ApproximateKeyIndex`): the
+fleet-scale configuration, e.g. ``--entries 1000000``; that run writes its own section.
+
 Run: ``python benchmarks/bench_decision.py`` (targets: full <= 1.05x, sampler alone < 1.0x).
 """
 
@@ -32,12 +36,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
 
-from rts_torchrl.memory import SuccessMemory, calibrate_similarity  # noqa: E402
+from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory, calibrate_similarity  # noqa: E402
 from rts_torchrl.modules import (  # noqa: E402
     ActionLayout,
     AdaptiveGuidance,
     FlowEulerSampler,
     PriorGuidedFlowSampler,
+    RetrievalKeyEncoder,
     RetrieveThenSteerPolicy,
 )
 from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig  # noqa: E402
@@ -86,6 +91,9 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=60)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--key-dim", type=int, default=None, help="compact key size")
+    parser.add_argument("--index-min-size", type=int, default=None,
+                        help="attach an ApproximateKeyIndex with this min_size")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
     args = parser.parse_args()
 
@@ -97,8 +105,16 @@ def main() -> int:
     # The key dimension follows from the token grid: views * ceil(h/2) * ceil(w/2) * C.
     gh, gw = cfg.token_grid
     key_dim = len(CAMERAS) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
-    memory = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
-    probe = RetrieveThenSteerPolicy(policy, memory, sampler="flow_euler")
+    if args.key_dim is not None:
+        key_dim = args.key_dim
+    index = None if args.index_min_size is None else ApproximateKeyIndex(
+        min_size=args.index_min_size)
+    memory = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim, index=index)
+
+    def encoder():
+        return RetrievalKeyEncoder(dim=args.key_dim)
+
+    probe = RetrieveThenSteerPolicy(policy, memory, sampler="flow_euler", key_encoder=encoder())
     query_key = probe(obs.clone())["rts", "key"][0]
     fill_memory(memory, query_key, args.episodes, args.entries, gen)
     cal = calibrate_similarity(memory, k=10, seed=args.seed)
@@ -110,12 +126,14 @@ def main() -> int:
         k=10,
         gamma_sim=cal.gamma_sim,
         guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
+        key_encoder=encoder(),
     )
     # The same pipeline with t0 forced to 1: every Euler step runs, so this row is the pure
     # cost of retrieval, DTW and aggregation on top of the base sampler.
     rts_t1 = RetrieveThenSteerPolicy(
         policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
         guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=1.0),
+        key_encoder=encoder(),
     )
     noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=gen)
     ready = rts(obs.clone().set(("rts", "noise"), noise))
@@ -157,7 +175,10 @@ def main() -> int:
     ratio_full = timings["full RtS"].median / base_ms
     ratio_guided = timings["prior-guided sampler"].median / base_ms
     detail = (
-        f"memory: {len(memory)} entries, key dim {key_dim}; kept candidates "
+        f"memory: {len(memory):,} entries, key dim {key_dim}"
+        + (f", approximate index (IVF, {index.nlist_trained} cells, nprobe {index.nprobe}, in "
+           f"use: {index.ready(memory)})" if index is not None else ", exact retrieval")
+        + "; kept candidates "
         f"{int(ready['rts', 'cand_mask'].sum())}/10; t0 = {float(t0):.3f} "
         f"({steps} of {cfg.num_steps} Euler steps); gamma_sim = {cal.gamma_sim:.5f}, "
         f"s_scale = {cal.s_scale:.2e} (calibrated)"
@@ -190,7 +211,9 @@ def main() -> int:
                 + ".",
             ]
         )
-        write_section("Decision overhead", md)
+        default = args.key_dim is None and index is None and args.entries == 5000
+        write_section("Decision overhead" if default else
+                      f"Decision overhead at {args.entries:,} entries", md)
     return 0 if ok else 1
 
 
