@@ -5,11 +5,10 @@ decision: fine for thousands of entries, ~200 ms at a million. Above ``min_size`
 :class:`ApproximateKeyIndex` attached to a :class:`~rts_torchrl.memory.SuccessMemory` answers
 the same query from an inverted-file index (faiss ``IndexIVFFlat``, inner product on the unit
 keys): the keys are split into ``nlist`` cells by k-means, a query scans the ``nprobe`` nearest
-cells only. The index holds each key minus the mean key of its training set: ``q.(k - m) + q.m
-= q.k`` ranks the entries exactly as the keys do, and k-means on the centred keys is not
-dominated by the direction all of a deployment's keys share (on raw keys one cell took a
-third of a concentrated memory, and every query scanned it). A query scans at most twice the
-vectors ``nprobe`` balanced cells would hold. The similarities it returns are the exact inner products of the entries it finds;
+cells only, and at most twice the vectors ``nprobe`` balanced cells would hold. (Indexing the
+keys minus their mean, which balances the cells of a concentrated memory and keeps the
+ranking, was tried: probing cells of residuals of unequal norm lost recall, 0.99 -> 0.90 on
+the recorded keys at 4 cells of 54, so the index holds the unit keys.) The similarities it returns are the exact inner products of the entries it finds;
 only *which* entries are found is approximate (recall@10 is measured in docs/retrieval.md and
 benchmarks/bench_ann.py).
 
@@ -48,7 +47,7 @@ __all__ = ["ApproximateKeyIndex", "INDEX_META"]
 
 INDEX_META = "index.json"
 INDEX_FILE_RE = re.compile(r"^index_(\d+)\.faiss$")
-_FORMAT = "rts_torchrl.ApproximateKeyIndex/2"  # 2: vectors stored minus the mean key
+_FORMAT = "rts_torchrl.ApproximateKeyIndex/1"
 _ADD_ROWS = 65536  # rows added to faiss at a time (bounded extra RAM on a rebuild)
 _CHECK_ROWS = 32  # stored vectors compared with the entries when a saved index is loaded
 
@@ -140,7 +139,6 @@ class ApproximateKeyIndex:
         self._rows = 0  # memory rows (its FIFO write counter) the index reflects
         self._trained_size = 0
         self._trained_rows = 0  # memory rows at the last training
-        self._center: np.ndarray | None = None  # mean key at the last training
         self._saved_rows = None  # rows at the last save (None: nothing saved by us)
         self._file_counter = 0
 
@@ -197,16 +195,14 @@ class ApproximateKeyIndex:
             gen = np.random.default_rng(0)
             rows = np.sort(gen.choice(n, size=sample, replace=False)) if sample < n else None
             train = keys.numpy() if rows is None else keys[torch.from_numpy(rows)].numpy()
-            center = train.astype(np.float64).mean(0).astype(np.float32)
-            index.train(np.ascontiguousarray(train - center, dtype=np.float32))
+            index.train(np.ascontiguousarray(train, dtype=np.float32))
             for start in range(0, n, _ADD_ROWS):
                 stop = min(n, start + _ADD_ROWS)
-                block = np.ascontiguousarray(keys[start:stop].numpy() - center, dtype=np.float32)
+                block = np.ascontiguousarray(keys[start:stop].numpy(), dtype=np.float32)
                 index.add_with_ids(block, np.arange(start, stop, dtype=np.int64))
         finally:
             faiss.omp_set_num_threads(previous)
         self._index = index
-        self._center = center
         self._rows = memory._rows
         self._trained_size = n
         self._trained_rows = memory._rows
@@ -248,7 +244,7 @@ class ApproximateKeyIndex:
         try:
             self._index.remove_ids(
                 faiss.IDSelectorArray(positions.size, faiss.swig_ptr(positions)))
-            keys = memory.keys()[torch.from_numpy(positions)].numpy() - self._center
+            keys = memory.keys()[torch.from_numpy(positions)].numpy()
             self._index.add_with_ids(np.ascontiguousarray(keys, dtype=np.float32), positions)
         finally:
             faiss.omp_set_num_threads(previous)
@@ -260,13 +256,13 @@ class ApproximateKeyIndex:
         where fewer were found). ``query`` must be unit-norm ``[B, D]``."""
         q = np.ascontiguousarray(query.detach().cpu().numpy(), dtype=np.float32)
         nprobe = min(self.nprobe, self.nlist_trained)
-        # at most twice the vectors nprobe balanced cells hold: a query that lands in an
-        # overfull cell costs a bounded scan (what the cells would cost balanced)
+        # at most twice the vectors nprobe balanced cells hold: a query landing in an overfull
+        # cell (k-means on a memory concentrated in one direction makes some) costs a
+        # bounded scan; the rest of such a cell is not read
         cap = max(4 * int(k), 2 * nprobe * -(-self.ntotal // max(1, self.nlist_trained)))
         params = _faiss().SearchParametersIVF(nprobe=nprobe, max_codes=cap)
         sims, rows = self._index.search(q, int(k), params=params)
-        # the index holds k - mean: q.(k - mean) + q.mean = q.k, the same ranking
-        sims = torch.from_numpy(sims + q @ self._center[:, None]).to(query.dtype)
+        sims = torch.from_numpy(sims).to(query.dtype)
         rows = torch.from_numpy(rows)
         return sims.masked_fill(rows < 0, float("-inf")), rows
 
@@ -301,7 +297,6 @@ class ApproximateKeyIndex:
             "format": _FORMAT, "file": name, "key_dim": memory.key_dim, "rows": self._rows,
             "length": self.ntotal, "max_size": memory.max_size, "nlist": self.nlist_trained,
             "trained_size": self._trained_size, "trained_rows": self._trained_rows,
-            "center": [float(x) for x in self._center],
             "commit": memory._commit})
         for old in self._index_files(directory):
             if old.name != name:
@@ -317,15 +312,12 @@ class ApproximateKeyIndex:
         if self._rows - last >= self.save_every:
             self.save(memory)
 
-    def _check_loaded(self, memory: SuccessMemory, meta: dict[str, Any], index,
-                      center: np.ndarray) -> str | None:
+    def _check_loaded(self, memory: SuccessMemory, meta: dict[str, Any], index) -> str | None:
         """Why a loaded index cannot serve ``memory`` as it is, or ``None``."""
         if meta.get("format") != _FORMAT:
             return f"{INDEX_META} has format {meta.get('format')!r}, expected {_FORMAT!r}"
         if meta.get("key_dim") != memory.key_dim or index.d != memory.key_dim:
             return f"the index holds keys of size {index.d}, the memory {memory.key_dim}"
-        if center.shape != (memory.key_dim,) or not np.isfinite(center).all():
-            return f"{INDEX_META} records no valid mean key"
         rows, length = int(meta.get("rows", -1)), int(meta.get("length", -1))
         if index.ntotal != length:
             return f"the index file holds {index.ntotal} vectors, {INDEX_META} says {length}"
@@ -345,7 +337,7 @@ class ApproximateKeyIndex:
                 stable, size=min(_CHECK_ROWS, stable.size), replace=False)
             keys = memory.keys()[torch.from_numpy(np.sort(pick))].numpy()
             try:
-                stored = np.stack([index.reconstruct(int(i)) for i in np.sort(pick)]) + center
+                stored = np.stack([index.reconstruct(int(i)) for i in np.sort(pick)])
             except RuntimeError:
                 return "some rows of the memory are missing from the index"
             if not np.allclose(stored, keys, atol=1e-6):
@@ -369,8 +361,7 @@ class ApproximateKeyIndex:
             if not INDEX_FILE_RE.match(path.name) or not path.exists():
                 raise OSError(f"{INDEX_META} names {path.name}, which is missing")
             index = _faiss().read_index(str(path))
-            center = np.asarray(meta.get("center", []), dtype=np.float32)
-            reason = self._check_loaded(memory, meta, index, center)
+            reason = self._check_loaded(memory, meta, index)
         except (OSError, ValueError, RuntimeError, TypeError, KeyError) as err:
             reason = f"{type(err).__name__}: {err}"
         if reason is None:
@@ -378,7 +369,6 @@ class ApproximateKeyIndex:
             self._rows = int(meta["rows"])
             self._trained_size = int(meta.get("trained_size", index.ntotal)) or index.ntotal
             self._trained_rows = int(meta.get("trained_rows", self._rows))
-            self._center = center
             self._saved_rows = self._rows
             self._file_counter = int(INDEX_FILE_RE.match(path.name).group(1))
             self.events["loads"] += 1

@@ -68,20 +68,6 @@ def test_below_min_size_the_search_is_exact():
         assert torch.equal(got, ref)
 
 
-def test_a_concentrated_memory_is_balanced_over_cells_and_scans_are_capped():
-    """Keys sharing one dominant direction (a deployment's keys do: nearest neighbours at
-    cosine 0.995) are indexed minus their mean: the cells stay balanced, the ranking exact."""
-    gen = torch.Generator().manual_seed(21)
-    direction = torch.nn.functional.normalize(torch.randn(1, D, generator=gen), dim=-1)
-    keys = direction + 0.05 * torch.randn(3000, D, generator=gen)
-    index = ApproximateKeyIndex(min_size=100, nprobe=10_000)
-    memory = SuccessMemory(D, H, A, index=index)
-    fill(memory, keys)
-    sizes = [index._index.invlists.list_size(i) for i in range(index.nlist_trained)]
-    assert max(sizes) < 10 * len(keys) / index.nlist_trained  # no cell takes the memory
-    assert_same_as_exact(memory, direction + 0.05 * torch.randn(5, D, generator=gen))
-
-
 def test_few_cells_find_the_clustered_neighbours():
     """nprobe << nlist: recall@10 against the exact search on clustered keys."""
     index = ApproximateKeyIndex(min_size=100, nprobe=8)
@@ -106,8 +92,7 @@ def test_fifo_eviction_replaces_rows_and_retrains_on_growth():
     assert_same_as_exact(memory, clustered(5, seed=5))
     # the index holds exactly the memory's current vectors, row for row
     for row in (0, 17, 299):
-        stored = index._index.reconstruct(row) + index._center  # held minus the mean key
-        assert torch.allclose(torch.from_numpy(stored), memory.keys()[row], atol=1e-6)
+        assert torch.allclose(torch.from_numpy(index._index.reconstruct(row)), memory.keys()[row])
 
 
 def test_task_mask_and_too_few_valid_fall_back_to_exact():
