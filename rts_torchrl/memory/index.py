@@ -121,7 +121,6 @@ class ApproximateKeyIndex:
                 f"ApproximateKeyIndex: rebuild_growth must be > 1, got {rebuild_growth}.")
         if threads is not None and int(threads) < 1:
             raise ValueError(f"ApproximateKeyIndex: threads must be >= 1, got {threads}.")
-        _faiss()  # fail at construction, not at the first large commit
         self.min_size = int(min_size)
         self.nlist = None if nlist is None else int(nlist)
         self.nprobe = int(nprobe)
