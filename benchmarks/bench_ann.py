@@ -144,7 +144,8 @@ CHILD = """
 import json, sys, time, torch
 sys.path.insert(0, {repo!r})
 from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory
-index = ApproximateKeyIndex(nprobe=32)  # imports faiss (outside the timed open)
+import faiss  # noqa: F401  (imported before the timed open: ~0.5 s once per process)
+index = ApproximateKeyIndex(nprobe=32)
 t = time.perf_counter()
 memory = SuccessMemory.open({d!r}, read_only=True, index=index)
 opened = time.perf_counter() - t

@@ -329,11 +329,14 @@ class ApproximateKeyIndex:
             return "the index does not cover the rows it records"
         # rows written after the save are re-added by sync; the others must hold the
         # vectors the memory serves
-        written = (rows + np.arange(memory._rows - rows)) % memory.max_size
-        stable = np.setdiff1d(np.arange(min(length, len(memory))), written)
+        # positions rewritten since the save are the ring interval [rows, memory rows)
+        # modulo max_size: a row is stable iff its offset from `rows` falls outside it
+        span, size = min(length, len(memory)), memory.max_size
+        draw = np.random.default_rng(memory._rows).integers(0, max(1, span), 8 * _CHECK_ROWS)
+        stable = draw[((draw - rows) % size) >= memory._rows - rows] if span else draw[:0]
+        stable = np.unique(stable)
         if stable.size:
-            pick = np.random.default_rng(memory._rows).choice(
-                stable, size=min(_CHECK_ROWS, stable.size), replace=False)
+            pick = stable[:_CHECK_ROWS]
             keys = memory.keys()[torch.from_numpy(np.sort(pick))].numpy()
             try:
                 stored = np.stack([index.reconstruct(int(i)) for i in np.sort(pick)])
