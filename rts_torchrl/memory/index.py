@@ -128,9 +128,10 @@ class ApproximateKeyIndex:
         self.save_every = int(save_every)
         self.threads = None if threads is None else int(threads)
         self._reset()
-        #: what happened: ``builds``, ``loads``, ``rebuilt_because`` (last reason), ``saves``
+        #: what happened: ``builds``, ``loads``, ``rebuilt_because`` (last reason), ``saves``,
+        #: ``mapped`` (the loaded index is a read-only memory map of its file)
         self.events: dict[str, Any] = {"builds": 0, "loads": 0, "saves": 0,
-                                       "rebuilt_because": None}
+                                       "rebuilt_because": None, "mapped": False}
 
     # ------------------------------------------------------------------ state
     def _reset(self) -> None:
@@ -362,7 +363,12 @@ class ApproximateKeyIndex:
             path = directory / str(meta.get("file"))
             if not INDEX_FILE_RE.match(path.name) or not path.exists():
                 raise OSError(f"{INDEX_META} names {path.name}, which is missing")
-            index = _faiss().read_index(str(path))
+            faiss = _faiss()
+            # a reader whose saved index is current maps its lists read-only (0.06 s instead
+            # of 3-5 s for 1M entries; pages come in as queries touch them); a writer, or a
+            # reader that must catch up, reads them into RAM
+            mapped = memory.read_only and int(meta.get("rows", -1)) == memory._rows
+            index = faiss.read_index(str(path), faiss.IO_FLAG_MMAP if mapped else 0)
             reason = self._check_loaded(memory, meta, index)
         except (OSError, ValueError, RuntimeError, TypeError, KeyError) as err:
             reason = f"{type(err).__name__}: {err}"
@@ -374,6 +380,7 @@ class ApproximateKeyIndex:
             self._saved_rows = self._rows
             self._file_counter = int(INDEX_FILE_RE.match(path.name).group(1))
             self.events["loads"] += 1
+            self.events["mapped"] = mapped
             self.sync(memory)
             return True
         self._reset()

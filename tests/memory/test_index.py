@@ -131,11 +131,33 @@ def test_persisted_index_is_saved_loaded_and_caught_up(tmp_path):
     assert SuccessMemory.check(d)["ok"]  # the index files are the memory's own
     index = ApproximateKeyIndex(min_size=50, nprobe=10_000)
     with SuccessMemory.open(d, index=index) as memory:
-        assert index.events == {"builds": 0, "loads": 1, "saves": 0, "rebuilt_because": None}
+        assert index.events == {"builds": 0, "loads": 1, "saves": 0, "rebuilt_because": None,
+                                "mapped": False}  # a writer reads the lists into RAM
         assert_same_as_exact(memory, clustered(4, seed=12))
         fill(memory, clustered(200, seed=13))  # wraps the ring: rows 450..649
         assert index.ntotal == 500
         assert_same_as_exact(memory, clustered(4, seed=14))
+
+
+def test_a_reader_maps_a_current_index_and_reads_a_stale_one(tmp_path):
+    d = tmp_path / "mem"
+    with SuccessMemory(D, H, A, capacity=500, directory=d,
+                       index=ApproximateKeyIndex(min_size=50, nprobe=10_000)) as memory:
+        fill(memory, clustered(450, seed=22))
+    index = ApproximateKeyIndex(min_size=50, nprobe=10_000)
+    with SuccessMemory.open(d, read_only=True, index=index) as reader:
+        assert index.events["loads"] == 1 and index.events["mapped"]
+        assert_same_as_exact(reader, clustered(4, seed=23))
+    # the writer commits after its last save, then dies without saving (no close)
+    writer = SuccessMemory.open(d, index=ApproximateKeyIndex(min_size=50, save_every=10_000))
+    fill(writer, clustered(100, seed=24))
+    writer._lock.release()
+    writer._lock = None
+    index = ApproximateKeyIndex(min_size=50, nprobe=10_000)
+    with SuccessMemory.open(d, read_only=True, index=index) as reader:
+        assert index.events["loads"] == 1 and not index.events["mapped"]  # caught up in RAM
+        assert index.ntotal == 500
+        assert_same_as_exact(reader, clustered(4, seed=25))
 
 
 CHILD = """
