@@ -155,7 +155,8 @@ for i in range(q.shape[0]):
 status = dict(line.split(":", 1) for line in open("/proc/self/status") if ":" in line)
 kb = lambda name: int(status[name].split()[0]) / 1024
 print(json.dumps({{"open_s": opened, "rss_anon_mb": kb("RssAnon"), "rss_file_mb": kb("RssFile"),
-                  "hwm_mb": kb("VmHWM"), "index_loads": memory.index.events["loads"]}}))
+                  "hwm_mb": kb("VmHWM"), "index_loads": memory.index.events["loads"],
+                  "index_mapped": memory.index.events["mapped"]}}))
 """
 
 
@@ -282,10 +283,10 @@ filled in {life['fill_s']:.0f} s, closed (index saved) in {life['close_s']:.1f} 
 (entry checksums verified, index loaded and checked) in {life['reopen_s']:.2f} s; 30 episodes
 of 20 entries committed into the full memory (FIFO eviction with its journal, index update):
 median {life['commit_ms_median']:.1f} ms, max {life['commit_ms_max']:.1f} ms. A fresh process that
-reopens it read-only and answers 100 queries: {life['child']['open_s']:.2f} s to open,
-{life['child']['rss_anon_mb']:.0f} MB anonymous RSS (the index) and
-{life['child']['rss_file_mb']:.0f} MB of file pages (memory-mapped entries, reclaimable), peak
-{life['child']['hwm_mb']:.0f} MB.
+reopens it read-only and answers 100 queries: {life['child']['open_s']:.2f} s to open (index
+memory-mapped: {life['child']['index_mapped']}), {life['child']['rss_anon_mb']:.0f} MB anonymous
+RSS and {life['child']['rss_file_mb']:.0f} MB of file pages (the memory-mapped entries and, when
+mapped, the index cells the queries read; reclaimable), peak {life['child']['hwm_mb']:.0f} MB.
 
 {format_table(["target", "verdict", "measured"], check_rows, markdown=True)}
 """
