@@ -571,7 +571,9 @@ def test_the_guards_switch_drops_the_prior_whatever_the_guidance():
     assert not torch.equal(td["vla_action", "chunk"][0], base[0])
 
 
-class CountingDTW(DTWConsistencyFilter):
+class Counting:
+    """Mixin: counts ``forward`` calls of a stage."""
+
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.calls = 0
@@ -579,6 +581,10 @@ class CountingDTW(DTWConsistencyFilter):
     def forward(self, tensordict):
         self.calls += 1
         return super().forward(tensordict)
+
+
+class CountingDTW(Counting, DTWConsistencyFilter):
+    pass
 
 
 def counting_dtw(rts, policy):

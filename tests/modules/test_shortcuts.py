@@ -13,30 +13,22 @@ from tensordict import TensorDict
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules import (
     AdaptiveGuidance,
-    DTWConsistencyFilter,
     EliteAggregator,
     EvidenceGuidance,
     PolicyAgreementGate,
     RetrieveThenSteerPolicy,
     SuccessRetriever,
 )
-from tests.modules.test_policy import OBS, A, H, base_chunk, decide, flow_policy
-
-
-class Counting:
-    """Mixin: counts ``forward`` calls of a stage."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.calls = 0
-
-    def forward(self, tensordict):
-        self.calls += 1
-        return super().forward(tensordict)
-
-
-class CountingDTW(Counting, DTWConsistencyFilter):
-    pass
+from tests.modules.test_policy import (
+    OBS,
+    A,
+    Counting,
+    CountingDTW,
+    H,
+    base_chunk,
+    decide,
+    flow_policy,
+)
 
 
 class CountingAggregator(Counting, EliteAggregator):
