@@ -35,6 +35,14 @@ def exact(memory, query, k, valid=None):
     return cosine_topk(query, memory.keys(), k, valid=valid, normalized=True)
 
 
+def persisted(directory, n, seed, capacity=None, **index):
+    """A closed memory of ``n`` clustered entries in ``directory``, its index saved."""
+    index = {"min_size": 50, "nprobe": 10_000, **index}
+    with SuccessMemory(D, H, A, capacity=capacity, directory=directory,
+                       index=ApproximateKeyIndex(**index)) as memory:
+        fill(memory, clustered(n, seed=seed))
+
+
 def assert_same_as_exact(memory, query, k=10, valid=None):
     sims, rows, mask = memory.search(query, k, valid=valid)
     ref_sims, ref_rows, ref_mask = exact(memory, query, k, valid)
@@ -123,9 +131,7 @@ def test_load_state_dict_rebuilds_the_index():
 
 def test_persisted_index_is_saved_loaded_and_caught_up(tmp_path):
     d = tmp_path / "mem"
-    with SuccessMemory(D, H, A, capacity=500, directory=d,
-                       index=ApproximateKeyIndex(min_size=50, nprobe=10_000)) as memory:
-        fill(memory, clustered(450, seed=11))
+    persisted(d, 450, seed=11, capacity=500)
     meta = json.loads((d / "index.json").read_text())
     assert meta["rows"] == 450 and (d / meta["file"]).exists()
     assert SuccessMemory.check(d)["ok"]  # the index files are the memory's own
@@ -141,9 +147,7 @@ def test_persisted_index_is_saved_loaded_and_caught_up(tmp_path):
 
 def test_a_reader_maps_a_current_index_and_reads_a_stale_one(tmp_path):
     d = tmp_path / "mem"
-    with SuccessMemory(D, H, A, capacity=500, directory=d,
-                       index=ApproximateKeyIndex(min_size=50, nprobe=10_000)) as memory:
-        fill(memory, clustered(450, seed=22))
+    persisted(d, 450, seed=22, capacity=500)
     index = ApproximateKeyIndex(min_size=50, nprobe=10_000)
     with SuccessMemory.open(d, read_only=True, index=index) as reader:
         assert index.events["loads"] == 1 and index.events["mapped"]
@@ -174,9 +178,7 @@ os._exit(0)                             # dies without close(): like a kill afte
 
 def test_a_process_dying_after_commits_leaves_an_index_that_catches_up(tmp_path):
     d = tmp_path / "mem"
-    with SuccessMemory(D, H, A, capacity=300, directory=d,
-                       index=ApproximateKeyIndex(min_size=50, nprobe=10_000)) as memory:
-        fill(memory, clustered(250, seed=16))
+    persisted(d, 250, seed=16, capacity=300)
     code = textwrap.dedent(CHILD.format(repo=str(REPO), d=str(d)))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
@@ -192,9 +194,7 @@ def test_a_process_dying_after_commits_leaves_an_index_that_catches_up(tmp_path)
 
 def test_a_damaged_or_foreign_index_is_rebuilt_with_a_warning(tmp_path):
     d = tmp_path / "mem"
-    with SuccessMemory(D, H, A, directory=d,
-                       index=ApproximateKeyIndex(min_size=50, nprobe=10_000)) as memory:
-        fill(memory, clustered(200, seed=18))
+    persisted(d, 200, seed=18)
     meta = json.loads((d / "index.json").read_text())
     (d / meta["file"]).write_bytes(b"not an index")
     index = ApproximateKeyIndex(min_size=50, nprobe=10_000)
@@ -206,9 +206,7 @@ def test_a_damaged_or_foreign_index_is_rebuilt_with_a_warning(tmp_path):
     # an index whose vectors are not the memory's (the entries were rewritten by repair)
     with SuccessMemory.open(d) as plain:  # no index: the files stay as they are
         state = plain.state_dict()
-    with SuccessMemory(D, H, A, directory=tmp_path / "other",
-                       index=ApproximateKeyIndex(min_size=50)) as other:
-        fill(other, clustered(200, seed=20))
+    persisted(tmp_path / "other", 200, seed=20, nprobe=32)
     other_meta = json.loads((tmp_path / "other" / "index.json").read_text())
     (d / meta["file"]).unlink(missing_ok=True)
     for name in (other_meta["file"], "index.json"):
