@@ -266,21 +266,10 @@ def flush(arrays: dict[str, np.ndarray], blocks=None) -> None:
                 mm.flush(start, stop - start)
 
 
-def release_pages(arrays: dict[str, np.ndarray]) -> None:
-    """Unmaps the resident pages of the arrays from this process (``MADV_DONTNEED``) after
-    a full read (the checksum pass on open): the files stay in the page cache, the process's
-    resident set no longer counts them, and later reads fault in only what they touch."""
-    for arr in arrays.values():
-        mm = _mapping(arr)
-        if mm is not None and hasattr(mm, "madvise") and len(mm):
-            try:
-                mm.madvise(mmap.MADV_DONTNEED)
-            except (OSError, ValueError):  # pragma: no cover - an OS without it
-                pass
-
-
 def _release_rows(arrays: dict[str, np.ndarray], r0: int, r1: int) -> None:
-    """``MADV_DONTNEED`` on the whole pages of rows ``[r0, r1)`` of every mapped field."""
+    """``MADV_DONTNEED`` on the whole pages of rows ``[r0, r1)`` of every mapped field: the
+    files stay in the page cache, this process's resident set no longer counts those pages,
+    and later reads fault in only what they touch."""
     for arr in arrays.values():
         mm = _mapping(arr)
         if mm is None or not hasattr(mm, "madvise"):

@@ -1187,9 +1187,12 @@ class SuccessMemory:
                     files.flush(arrays)
             if not self.read_only:
                 files.remove_journal(path)
+        # the checksum pass reads every row and unmaps each block once read; not where a
+        # reader rolled a journal back: those rows live in its own copy-on-write pages
+        release = not rolled_back_privately
         recorded = meta.get("checksums")
         if recorded is None:  # written before checksums: sizes were checked
-            self._checksums = files.block_checksums(arrays, length)
+            self._checksums = files.block_checksums(arrays, length, release=release)
         else:
             blocks = recorded.get("blocks") if isinstance(recorded, dict) else None
             if not isinstance(blocks, list) or recorded.get("block_rows") != files.BLOCK_ROWS:
@@ -1198,15 +1201,13 @@ class SuccessMemory:
                 raise files.damaged(
                     path, f"{_META} records {length} entries but its checksums cover "
                     f"{recorded.get('length')!r}")
-            bad = files.bad_blocks(arrays, length, blocks, release=not rolled_back_privately)
+            bad = files.bad_blocks(arrays, length, blocks, release=release)
             if bad:
                 rows = sum(min(files.BLOCK_ROWS, length - b * files.BLOCK_ROWS) for b in bad)
                 raise files.damaged(
                     path, f"{rows} of {length} entries in storage_{generation}/ do not match the "
                     f"checksums {_META} records (commit {self._commit})")
             self._checksums = list(blocks)
-        if not rolled_back_privately:  # (a reader's rolled-back rows live in its own pages)
-            files.release_pages(arrays)  # the checksum pass read every row: unmap them again
         if not self.read_only:
             files.remove_stale(path, generation)
         files.warn_unknown(path, files.unknown_files(path, generation, self._fields))

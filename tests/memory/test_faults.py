@@ -298,7 +298,7 @@ def test_readers_and_check_during_live_commits_see_a_committed_state(tmp_path):
 
 def test_commit_syncs_only_its_blocks_and_open_unmaps_the_checksum_pass(tmp_path):
     """flush(blocks) writes those rows' bytes to the file (read back with a plain file
-    read); release_pages leaves the values readable (they fault back in from the cache)."""
+    read); unmapping the pages leaves the values readable (they fault back in from the cache)."""
     from rts_torchrl.memory import persistence
 
     fields = persistence.schema(3, 2, 1)
@@ -309,7 +309,7 @@ def test_commit_syncs_only_its_blocks_and_open_unmaps_the_checksum_pass(tmp_path
     persistence.flush(arrays, {2})
     on_disk = np.fromfile(path / "episode.memmap", dtype=arrays["episode"].dtype)
     assert (on_disk[2050:2060] == 7).all() and (on_disk[:2050] == 0).all()
-    persistence.release_pages(arrays)
+    persistence._release_rows(arrays, 0, 3000)
     assert (arrays["episode"][2050:2060] == 7).all()
     with SuccessMemory(3, 2, 1, directory=tmp_path / "m") as memory:
         memory.extend(torch.ones(2100, 3), torch.zeros(2100, 2, 1), episode=5)
