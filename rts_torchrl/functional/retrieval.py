@@ -9,7 +9,7 @@ from torch import Tensor
 
 from rts_torchrl.functional._checks import check_finite
 
-__all__ = ["cosine_topk", "projection_matrix", "project_keys"]
+__all__ = ["cosine_topk", "gate_topk", "projection_matrix", "project_keys"]
 
 
 def cosine_topk(
@@ -93,13 +93,27 @@ def cosine_topk(
                 f"cosine_topk: keys must be finite, but rows {rows[:10]} hold NaN/Inf values "
                 "(they give NaN similarities)."
             )
-    if k_eff < k:
-        pad = k - k_eff
-        sims = torch.cat([sims, sims.new_full((batch, pad), float("-inf"))], dim=-1)
-        indices = torch.cat([indices, indices.new_zeros(batch, pad)], dim=-1)
+    return gate_topk(sims, indices, k, threshold)
+
+
+def gate_topk(sims: Tensor, indices: Tensor, k: int,
+              threshold: float = float("-inf")) -> tuple[Tensor, Tensor, Tensor]:
+    """The ``(sims, indices, mask)`` contract of :func:`cosine_topk` from ``[B, n]`` ranked
+    candidates (any search's): cut or padded to ``k`` (``sims = -inf``, ``indices = 0``,
+    ``mask = False`` in missing slots), ``mask = False`` below ``threshold``.
+
+    Examples:
+        >>> sims, idx, mask = gate_topk(torch.tensor([[0.9, 0.2]]), torch.tensor([[4, 7]]), 3, 0.5)
+        >>> idx.tolist(), mask.tolist()
+        ([[4, 7, 0]], [[True, False, False]])
+    """
+    batch, n = sims.shape
+    if n < k:
+        sims = torch.cat([sims, sims.new_full((batch, k - n), float("-inf"))], dim=-1)
+        indices = torch.cat([indices, indices.new_zeros(batch, k - n)], dim=-1)
+    sims, indices = sims[:, :k], indices[:, :k]
     mask = torch.isfinite(sims) & (sims >= threshold)
-    indices = indices.masked_fill(~torch.isfinite(sims), 0)
-    return sims, indices, mask
+    return sims, indices.masked_fill(~torch.isfinite(sims), 0), mask
 
 
 def projection_matrix(in_dim: int, out_dim: int, seed: int = 0) -> Tensor:

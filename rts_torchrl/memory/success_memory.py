@@ -17,7 +17,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, RoundRobinWriter, Tens
 from torchrl.envs.transforms import ActionChunkTransform
 
 from rts_torchrl._io import atomic_write_json
-from rts_torchrl.functional.retrieval import cosine_topk
+from rts_torchrl.functional.retrieval import cosine_topk, gate_topk
 from rts_torchrl.memory import persistence as files
 from rts_torchrl.memory.index import ApproximateKeyIndex
 from rts_torchrl.memory.progress import (
@@ -976,13 +976,7 @@ class SuccessMemory:
                 exact = cosine_topk(query[short], self.keys(), max(k, fetch), valid=valid,
                                     normalized=True)
                 sims[short], rows[short] = exact[0][:, :fetch], exact[1][:, :fetch]
-        if sims.shape[-1] < k:
-            pad = k - sims.shape[-1]
-            sims = torch.cat([sims, sims.new_full((sims.shape[0], pad), float("-inf"))], -1)
-            rows = torch.cat([rows, rows.new_full((rows.shape[0], pad), -1)], -1)
-        sims, rows = sims[:, :k], rows[:, :k]
-        mask = torch.isfinite(sims) & (sims >= threshold)
-        return sims, rows.masked_fill(~torch.isfinite(sims), 0), mask
+        return gate_topk(sims, rows, k, threshold)
 
     def _data(self) -> TensorDict | None:
         if len(self) == 0:
