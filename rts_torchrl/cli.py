@@ -8,7 +8,8 @@ groups). Bad names and values fail with one line before anything runs.
 Subcommands: ``toy`` (toy end-to-end deployment), ``demos`` (record scripted ALOHA
 demonstrations), ``train`` (train the reference policy), ``evaluate`` (success rate of a
 checkpoint), ``deploy`` (continuous deployment, frozen base vs RtS on the same seeds),
-``ablate`` (the paper's ablation studies over several seeds), ``train-critic`` /
+``ablate`` (the paper's ablation studies over several seeds), ``fleet`` (N robots on Ray
+sharing one success memory), ``train-critic`` /
 ``eval-critic`` / ``critic-failures`` (the learned progress critic), ``memory inspect`` /
 ``memory check`` / ``memory repair`` (a persisted success memory), ``report`` (the HTML page
 of an ``rts deploy`` or ``rts ablate`` output directory: ``rts report DIR``).
@@ -63,6 +64,7 @@ def _schemas() -> dict[str, tuple[type, str | None]]:
     from rts_torchrl.deploy.report import ReportConfig
     from rts_torchrl.deploy.toy import ToyConfig
     from rts_torchrl.envs.demos import DemosConfig
+    from rts_torchrl.fleet.config import FleetConfig
     from rts_torchrl.policies.training import TrainConfig
 
     return {
@@ -72,6 +74,7 @@ def _schemas() -> dict[str, tuple[type, str | None]]:
         "evaluate": (EvaluateConfig, None),
         "deploy": (DeployConfig, "deploy"),
         "ablate": (AblateConfig, "ablate"),
+        "fleet": (FleetConfig, "fleet"),
         "train-critic": (TrainCriticConfig, None),
         "eval-critic": (EvalCriticConfig, None),
         "critic-failures": (CriticFailuresConfig, None),
@@ -358,6 +361,35 @@ def _deploy(cfg) -> int:
     return 0
 
 
+def _fleet(cfg) -> int:
+    from rts_torchrl.deploy.summary import format_table
+    from rts_torchrl.fleet.run import run_fleet
+
+    result = run_fleet(cfg)
+    rows = []
+    for name, robot in result["robots"].items():
+        s = robot["summary"]
+        rate = "no episode" if s is None else (
+            f"{s['success_rate']:.3f}  95% CI [{s['success_ci'][0]:.3f}, {s['success_ci'][1]:.3f}]")
+        rows.append((f"{name} success", f"{rate}  ({robot['episodes']} episodes)"))
+    s = result["summary"]
+    if s is not None:
+        rows.append(("fleet success", f"{s['success_rate']:.3f}  95% CI [{s['success_ci'][0]:.3f}, "
+                                      f"{s['success_ci'][1]:.3f}]  ({s['episodes']} episodes)"))
+    d = result["visible_delay_s"]
+    if d["n"]:
+        rows.append(("commit -> visible to others", f"median {1e3 * d['median']:.1f} ms, p99 "
+                                                    f"{1e3 * d['p99']:.1f} ms ({d['n']} episodes)"))
+    rows.append(("restarts", str(len(result["restarts"]))))
+    print(format_table(rows))
+    for line in result["lost"]:
+        print(f"rts fleet: {line}", file=sys.stderr)
+    out = Path(cfg.out_dir)
+    print(f"wrote {out / 'results.json'}, cumulative_success.png, episodes.csv and robot-<r>/; "
+          f"memory in {result['memory']['dir']}")
+    return 0
+
+
 def _ablate(cfg) -> int:
     import platform
     import shlex
@@ -460,6 +492,7 @@ COMMANDS: dict[str, tuple[Callable[[Any], int], str]] = {
     "evaluate": (_evaluate, "success rate of a checkpoint with its base sampler"),
     "deploy": (_deploy, "continuous deployment: frozen base vs RtS, same seeds"),
     "ablate": (_ablate, "the paper's ablation studies over several seeds"),
+    "fleet": (_fleet, "N robots deploying at once on Ray, one shared success memory"),
     "train-critic": (_critic("train-critic"), "train the pairwise progress critic"),
     "eval-critic": (_critic("eval-critic"), "evaluate the critic as a success detector"),
     "critic-failures": (_critic("critic-failures"), "record scripted failure episodes"),

@@ -15,6 +15,7 @@ __all__ = [
     "make_shifts",
     "make_estimator",
     "make_memory",
+    "memory_settings",
     "make_env",
     "make_layout",
     "make_guard",
@@ -67,20 +68,28 @@ def env_cameras(policy, memory=None) -> tuple[str, ...]:
     return tuple(cams)
 
 
-def make_memory(cfg: DeployConfig, policy, num_envs: int):
-    """The success memory ``cfg.memory`` describes (its estimator built once)."""
-    from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory
+def memory_settings(cfg: DeployConfig, policy, num_envs: int) -> tuple[tuple[int, int, int], dict]:
+    """``((key_dim, horizon, action_dim), settings)`` of the memory ``cfg.memory`` describes
+    (its estimator built once; no ``directory``): what :func:`make_memory` builds, and what a
+    fleet robot's :class:`~rts_torchrl.fleet.FleetMemoryReplica` is built with."""
+    from rts_torchrl.memory import ApproximateKeyIndex
 
     m = cfg.memory
     index = None
     if m.index == "auto":
         index = ApproximateKeyIndex(min_size=m.index_min_size, nprobe=m.index_nprobe)
-    return SuccessMemory(
-        key_dim_of(policy, m.key_dim), policy.chunk_size, policy.action_dim,
-        capacity=m.capacity, directory=m.dir, num_envs=num_envs,
-        estimator=make_estimator(m, cfg.env.task), interval=m.interval, eta=m.eta,
-        verify=m.verify, truncate=m.truncate, index=index,
-    )
+    dims = (key_dim_of(policy, m.key_dim), policy.chunk_size, policy.action_dim)
+    return dims, dict(capacity=m.capacity, num_envs=num_envs,
+                      estimator=make_estimator(m, cfg.env.task), interval=m.interval, eta=m.eta,
+                      verify=m.verify, truncate=m.truncate, index=index)
+
+
+def make_memory(cfg: DeployConfig, policy, num_envs: int):
+    """The success memory ``cfg.memory`` describes, persisted in ``cfg.memory.dir`` if set."""
+    from rts_torchrl.memory import SuccessMemory
+
+    dims, settings = memory_settings(cfg, policy, num_envs)
+    return SuccessMemory(*dims, directory=cfg.memory.dir, **settings)
 
 
 def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None, video_episodes=None):

@@ -10,13 +10,19 @@ from rts_torchrl.memory.progress import (
     calibrate_episode,
     evaluation_steps,
 )
-from rts_torchrl.memory.success_memory import CommitResult, EpisodeBuffer, SuccessMemory
+from rts_torchrl.memory.success_memory import (
+    AppendResult,
+    CommitResult,
+    EpisodeBuffer,
+    SuccessMemory,
+)
 
 __all__ = [
     "SuccessMemory",
     "ApproximateKeyIndex",
     "EpisodeBuffer",
     "CommitResult",
+    "AppendResult",
     "ProgressEstimator",
     "EnvStageProgress",
     "KalmanProgressSmoother",

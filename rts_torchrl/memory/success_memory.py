@@ -27,7 +27,7 @@ from rts_torchrl.memory.progress import (
     calibrate_episode,
 )
 
-__all__ = ["SuccessMemory", "EpisodeBuffer", "CommitResult"]
+__all__ = ["SuccessMemory", "EpisodeBuffer", "CommitResult", "AppendResult"]
 
 _META = files.META
 # 2: the FIFO position is the memory's own ``rows`` counter plus the writer's state_dict, both
@@ -89,6 +89,18 @@ class CommitResult:
     def score(self) -> float:
         """The episode's completion score :math:`P` (``calibration.score``)."""
         return self.calibration.score
+
+
+@dataclass(frozen=True)
+class AppendResult:
+    """What :meth:`SuccessMemory.append_episode` wrote: the episode id it got, the entries
+    written and evicted, and whether it was a retry of an episode already written (then
+    nothing was written now and the fields are those of the first write)."""
+
+    episode: int
+    written: int
+    evicted: int
+    duplicate: bool = False
 
 
 def _snapshot(value: Any) -> Any:
@@ -219,6 +231,8 @@ class SuccessMemory:
         self.truncate = bool(truncate)
         self.buffers = [EpisodeBuffer() for _ in range(int(num_envs))]
         self._tasks: dict[str, int] = {}
+        # producer -> its last episode written by append_episode (exactly-once commits)
+        self._sources: dict[str, dict[str, int]] = {}
         self._counters = {"next_episode": 0, "committed": 0, "discarded": 0, "rejected": 0,
                           "written": 0, "evicted": 0}
         self._generation = 0
@@ -754,7 +768,7 @@ class SuccessMemory:
             last = cal.peak_step if (self.truncate and self.verify) else num - 1
             keep = min(last, num - 1) + 1
             entries = self._episode_entries(buf, keep, cal, episode, self.task_id(task))
-            written, evicted = self._write(entries)
+            episode, written, evicted = self._store_episode(entries, task)
             self._counters["committed"] += 1
         else:
             self._counters["rejected"] += 1
@@ -764,6 +778,15 @@ class SuccessMemory:
         self._sync_index()
         return CommitResult(episode=episode, accepted=accepted, written=written,
                             evicted=evicted, calibration=cal)
+
+    def _store_episode(self, entries: TensorDict, task: str | int) -> tuple[int, int, int]:
+        """Stores an accepted episode's entries; returns ``(episode id, written, evicted)``.
+
+        Here: written into this memory under the id :meth:`commit` assigned. A memory that
+        keeps its entries elsewhere (:class:`~rts_torchrl.fleet.FleetMemoryReplica` sends
+        them to the fleet's host) overrides it."""
+        written, evicted = self._write(entries)
+        return int(entries["episode"][0]), written, evicted
 
     def _episode_signal(self, buf: EpisodeBuffer, env_index: int, progress_signal: Any,
                         final_signal: Any) -> Any:
@@ -854,19 +877,156 @@ class SuccessMemory:
         """
         if self.directory is not None:
             self._check_writable("extend")
+        entries = self._direct_entries("extend", key, actions, pad_mask=pad_mask, episode=episode,
+                                       step=step, task=task, progress=progress, score=score)
+        self._write(entries)
+        self._flush()
+        self._sync_index()
+
+    def append_episode(
+        self,
+        key: Tensor,
+        actions: Tensor,
+        *,
+        pad_mask: Tensor | None = None,
+        step: Tensor | int | None = None,
+        task: str | int = -1,
+        progress: Tensor | float = 1.0,
+        score: Tensor | float = 1.0,
+        source: str | None = None,
+        sequence: int | None = None,
+    ) -> AppendResult:
+        """Writes one already verified episode under a new episode id, at most once.
+
+        The write path of a memory that receives episodes other processes verified (the
+        fleet's :class:`~rts_torchrl.fleet.SuccessMemoryHost`): the entries get this memory's
+        next episode id and the current time. With ``source`` and ``sequence`` the episode is
+        the ``sequence``-th of that producer: a ``sequence`` already written (a retried
+        commit whose acknowledgement was lost) writes nothing and returns the recorded result
+        with ``duplicate=True``, and the last sequence of every producer is saved in the same
+        commit record as the entries, so this holds across a kill and a reopen. A producer's
+        sequences must come in order: one past the last is written, a gap raises.
+
+        Args:
+            key (Tensor): ``[N, D]`` retrieval keys (normalised on the way in).
+            actions (Tensor): ``[N, H, A]`` action windows.
+
+        Keyword Args:
+            pad_mask (Tensor, optional): ``[N, H]``, ``True`` for padded steps.
+            step (Tensor, optional): decision index of each entry. Defaults to ``0..N-1``.
+            task (str or int, optional): the episode's task. Defaults to ``-1``.
+            progress, score: per-entry metadata (broadcast).
+            source (str, optional): the producer (e.g. a robot's name).
+            sequence (int, optional): the producer's episode number, from ``0``.
+
+        Returns:
+            an :class:`AppendResult`.
+
+        Raises:
+            ValueError: on a ``sequence`` without ``source`` (or the reverse), a gap in a
+                producer's sequence, or malformed entries (nothing is written).
+
+        Examples:
+            >>> import torch
+            >>> memory = SuccessMemory(2, 1, 1)
+            >>> keys, acts = torch.eye(2), torch.zeros(2, 1, 1)
+            >>> memory.append_episode(keys, acts, source="robot-0", sequence=0)
+            AppendResult(episode=0, written=2, evicted=0, duplicate=False)
+            >>> memory.append_episode(keys, acts, source="robot-0", sequence=0)  # a retry
+            AppendResult(episode=0, written=2, evicted=0, duplicate=True)
+            >>> memory.append_episode(keys, acts, source="robot-1", sequence=0).episode, len(memory)
+            (1, 4)
+            >>> memory.sources()["robot-0"]["sequence"]
+            0
+        """
+        if self.directory is not None:
+            self._check_writable("append_episode")
+        if (source is None) != (sequence is None):
+            raise ValueError("SuccessMemory.append_episode: pass source and sequence together "
+                             f"(got source={source!r}, sequence={sequence!r}).")
+        if source is not None:
+            sequence = int(sequence)
+            last = self._sources.get(str(source))
+            expected = 0 if last is None else last["sequence"] + 1
+            if last is not None and sequence <= last["sequence"]:
+                if sequence == last["sequence"]:
+                    return AppendResult(last["episode"], last["written"], last["evicted"], True)
+                raise ValueError(
+                    f"SuccessMemory.append_episode: {source!r} sent sequence {sequence}, older "
+                    f"than its last written one ({last['sequence']}); only the last one is "
+                    "remembered, so a retry must come before the producer's next episode.")
+            if sequence != expected:
+                raise ValueError(
+                    f"SuccessMemory.append_episode: {source!r} sent sequence {sequence} but "
+                    f"{expected} is the next one (a producer sends its episodes in order, "
+                    "starting at 0 or after the last acknowledged one: SuccessMemory.sources()).")
+        key = torch.as_tensor(key)
+        n = key.shape[0] if key.ndim else 0
+        if n == 0:
+            raise ValueError("SuccessMemory.append_episode: the episode has no entries (key must "
+                             f"be [N >= 1, D], got {tuple(key.shape)}).")
+        episode = self._counters["next_episode"]
+        entries = self._direct_entries(
+            "append_episode", key, actions, pad_mask=pad_mask, episode=episode,
+            step=torch.arange(n) if step is None else step, task=task, progress=progress,
+            score=score)
+        written, evicted = self._write(entries)
+        self._counters["next_episode"] += 1
+        self._counters["committed"] += 1
+        if source is not None:
+            self._sources[str(source)] = {"sequence": sequence, "episode": episode,
+                                          "written": written, "evicted": evicted}
+        self._flush()
+        self._sync_index()
+        return AppendResult(episode, written, evicted, False)
+
+    def sources(self) -> dict[str, dict[str, int]]:
+        """The last episode :meth:`append_episode` wrote for each producer:
+        ``{source: {"sequence", "episode", "written", "evicted"}}`` (a copy)."""
+        return {k: dict(v) for k, v in self._sources.items()}
+
+    def episodes_after(self, episode: int) -> TensorDict:
+        """The stored entries of episodes with an id above ``episode``, oldest first.
+
+        Episode ids grow with every commit, so a reader that applied everything up to
+        episode ``e`` gets exactly what it has not seen (entries since evicted are gone).
+
+        Examples:
+            >>> import torch
+            >>> memory = SuccessMemory(2, 1, 1)
+            >>> for _ in range(3):
+            ...     _ = memory.append_episode(torch.eye(2), torch.zeros(2, 1, 1))
+            >>> memory.episodes_after(0)["episode"].tolist()
+            [1, 1, 2, 2]
+        """
+        if len(self) == 0:
+            return TensorDict({}, batch_size=[0])
+        episodes = self.column("episode")
+        rows = torch.nonzero(episodes > int(episode)).squeeze(-1)
+        if rows.numel() == 0:
+            return self.get(rows)
+        if self._rows > self.max_size:  # wrapped: storage order is not FIFO order
+            age = (rows - self._cursor()) % len(self)
+            rows = rows[torch.argsort(age)]
+        return self.get(rows)
+
+    def _direct_entries(self, owner: str, key, actions, *, pad_mask, episode, step, task,
+                        progress, score) -> TensorDict:
+        """Checked entries of :meth:`extend` / :meth:`append_episode` (nothing written)."""
+        owner = f"SuccessMemory.{owner}"
         key = torch.as_tensor(key)
         actions = torch.as_tensor(actions)
         if key.ndim != 2:
-            raise ValueError(f"SuccessMemory.extend: key must be [N, D], got {tuple(key.shape)}.")
+            raise ValueError(f"{owner}: key must be [N, D], got {tuple(key.shape)}.")
         key = self._check_key(key)
         if actions.ndim != 3 or actions.shape[0] != key.shape[0] or actions.shape[2] != self.action_dim:
             raise ValueError(
-                f"SuccessMemory.extend: actions must be [N={key.shape[0]}, H={self.horizon}, "
+                f"{owner}: actions must be [N={key.shape[0]}, H={self.horizon}, "
                 f"A={self.action_dim}], got {tuple(actions.shape)}."
             )
         if actions.shape[1] != self.horizon:
             raise ValueError(
-                f"SuccessMemory.extend: actions have horizon {actions.shape[1]}, the memory "
+                f"{owner}: actions have horizon {actions.shape[1]}, the memory "
                 f"stores chunks of horizon {self.horizon}."
             )
         self._check_finite("actions", actions)
@@ -875,13 +1035,13 @@ class SuccessMemory:
             pad_mask = torch.zeros(n, self.horizon, dtype=torch.bool)
         elif tuple(pad_mask.shape) != (n, self.horizon):
             raise ValueError(
-                f"SuccessMemory.extend: pad_mask must be [{n}, {self.horizon}], got "
+                f"{owner}: pad_mask must be [{n}, {self.horizon}], got "
                 f"{tuple(pad_mask.shape)}."
             )
         for name, value in (("progress", progress), ("score", score)):
             value = torch.as_tensor(value, dtype=torch.float64)
             if not torch.isfinite(value).all():
-                raise ValueError(f"SuccessMemory.extend: {name} contains NaN or Inf; nothing was written.")
+                raise ValueError(f"{owner}: {name} contains NaN or Inf; nothing was written.")
         if isinstance(task, str):
             task = self.task_id(task)
 
@@ -902,9 +1062,7 @@ class SuccessMemory:
             },
             batch_size=[n],
         )
-        self._write(entries)
-        self._flush()
-        self._sync_index()
+        return entries
 
     def _sync_index(self) -> None:
         """Brings the attached index up to the committed rows (and saves it now and then)."""
@@ -1045,6 +1203,11 @@ class SuccessMemory:
         order = (torch.arange(len(self)) + self._cursor()) % len(self)
         return data[order]
 
+    @property
+    def next_episode(self) -> int:
+        """The id the next committed (or discarded) episode gets; ids only grow."""
+        return self._counters["next_episode"]
+
     def stats(self) -> dict[str, Any]:
         """Counters of the memory: size, capacity, episodes and entries seen."""
         total = self._counters["committed"] + self._counters["rejected"]
@@ -1078,6 +1241,7 @@ class SuccessMemory:
             "counters": dict(self._counters),
             "tasks": dict(self._tasks),
             "commit": self._commit,
+            "sources": {k: dict(v) for k, v in self._sources.items()},
             "checksums": {"block_rows": files.BLOCK_ROWS, "length": len(self),
                           "blocks": list(self._checksums)},
         }
@@ -1161,6 +1325,7 @@ class SuccessMemory:
         self._commit = int(meta.get("commit", 0))
         self._counters.update(meta["counters"])
         self._tasks = dict(meta["tasks"])
+        self._sources = {str(k): dict(v) for k, v in meta.get("sources", {}).items()}
         problem = files.file_problem(self._storage_dir(generation), self._fields, size)
         if problem is not None:
             if length:
@@ -1260,6 +1425,7 @@ class SuccessMemory:
             self._counters["evicted"] += n - self.capacity
             order = order[n - self.capacity :]
         self._tasks = dict(meta["tasks"])
+        self._sources = {str(k): dict(v) for k, v in meta.get("sources", {}).items()}
         for buf in self.buffers:
             buf.clear()
         self._replace_buffer(max(self._start_size(), order.numel()), entries if n else None, order)
