@@ -285,6 +285,12 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
                            "fleet finished without it")
                 log.warning(lost[r])
                 continue
+            if not _wait_alive(ray, robots[r]):
+                lost[r] = (f"{robot_name(r)} died ({cause}) after {finished} of {cfg.episodes} "
+                           f"episodes and Ray did not restart it within {_RESTART_WAIT_S:.0f} s; "
+                           "the fleet finished without it")
+                log.warning(lost[r])
+                continue
             attempts[r] += 1
             restarts.append({"robot": r, "after_episodes": finished, "cause": cause,
                              "seed": robot_seed(cfg.seed, r, attempts[r])})
@@ -303,6 +309,22 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
             ray.shutdown()
     return _write_fleet_results(cfg, out, fleet_id, run_ids, results, lost, restarts,
                                 host_stats, memory_dir, summarize, atomic_write_json)
+
+
+_RESTART_WAIT_S = 120.0
+
+
+def _wait_alive(ray, actor, timeout: float = _RESTART_WAIT_S) -> bool:
+    """Waits until a restarting actor answers again (``False`` after ``timeout``)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            ray.get(actor.pid.remote(), timeout=10)
+            return True
+        except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,
+                ray.exceptions.GetTimeoutError):
+            time.sleep(0.5)
+    return False
 
 
 def _quantiles(values: list[float]) -> dict[str, Any]:
