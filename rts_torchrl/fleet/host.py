@@ -181,6 +181,28 @@ class SuccessMemoryHost:
             return {"last": self._last(memory), "columns": cols, "tasks": tasks,
                     "size": len(memory)}
 
+    def search(self, partition: str, query, k: int, threshold: float = float("-inf")
+               ) -> dict[str, Any]:
+        """Retrieval on the host (remote retrieval per decision, the alternative to a local
+        replica that ``benchmarks/bench_fleet.py`` measures): the top-``k`` of
+        :meth:`SuccessMemory.search` for ``query`` ``[B, D]`` with the candidates' actions and
+        episodes, as arrays."""
+        with self._lock:
+            memory = self._memory(partition)
+            query = torch.as_tensor(np.asarray(query))
+            if len(memory) == 0:
+                b = query.shape[0]
+                return {"sims": np.full((b, k), -np.inf, np.float32),
+                        "rows": np.zeros((b, k), np.int64), "mask": np.zeros((b, k), bool),
+                        "actions": np.zeros((b, k, memory.horizon, memory.action_dim), np.float32),
+                        "episodes": np.full((b, k), -1, np.int64)}
+            sims, rows, mask = memory.search(query, k, threshold)
+            flat = rows.reshape(-1)
+            return {"sims": sims.numpy(), "rows": rows.numpy(), "mask": mask.numpy(),
+                    "actions": memory.column("actions", flat).reshape(
+                        *rows.shape, memory.horizon, memory.action_dim).numpy(),
+                    "episodes": memory.column("episode", flat).reshape(rows.shape).numpy()}
+
     @staticmethod
     def _last(memory: SuccessMemory) -> int:
         return memory.next_episode - 1
