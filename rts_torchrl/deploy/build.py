@@ -181,7 +181,7 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
         candidates = PolicyAgreementFilter(high=r.agreement_high, action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
-        key_encoder=key_encoder,
+        key_encoder=key_encoder, task=cfg.env.task if r.same_task else None,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
         agreement_gate=gate, agreement_filter=candidates, generator=gen,
     )

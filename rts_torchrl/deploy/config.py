@@ -324,6 +324,9 @@ class RtSConfig:
             ``false`` for the paper's pipeline. ``agreement_filter`` also drops each
             retrieved candidate farther than ``agreement_high`` from that mean action before
             DTW and aggregation (:class:`~rts_torchrl.modules.PolicyAgreementFilter`).
+        same_task: retrieve only the entries of ``env.task`` (a memory that several tasks
+            write to, e.g. a fleet's with ``scope=task``); ``false`` retrieves from every
+            entry.
     """
 
     k: int = 10
@@ -348,6 +351,7 @@ class RtSConfig:
     agreement_low: float = 0.15
     agreement_high: float = 0.30
     agreement_filter: bool = False
+    same_task: bool = False
 
     def __post_init__(self) -> None:
         owner = "rts"

@@ -8,9 +8,10 @@ from rts_torchrl.deploy.config import DeployConfig, LatencyConfig, _fail
 
 __all__ = ["FleetConfig", "SCOPES", "ROBOT_SEED_STRIDE"]
 
-#: ``fleet``: one memory every robot commits to and retrieves from; ``robot``: each robot
-#: its own (isolated) memory, on the same host
-SCOPES = ("fleet", "robot")
+#: ``fleet``: one memory every robot commits to and retrieves from; ``task``: the same memory,
+#: each robot retrieving only its own task's entries (``rts.same_task``); ``robot``: each
+#: robot its own (isolated) memory, on the same host
+SCOPES = ("fleet", "task", "robot")
 #: robot ``r`` deploys with ``seed + ROBOT_SEED_STRIDE * r`` (its restarts add ``1 + attempt``)
 ROBOT_SEED_STRIDE = 1000
 
@@ -28,7 +29,8 @@ class FleetConfig(DeployConfig):
 
     Attributes:
         robots: robots of the fleet.
-        scope: ``fleet`` (shared memory) or ``robot`` (one memory per robot).
+        scope: ``fleet`` (one shared memory), ``task`` (shared, each robot retrieving only
+            entries of its ``env.task``) or ``robot`` (one memory per robot).
         address: a running Ray cluster to join (``ray.init(address=...)``, e.g. ``auto``);
             ``None`` starts a local Ray instance for the run.
         cpus: CPUs of the local Ray instance (``None``: Ray's default, every core).
@@ -45,7 +47,7 @@ class FleetConfig(DeployConfig):
         >>> FleetConfig(scope="team")
         Traceback (most recent call last):
         ...
-        ValueError: rts fleet: scope must be one of ['fleet', 'robot'], got 'team'.
+        ValueError: rts fleet: scope must be one of ['fleet', 'task', 'robot'], got 'team'.
     """
 
     episodes: int = 20
@@ -81,6 +83,8 @@ class FleetConfig(DeployConfig):
         if self.address is not None and self.cpus is not None:
             _fail(owner, "cpus sizes the local Ray instance; a joined cluster (address=...) "
                          "has its own: drop one of them.")
+        if self.scope == "task":
+            self.rts.same_task = True
         if not float(self.commit_timeout_s) > 0:
             _fail(owner, f"commit_timeout_s must be > 0, got {self.commit_timeout_s!r}.")
         if self.seed + ROBOT_SEED_STRIDE * self.robots > 2**31 - 1:

@@ -47,6 +47,17 @@ def call_host(host, method: str, *args, timeout: float):
     return ray.get(remote(*args), timeout=timeout)
 
 
+def _refused(err: BaseException) -> bool:
+    """Whether the host itself raised (a bad episode), as opposed to being unreachable."""
+    if isinstance(err, ValueError):  # a host in this process
+        return True
+    try:
+        import ray
+    except ImportError:  # pragma: no cover
+        return False
+    return isinstance(err, ray.exceptions.RayTaskError)
+
+
 class FleetMemoryReplica(SuccessMemory):
     """The success memory of one robot of a fleet: a local copy of a host's partition.
 
@@ -133,7 +144,7 @@ class FleetMemoryReplica(SuccessMemory):
         self._halt = threading.Event()  # stop polling
         self._give_up = threading.Event()  # stop retrying the unacknowledged commits
         self._fleet = {"acknowledged": 0, "duplicates": 0, "late_commits": 0, "host_errors": 0,
-                       "applied_episodes": 0}
+                       "refused": 0, "applied_episodes": 0}
         self.visible_delays_s: list[float] = []  # host commit -> applied here, other robots
         self.ack_delays_s: list[float] = []  # own commit queued -> acknowledged
         last = call_host(host, "producer", self.partition, self.source,
@@ -228,9 +239,10 @@ class FleetMemoryReplica(SuccessMemory):
         if isinstance(task, int) and task != -1:
             names = {i: name for name, i in self._tasks.items()}
             task = names.get(task, task)
-        item = _Outgoing(self._next_sequence, episode_payload(entries, task), time.monotonic())
-        self._next_sequence += 1
+        payload = episode_payload(entries, task)
         with self._wake:
+            item = _Outgoing(self._next_sequence, payload, time.monotonic())
+            self._next_sequence += 1
             self._outbox.append(item)
             self._wake.notify_all()
         if not item.done.wait(self.commit_timeout_s):
@@ -244,6 +256,8 @@ class FleetMemoryReplica(SuccessMemory):
         except Exception as err:  # the ack came; the puller brings the rows later
             self._host_error("changes", err)
         ack = item.ack
+        if ack is None:  # the host refused it (logged by the sender)
+            return -1, 0, 0
         return int(ack["episode"]), int(ack["written"]), int(ack["evicted"])
 
     def _send_loop(self) -> None:
@@ -257,7 +271,11 @@ class FleetMemoryReplica(SuccessMemory):
             try:
                 ack = call_host(self.host, "commit", self.partition, self.source, item.sequence,
                                 item.payload, timeout=self.call_timeout_s)
-            except Exception as err:  # retried with the same sequence: written at most once
+            except Exception as err:
+                if _refused(err):  # the host raised: a retry would be refused again
+                    self._refuse(item, err)
+                    continue
+                # unreachable or restarting: retried with the same sequence, written once
                 self._host_error("commit", err)
                 if self._give_up.wait(0.2):
                     return
@@ -272,6 +290,26 @@ class FleetMemoryReplica(SuccessMemory):
                 self._outbox.popleft()
                 self._wake.notify_all()
             item.done.set()
+
+    def _refuse(self, item: _Outgoing, err: BaseException) -> None:
+        """The host refused an episode (it raised): drop it, log it, and renumber the
+        episodes queued after it from the host's record, so that they are not refused as a
+        gap in the sequence."""
+        self._fleet["refused"] += 1
+        log.error("%s: the memory host refused episode %d (%s: %s); it is dropped", self.source,
+                  item.sequence, type(err).__name__, str(err).splitlines()[0][:300])
+        try:
+            last = int(call_host(self.host, "producer", self.partition, self.source,
+                                 timeout=self.call_timeout_s)["sequence"])
+        except Exception:  # noqa: BLE001 - keep the local numbering; the next refusal retries
+            last = item.sequence - 1
+        with self._wake:
+            self._outbox.popleft()
+            for i, queued in enumerate(self._outbox):
+                queued.sequence = last + 1 + i
+            self._next_sequence = last + 1 + len(self._outbox)
+            self._wake.notify_all()
+        item.done.set()
 
     def _log_ack(self, item: _Outgoing, ack: dict[str, Any], recovered: bool = False) -> None:
         if self.acks is None:

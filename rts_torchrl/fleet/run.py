@@ -88,7 +88,7 @@ class FleetRobot:
         out.mkdir(parents=True, exist_ok=True)
         frozen = ReferenceVLA.load(cfg.checkpoint)
         dims, settings = memory_settings(cfg, frozen, cfg.env.num_envs)
-        partition = "fleet" if cfg.scope == "fleet" else robot_name(self.robot)
+        partition = robot_name(self.robot) if cfg.scope == "robot" else "fleet"
         replica = FleetMemoryReplica(self.host, *dims, partition=partition,
                                      source=robot_name(self.robot), acks=out / "acks.jsonl",
                                      commit_timeout_s=cfg.commit_timeout_s, **settings)
@@ -275,6 +275,13 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
                 continue
             except ray.exceptions.RayActorError as err:
                 cause = f"{type(err).__name__}: {str(err).splitlines()[0][:200]}"
+            except ray.exceptions.RayTaskError as err:  # the robot's run raised: not a death
+                cause = str(err.cause if getattr(err, "cause", None) is not None else err)
+                lost[r] = (f"{robot_name(r)} failed after "
+                           f"{len(read_robot_rows(out, r, run_ids[r]))} of {cfg.episodes} "
+                           f"episodes: {cause.strip().splitlines()[-1][:300]}")
+                log.error(lost[r])
+                continue
             finished = len(read_robot_rows(out, r, run_ids[r]))
             left = cfg.episodes - finished
             if left <= 0:

@@ -196,6 +196,23 @@ class TestFleetMemoryReplica:
             (0, 0, False), (1, 1, False), (2, 2, True), (3, 3, False)]
         host.close()
 
+    def test_an_episode_the_host_refuses_is_dropped_and_the_robot_goes_on(self, tmp_path, caplog):
+        host = SuccessMemoryHost(tmp_path, D, H, A)
+        robot = FleetMemoryReplica(host, D, H, A, source="robot-0", verify=False)
+        # another process with the same robot name committed meanwhile (a misconfiguration)
+        host.commit("fleet", "robot-0", 0, episode(2, 0))
+        host.commit("fleet", "robot-0", 1, episode(2, 1))
+        record(robot, 2, seed=3)
+        with caplog.at_level("ERROR", logger="rts_torchrl.fleet"):
+            refused = robot.commit(0, torch.zeros(3))
+        assert (refused.episode, refused.written) == (-1, 0)
+        assert "refused episode 0" in caplog.text and "older than its last" in caplog.text
+        record(robot, 2, seed=4)
+        assert robot.commit(0, torch.zeros(3)).episode == 2  # renumbered after the host's record
+        assert robot.fleet_stats()["refused"] == 1 and len(robot) == 6
+        robot.close()
+        host.close()
+
     def test_rejected_episodes_are_not_sent(self, tmp_path):
         host = SuccessMemoryHost(tmp_path, D, H, A)
         robot = FleetMemoryReplica(host, D, H, A, source="robot-0")  # verified: stage 4 needed
@@ -234,3 +251,15 @@ class TestFleetConfig:
     def test_bad_settings_say_what_to_do(self, raw, message):
         with pytest.raises(ValueError, match=message):
             FleetConfig.from_dict(raw)
+
+    def test_task_scope_retrieves_only_the_robots_task(self):
+        from rts_torchrl.deploy.build import key_dim_of, make_policy
+        from rts_torchrl.deploy.config import resolve_checkpoint
+        from rts_torchrl.policies import ReferenceVLA
+
+        cfg = FleetConfig.from_dict({"scope": "task"})
+        assert cfg.rts.same_task and not FleetConfig().rts.same_task
+        frozen = ReferenceVLA.load(str(resolve_checkpoint(cfg.checkpoint)))
+        memory = SuccessMemory(key_dim_of(frozen), frozen.chunk_size, frozen.action_dim)
+        assert make_policy(cfg, frozen, memory, "rts").retriever.task == "transfer_cube"
+        assert make_policy(FleetConfig(), frozen, memory, "rts").retriever.task is None
