@@ -77,8 +77,8 @@ class Robot:
 
 ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
 from rts_torchrl.fleet.run import start_host  # noqa: E402
-from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 from rts_torchrl.modules import RetrievalKeyEncoder  # noqa: E402
+from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 frozen = ReferenceVLA.load(CHECKPOINT)
 host = start_host(args.memory, RetrievalKeyEncoder.key_dim(frozen.token_shape),
