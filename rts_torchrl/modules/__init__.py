@@ -14,6 +14,7 @@ from rts_torchrl.modules.policy import RetrieveThenSteerPolicy
 from rts_torchrl.modules.retriever import SuccessRetriever
 from rts_torchrl.modules.samplers import (
     SAMPLERS,
+    BestOfNSampler,
     DDIMSampler,
     DDPMSampler,
     DirectReplay,
@@ -48,6 +49,7 @@ __all__ = [
     "PriorGuidedDDIMSampler",
     "DirectReplay",
     "OutputInterpolation",
+    "BestOfNSampler",
     "SAMPLERS",
     "make_sampler",
 ]

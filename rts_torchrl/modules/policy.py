@@ -576,6 +576,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
         has_prior = td.get(keys.has_prior)
         t0 = td.get(keys.t0)
         prior = policy.normalize(td.get(keys.prior))
+        if getattr(self.sampler, "wants_candidates", False):
+            # a verifier over the memory (best-of-N): the candidates that passed the filters
+            extra["candidates"] = policy.normalize(td.get(keys.cand_actions))
+            extra["weights"] = td.get(keys.weights)
         x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior, **extra)
         chunk = policy.unnormalize(x)
         try:

@@ -27,6 +27,7 @@ __all__ = [
     "PriorGuidedDDIMSampler",
     "DirectReplay",
     "OutputInterpolation",
+    "BestOfNSampler",
     "SAMPLERS",
     "make_sampler",
 ]
@@ -351,6 +352,116 @@ class OutputInterpolation(Sampler):
         return f"{type(self).__name__}(base={self.base!r}, lam={self.lam})"
 
 
+class BestOfNSampler(Sampler):
+    r"""Best-of-N (the TACO / RoboMonkey family): ``N`` chunks from the frozen policy's own
+    sampler, the one a verifier over the success memory scores highest.
+
+    Sample ``0`` is drawn from the decision's noise; samples ``1..N-1`` from noises derived
+    from it deterministically (a generator seeded with a hash of its bytes), so the choice is
+    reproducible and a decision without a verdict (no candidates behind it: empty memory, a
+    closed gate) is exactly the base sampler's chunk for that noise. The ``N`` chunks run as
+    one batch of the base sampler.
+
+    Verifiers, in the policy's normalised action space, over the retrieved candidates
+    :math:`c_k` that passed the pipeline's filters with the aggregation's weights :math:`w_k`:
+
+    * ``"density"``: a kernel density (pseudo-count) of the successful chunks,
+      :math:`\log \sum_k w_k \exp(-\lVert x - c_k \rVert^2 / (2 \sigma^2 H A))`,
+      :math:`\sigma` = ``bandwidth``;
+    * ``"prior"``: closeness to the elite prior, :math:`-\lVert x - a_{elite} \rVert^2`.
+
+    The progress critic is no verifier here: it scores observations, and a chunk's outcome is
+    observed only once it has been executed (there is no dynamics model to roll it out).
+
+    Args:
+        base (Sampler): the frozen policy's sampler (``flow_euler`` / ``ddim``).
+
+    Keyword Args:
+        num_samples (int, optional): ``N``. Defaults to ``4``.
+        verifier (str, optional): ``"density"`` or ``"prior"``. Defaults to ``"density"``.
+        bandwidth (float, optional): :math:`\sigma` of the density. Defaults to ``0.25``.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.tensor([[[0.0]], [[1.0]], [[3.0]]])  # 3 samples of one decision
+        >>> cands, w = torch.tensor([[[[0.9]], [[1.2]]]]), torch.tensor([[0.5, 0.5]])
+        >>> BestOfNSampler.scores(x.unsqueeze(1), cands, w, bandwidth=0.25).argmax(0)
+        tensor([1])
+    """
+
+    uses_prior = True
+    wants_candidates = True  # RetrieveThenSteerPolicy passes the candidates and weights
+    VERIFIERS = ("density", "prior")
+
+    def __init__(self, base: Sampler, *, num_samples: int = 4, verifier: str = "density",
+                 bandwidth: float = 0.25) -> None:
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"BestOfNSampler: num_samples must be an integer >= 1, got "
+                             f"{num_samples!r}.")
+        if verifier not in self.VERIFIERS:
+            raise ValueError(f"BestOfNSampler: verifier must be one of {list(self.VERIFIERS)}, "
+                             f"got {verifier!r}.")
+        if not float(bandwidth) > 0:
+            raise ValueError(f"BestOfNSampler: bandwidth must be > 0, got {bandwidth!r}.")
+        if base.uses_prior:
+            raise ValueError(f"BestOfNSampler: base must be a base sampler, got {base!r}.")
+        self.base, self.kind = base, base.kind
+        self.num_samples, self.verifier, self.bandwidth = int(num_samples), verifier, float(bandwidth)
+
+    def noises(self, noise: Tensor) -> Tensor:
+        """``[N, B, H, A]``: the decision's noise and ``N - 1`` derived from it."""
+        import hashlib
+
+        if self.num_samples == 1:
+            return noise.unsqueeze(0)
+        digest = hashlib.blake2b(noise.detach().cpu().contiguous().numpy().tobytes(),
+                                 digest_size=8).digest()
+        gen = torch.Generator().manual_seed(int.from_bytes(digest, "little") % (2**63))
+        extra = torch.randn((self.num_samples - 1, *noise.shape), generator=gen,
+                            dtype=noise.dtype).to(noise.device)
+        return torch.cat([noise.unsqueeze(0), extra])
+
+    @staticmethod
+    def scores(samples: Tensor, candidates: Tensor, weights: Tensor, *,
+               bandwidth: float) -> Tensor:
+        """``[N, B]`` density verifier of ``samples [N, B, H, A]`` over ``candidates
+        [B, K, H, A]`` weighted by ``weights [B, K]`` (zero weight: not a candidate)."""
+        d2 = ((samples.unsqueeze(2) - candidates.unsqueeze(0)) ** 2).flatten(3).mean(-1)
+        logw = torch.where(weights > 0, weights.clamp_min(1e-30).log(),
+                           torch.full_like(weights, float("-inf")))
+        return torch.logsumexp(logw.unsqueeze(0) - d2 / (2 * bandwidth ** 2), dim=-1)
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
+                 first_velocity=None, candidates=None, weights=None):
+        self._check(policy)
+        b = noise.shape[0]
+        verdict = has_prior is not None and bool(has_prior.any()) and self.num_samples > 1
+        if verdict and self.verifier == "density" and (candidates is None or weights is None):
+            raise ValueError("BestOfNSampler: the density verifier needs the candidates and "
+                             "their weights (RetrieveThenSteerPolicy passes them).")
+        if not verdict:  # the base sampler's chunk (its first velocity reused, as RtS does)
+            if first_velocity is not None and isinstance(self.base, FlowEulerSampler):
+                return self.base(policy, cond, noise, first_velocity=first_velocity)
+            return self.base(policy, cond, noise)
+        n = self.num_samples
+        noises = self.noises(noise)  # [N, B, H, A]
+        many = cond.unsqueeze(0).expand(n, *cond.batch_size).reshape(n * b)
+        samples = self.base(policy, many, noises.reshape(n * b, *noise.shape[1:]))
+        samples = samples.reshape(n, b, *noise.shape[1:])
+        if self.verifier == "density":
+            score = self.scores(samples, candidates.to(samples), weights.to(samples),
+                                bandwidth=self.bandwidth)
+        else:
+            score = -((samples - prior.to(samples).unsqueeze(0)) ** 2).flatten(2).sum(-1)
+        best = score.argmax(0)  # [B]
+        best = torch.where(has_prior, best, torch.zeros_like(best))  # no verdict: sample 0
+        return samples[best, torch.arange(b)]
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(base={self.base!r}, num_samples={self.num_samples}, "
+                f"verifier={self.verifier!r})")
+
+
 SAMPLERS: dict[str, type[Sampler]] = {
     "flow_euler": FlowEulerSampler,
     "prior_guided_flow": PriorGuidedFlowSampler,
@@ -360,6 +471,7 @@ SAMPLERS: dict[str, type[Sampler]] = {
     "prior_guided_ddim": PriorGuidedDDIMSampler,
     "direct_replay": DirectReplay,
     "output_interpolation": OutputInterpolation,
+    "best_of_n": BestOfNSampler,
 }
 
 _BASE_OF = {"flow": "flow_euler", "diffusion": "ddim"}
@@ -390,7 +502,7 @@ def make_sampler(name: str, *, kind: str = "flow", base: str | None = None, **kw
     if name not in SAMPLERS:
         raise ValueError(f"Unknown sampler {name!r}; valid samplers are {sorted(SAMPLERS)}.")
     cls = SAMPLERS[name]
-    if cls in (DirectReplay, OutputInterpolation):
+    if cls in (DirectReplay, OutputInterpolation, BestOfNSampler):
         if kind not in _BASE_OF:
             raise ValueError(f"make_sampler: kind must be 'flow' or 'diffusion', got {kind!r}.")
         return cls(make_sampler(base or _BASE_OF[kind]), **kwargs)

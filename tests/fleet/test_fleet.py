@@ -3,6 +3,7 @@ memory host, SIGKILLed processes."""
 
 import json
 import os
+import re
 import signal
 import threading
 import time
@@ -146,3 +147,17 @@ def test_killed_robot_and_killed_host_lose_no_acknowledged_commit(tmp_path, loca
     errors = sum(f["host_errors"] for x in result["robots"].values() for f in x["fleet"])
     assert errors >= 1  # the robots saw the host die and retried
     assert (robot_dir(out, 0) / "results.json").exists()
+
+
+def test_rts_fleet_command_prints_the_fleet_table(tmp_path, local_ray, capsys):
+    from rts_torchrl.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["fleet", "robots=2", "episodes=1", "env.max_steps=20", "memory=unverified",
+                 "progress=false", "logger=", f"out_dir={out}"]) == 0
+    printed = capsys.readouterr().out
+    assert "robot-0 success" in printed and "robot-1 success" in printed
+    assert "fleet success" in printed and re.search(r"^restarts\s+0$", printed, re.MULTILINE)
+    assert f"memory in {out.resolve() / 'memory'}" in printed
+    with pytest.raises(SystemExit, match="rts fleet: robots must be an integer >= 1"):
+        main(["fleet", "robots=0"])

@@ -107,6 +107,31 @@ def test_direct_replay_executes_the_stored_chunk():
     torch.testing.assert_close(td["vla_action", "chunk"][0], stored_chunk())
 
 
+def test_best_of_n_through_the_policy_picks_the_memorys_chunk_and_is_base_without_one():
+    from rts_torchrl.modules import BestOfNSampler
+
+    _, policy = flow_policy()
+    obs = torch.randn(OBS)
+    noise = torch.randn(1, H, A)
+    sampler = BestOfNSampler(FlowEulerSampler(), num_samples=6, bandwidth=0.1)
+    empty = RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A), sampler=sampler)
+    td = decide(empty, obs.unsqueeze(0), noise)
+    assert torch.equal(td["vla_action", "chunk"], base_chunk(policy, obs[None], noise))
+    # the memory holds (three copies of) the executed chunk of one of the extra noises; the
+    # verifier scores every sample against it in the normalised space (unnormalize clamps
+    # to the action bounds, so the stored chunk is not exactly that sample)
+    cond = policy.encode(TensorDict(observation=obs.unsqueeze(0), batch_size=[1]))
+    samples = torch.stack([FlowEulerSampler()(policy, cond, z) for z in sampler.noises(noise)])
+    stored = policy.unnormalize(samples[3])
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs.expand(3, OBS), stored.expand(3, H, A), episode=torch.arange(3))
+    td = decide(RetrieveThenSteerPolicy(policy, memory, sampler=sampler, k=3), obs[None], noise)
+    assert td["rts", "has_prior"].tolist() == [True]
+    nearest = int(((samples - policy.normalize(stored)) ** 2).flatten(1).mean(-1).argmin())
+    assert nearest != 0  # not the base sampler's own chunk
+    torch.testing.assert_close(td["vla_action", "chunk"], policy.unnormalize(samples[nearest]))
+
+
 def test_dtw_filter_and_top_k_shape_the_prior():
     _, policy = flow_policy()
     obs = torch.randn(OBS)

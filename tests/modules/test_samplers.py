@@ -11,6 +11,7 @@ from torchrl.modules import DiffusionActor, FlowMatchingPolicy
 
 from rts_torchrl.modules import (
     SAMPLERS,
+    BestOfNSampler,
     DDIMSampler,
     DDPMSampler,
     DirectReplay,
@@ -357,6 +358,82 @@ class TestBaselines:
     def test_without_prior_both_are_the_base(self):
         for sampler in (DirectReplay(FlowEulerSampler()), OutputInterpolation(FlowEulerSampler())):
             assert torch.equal(sampler(self.policy, self.cond, self.noise), self.base)
+
+
+class TestBestOfN:
+    """N base-sampler chunks, the verifier's best; the base sampler where there is no verdict."""
+
+    def setup_method(self):
+        _, self.policy = mlp_flow(num_steps=6)
+        self.cond = self.policy.encode(TensorDict(observation=torch.randn(3, 4), batch_size=[3]))
+        self.noise = torch.randn(3, H, A)
+        self.has = torch.tensor([True, False, True])
+        self.base = FlowEulerSampler()(self.policy, self.cond, self.noise)
+
+    def samples(self, sampler):
+        """The N chunks the sampler chooses from, each the base sampler on its noise."""
+        noises = sampler.noises(self.noise)
+        return torch.stack([FlowEulerSampler()(self.policy, self.cond, z) for z in noises])
+
+    def test_no_verdict_is_the_base_sampler_bit_for_bit(self):
+        sampler = BestOfNSampler(FlowEulerSampler(), num_samples=5)
+        for has in (None, torch.zeros(3, dtype=torch.bool)):
+            out = sampler(self.policy, self.cond, self.noise, has_prior=has)
+            assert torch.equal(out, self.base)
+        one = BestOfNSampler(FlowEulerSampler(), num_samples=1)
+        out = one(self.policy, self.cond, self.noise, has_prior=self.has,
+                  candidates=torch.randn(3, 2, H, A), weights=torch.ones(3, 2))
+        assert torch.equal(out, self.base)
+
+    def test_density_verifier_picks_the_sample_nearest_the_weighted_candidates(self):
+        sampler = BestOfNSampler(FlowEulerSampler(), num_samples=6, bandwidth=0.2)
+        samples = self.samples(sampler)  # [6, 3, H, A]
+        # row 0's only weighted candidate is (a copy of) sample 4, row 2's is sample 2
+        cands = torch.randn(3, 2, H, A)
+        cands[0, 0], cands[2, 1] = samples[4, 0], samples[2, 2]
+        weights = torch.tensor([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+        out = sampler(self.policy, self.cond, self.noise, has_prior=self.has, candidates=cands,
+                      weights=weights)
+        torch.testing.assert_close(out[0], samples[4, 0])
+        torch.testing.assert_close(out[2], samples[2, 2])
+        assert torch.equal(out[1], self.base[1])  # no verdict: sample 0, the base chunk
+
+    def test_density_score_is_the_weighted_kernel_sum(self):
+        x = torch.randn(4, 2, H, A)
+        c, w = torch.randn(2, 3, H, A), torch.tensor([[0.2, 0.8, 0.0], [0.5, 0.25, 0.25]])
+        got = BestOfNSampler.scores(x, c, w, bandwidth=0.3)
+        for j in range(4):
+            for b in range(2):
+                dens = sum(float(w[b, k]) * math.exp(-float(((x[j, b] - c[b, k]) ** 2).mean())
+                                                     / (2 * 0.09)) for k in range(3))
+                assert math.isclose(float(got[j, b]), math.log(dens), rel_tol=1e-5)
+
+    def test_prior_verifier_picks_the_sample_nearest_the_prior(self):
+        sampler = BestOfNSampler(FlowEulerSampler(), num_samples=4, verifier="prior")
+        samples = self.samples(sampler)
+        prior = samples[3] + 1e-3
+        out = sampler(self.policy, self.cond, self.noise, prior=prior, has_prior=self.has)
+        torch.testing.assert_close(out[self.has], samples[3][self.has])
+
+    def test_the_extra_noises_are_a_function_of_the_decision_noise(self):
+        sampler = BestOfNSampler(FlowEulerSampler(), num_samples=3)
+        a, b = sampler.noises(self.noise), sampler.noises(self.noise.clone())
+        assert torch.equal(a, b) and torch.equal(a[0], self.noise)
+        assert not torch.equal(a[1], a[2])
+        assert not torch.equal(sampler.noises(self.noise + 1)[1], a[1])
+
+    def test_settings_are_checked(self):
+        for kwargs, message in (({"num_samples": 0}, "num_samples"), ({"verifier": "critic"},
+                                "verifier must be one of"), ({"bandwidth": 0}, "bandwidth")):
+            with pytest.raises(ValueError, match=message):
+                BestOfNSampler(FlowEulerSampler(), **kwargs)
+        with pytest.raises(ValueError, match="a base sampler"):
+            BestOfNSampler(PriorGuidedFlowSampler())
+        with pytest.raises(ValueError, match="needs the candidates"):
+            BestOfNSampler(FlowEulerSampler())(self.policy, self.cond, self.noise,
+                                               has_prior=self.has)
+        built = make_sampler("best_of_n", kind="diffusion", num_samples=3)
+        assert isinstance(built.base, DDIMSampler) and built.num_samples == 3
 
 
 class TestRegistry:
