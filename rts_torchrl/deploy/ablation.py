@@ -80,6 +80,16 @@ STUDIES: dict[str, list[tuple[str, dict | None]]] = {
         ("compact keys (d=256) + IVF index, nprobe=4",
          {"memory": {"key_dim": 256, "index_min_size": 0, "index_nprobe": 4}}),
     ],
+    # best-of-N with a verifier over the memory against RtS, same harness and gates (issue 14)
+    "best_of_n": [
+        ("base", None),
+        ("full RtS", {}),
+        *[(f"best-of-{n}, density verifier",
+           {"sampler": {"name": "best_of_n", "num_samples": n, "verifier": "density",
+                        "bandwidth": 0.25}}) for n in (2, 4, 8)],
+        ("best-of-4, prior verifier",
+         {"sampler": {"name": "best_of_n", "num_samples": 4, "verifier": "prior"}}),
+    ],
     "sensitivity": [
         ("K=5", {"rts": {"k": 5}}),
         ("K=20", {"rts": {"k": 20}}),
