@@ -79,18 +79,21 @@ def main() -> int:
     obs = observation(gen, cfg)
     gh, gw = cfg.token_grid
     key_dim = len(CAMERAS) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
-    local = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
-    probe = RetrieveThenSteerPolicy(policy, local, sampler="flow_euler")
+    seeded = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
+    probe = RetrieveThenSteerPolicy(policy, seeded, sampler="flow_euler")
     query_key = probe(obs.clone())["rts", "key"][0]
-    fill_memory(local, query_key, args.episodes, args.entries, gen)
-    cal = calibrate_similarity(local, k=10, seed=args.seed)
+    fill_memory(seeded, query_key, args.episodes, args.entries, gen)
 
     directory = tempfile.mkdtemp(prefix="bench_fleet_")
     host = start_host(directory, key_dim, cfg.chunk_size, cfg.action_dim)
-    push_episodes(ray, host, local)
+    push_episodes(ray, host, seeded)
     replica = FleetMemoryReplica(host, key_dim, cfg.chunk_size, cfg.action_dim,
                                  source="robot-0")
-    assert len(replica) == len(local) and torch.equal(replica.keys(), local.keys())
+    local = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
+    local.load_state_dict(replica.state_dict())  # the same rows, bit for bit
+    assert len(replica) == len(local) == args.entries
+    assert torch.equal(replica.keys(), local.keys())
+    cal = calibrate_similarity(local, k=10, seed=args.seed)
     layout = ActionLayout(cfg.action_dim, grippers=[6, 13])
 
     def steered(memory):
@@ -120,8 +123,7 @@ def main() -> int:
         return ray.get(host.search.remote("fleet", q.numpy(), 10, cal.gamma_sim))
 
     a, b = decide(rts_local)(), decide_replica()
-    same = torch.equal(a["action_chunk"] if "action_chunk" in a.keys() else a["action"],
-                       b["action_chunk"] if "action_chunk" in b.keys() else b["action"])
+    same = torch.equal(a["vla_action", "chunk"], b["vla_action", "chunk"])
     timings = timeit_interleaved(
         {"base": decide(base), "RtS, local memory": decide(rts_local),
          "RtS, fleet replica": decide_replica, "retrieval, local": search_local,

@@ -10,7 +10,7 @@ Reported: each arm's success over all episodes (bootstrap CI), the paired differ
 isolated over (seed, robot, episode) pairs, the fleet's cumulative success curve (every
 robot's first j episodes) and the first j at which the shared fleet's curve reaches the
 isolated fleet's final value, the success of the last 10 episodes per robot, and the
-commit-to-visible delays. Writes the plot ``docs/images/fleet_shared_vs_isolated.png`` and
+commit-to-visible delays. Writes the plot ``docs/figures/fleet_shared_vs_isolated.png`` and
 the section of ``docs/fleet.md``.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_fleet.py`` (runs already in ``--out`` are
@@ -152,6 +152,11 @@ def main() -> int:
         rows.append([name, f"{m:.3f}", f"[{lo:.3f}, {hi:.3f}]",
                      f"{stacked[name][:, :, -10:].mean():.3f}", f"{curves[name][-1]:.3f}"])
     print(format_table(headers, rows))
+    windows = list(range(0, args.episodes, 5))
+    window_headers = ["arm", *(f"ep {w + 1}-{min(w + 5, args.episodes)}" for w in windows)]
+    window_rows = [[name, *(f"{stacked[name][:, :, w:w + 5].mean():.2f}" for w in windows)]
+                   for name in ("shared", "isolated", "base")]
+    print(format_table(window_headers, window_rows))
     seed_headers = ["seed", "shared", "isolated", "base", "shared last 10", "isolated last 10"]
     seed_rows = [[str(s), *(f"{v:.3f}" for v in vals)] for s, *vals in per_seed]
     print(format_table(seed_headers, seed_rows))
@@ -172,7 +177,7 @@ def main() -> int:
     for line in [*lines, reach_line, delay_line]:
         print(line)
 
-    image = REPO_ROOT / "docs" / "images" / "fleet_shared_vs_isolated.png"
+    image = REPO_ROOT / "docs" / "figures" / "fleet_shared_vs_isolated.png"
     if not args.no_write:
         from rts_torchrl.deploy.plots import _pyplot
 
@@ -205,9 +210,14 @@ def main() -> int:
             "",
             format_table(seed_headers, seed_rows, markdown=True),
             "",
+            f"Success per window of 5 episodes per robot ({args.robots} robots x "
+            f"{len(args.seeds)} seeds = {5 * args.robots * len(args.seeds)} episodes a cell):",
+            "",
+            format_table(window_headers, window_rows, markdown=True),
+            "",
             *[f"- {line}" for line in [*lines, reach_line, delay_line]],
             "",
-            "![fleet cumulative success](images/fleet_shared_vs_isolated.png)",
+            "![fleet cumulative success](figures/fleet_shared_vs_isolated.png)",
         ])
         write_section("Shared vs isolated memories (measured)", md, path="docs/fleet.md")
     return 0

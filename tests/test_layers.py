@@ -8,7 +8,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "rts_torchrl"
 #: layer of each subpackage / top-level module; a module may import its own layer and below
 LAYERS = {"keys": 0, "_io": 0, "functional": 1, "memory": 2, "envs": 3, "policies": 4,
-          "modules": 5, "critic": 6, "deploy": 7, "cli": 8, "__init__": 8}
+          "modules": 5, "critic": 6, "deploy": 7, "fleet": 8, "cli": 9, "__init__": 9}
 
 
 def _layer_of(parts: list[str]) -> str:

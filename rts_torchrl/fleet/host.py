@@ -130,7 +130,8 @@ class SuccessMemoryHost:
             the acknowledgement ``{"episode", "written", "evicted", "duplicate", "size",
             "time"}``: once this returns, the episode is on disk.
         """
-        cols = {name: torch.as_tensor(np.asarray(value))
+        # arrays from Ray are read-only views of its object store: copied into tensors
+        cols = {name: torch.from_numpy(np.array(value))
                 for name, value in episode["columns"].items()}
         missing = [c for c in ("key", "actions") if c not in cols]
         if missing:
@@ -189,7 +190,7 @@ class SuccessMemoryHost:
         episodes, as arrays."""
         with self._lock:
             memory = self._memory(partition)
-            query = torch.as_tensor(np.asarray(query))
+            query = torch.from_numpy(np.array(query))
             if len(memory) == 0:
                 b = query.shape[0]
                 return {"sims": np.full((b, k), -np.inf, np.float32),

@@ -184,29 +184,31 @@ class FleetMemoryReplica(SuccessMemory):
         return added + self._apply(payload)
 
     def _apply(self, payload: dict[str, Any]) -> int:
-        cols = payload.get("columns") or {}
+        # arrays from Ray are read-only views of its object store: copied into tensors
+        cols = {name: torch.from_numpy(np.array(value))
+                for name, value in (payload.get("columns") or {}).items()}
         if not cols:
             return 0
-        episodes = torch.as_tensor(cols["episode"])
+        episodes = cols["episode"]
         keep = episodes > self._applied
         n = int(keep.sum())
         if n == 0:
             return 0
         names = payload.get("tasks", {})
-        host_tasks = np.asarray(cols["task"])[keep.numpy()]
+        host_tasks = cols["task"][keep].numpy()
         local = {int(t): (self.task_id(names[str(int(t))]) if str(int(t)) in names else -1)
                  for t in np.unique(host_tasks)}
         tasks = torch.as_tensor([local[int(t)] for t in host_tasks], dtype=torch.int64)
         entries = TensorDict({
-            "key": torch.as_tensor(cols["key"])[keep],
-            "actions": torch.as_tensor(cols["actions"])[keep],
-            "pad_mask": torch.as_tensor(cols["pad_mask"])[keep],
+            "key": cols["key"][keep],
+            "actions": cols["actions"][keep],
+            "pad_mask": cols["pad_mask"][keep],
             "episode": episodes[keep],
-            "step": torch.as_tensor(cols["step"])[keep],
+            "step": cols["step"][keep],
             "task": tasks,
-            "progress": torch.as_tensor(cols["progress"])[keep],
-            "score": torch.as_tensor(cols["score"])[keep],
-            "time": torch.as_tensor(cols["time"])[keep],
+            "progress": cols["progress"][keep],
+            "score": cols["score"][keep],
+            "time": cols["time"][keep],
         }, batch_size=[n])
         self._write(entries)
         self._sync_index()
