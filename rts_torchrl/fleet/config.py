@@ -12,7 +12,7 @@ __all__ = ["FleetConfig", "SCOPES", "ROBOT_SEED_STRIDE"]
 #: each robot retrieving only its own task's entries (``rts.same_task``); ``robot``: each
 #: robot its own (isolated) memory, on the same host
 SCOPES = ("fleet", "task", "robot")
-#: robot ``r`` deploys with ``seed + ROBOT_SEED_STRIDE * r`` (its restarts add ``1 + attempt``)
+#: robot ``r`` deploys with ``seed + ROBOT_SEED_STRIDE * r`` (its restart ``a`` adds ``100 a``)
 ROBOT_SEED_STRIDE = 1000
 
 
@@ -75,8 +75,9 @@ class FleetConfig(DeployConfig):
         if self.scope not in SCOPES:
             _fail(owner, f"scope must be one of {list(SCOPES)}, got {self.scope!r}.")
         if isinstance(self.restarts, bool) or not isinstance(self.restarts, int) or \
-                not 0 <= self.restarts <= 100:
-            _fail(owner, f"restarts must be an integer in [0, 100], got {self.restarts!r}.")
+                not 0 <= self.restarts <= 9:
+            _fail(owner, f"restarts must be an integer in [0, 9] (attempt a of robot r deploys "
+                         f"with seed + 1000 r + 100 a), got {self.restarts!r}.")
         if self.cpus is not None and (isinstance(self.cpus, bool) or not isinstance(self.cpus, int)
                                       or self.cpus < 1):
             _fail(owner, f"cpus must be an integer >= 1 or null, got {self.cpus!r}.")

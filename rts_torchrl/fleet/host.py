@@ -138,11 +138,20 @@ class SuccessMemoryHost:
             raise ValueError(f"SuccessMemoryHost.commit: the episode has no {missing} column.")
         with self._changed:
             memory = self._memory(partition)
-            result = memory.append_episode(
-                cols["key"], cols["actions"], pad_mask=cols.get("pad_mask"),
-                step=cols.get("step"), task=episode.get("task", -1),
-                progress=cols.get("progress", 1.0), score=cols.get("score", 1.0),
-                source=str(source), sequence=int(sequence))
+            try:
+                result = memory.append_episode(
+                    cols["key"], cols["actions"], pad_mask=cols.get("pad_mask"),
+                    step=cols.get("step"), task=episode.get("task", -1),
+                    progress=cols.get("progress", 1.0), score=cols.get("score", 1.0),
+                    source=str(source), sequence=int(sequence))
+            except ValueError:
+                raise  # refused before anything was written
+            except BaseException:
+                # the write or its flush failed (I/O): what this process holds may be ahead of
+                # the disk; serve the partition again from its directory (the last commit)
+                memory.close()
+                del self._memories[partition]
+                raise
             self._changed.notify_all()
             return {"episode": result.episode, "written": result.written,
                     "evicted": result.evicted, "duplicate": result.duplicate,

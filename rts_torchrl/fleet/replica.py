@@ -20,6 +20,7 @@ from torchrl.envs.transforms import Transform
 
 from rts_torchrl.fleet.host import episode_payload
 from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.memory.success_memory import _episode_digest
 
 __all__ = ["FleetMemoryReplica", "FleetMemorySync"]
 
@@ -48,14 +49,10 @@ def call_host(host, method: str, *args, timeout: float):
 
 
 def _refused(err: BaseException) -> bool:
-    """Whether the host itself raised (a bad episode), as opposed to being unreachable."""
-    if isinstance(err, ValueError):  # a host in this process
-        return True
-    try:
-        import ray
-    except ImportError:  # pragma: no cover
-        return False
-    return isinstance(err, ray.exceptions.RayTaskError)
+    """Whether the host refused the episode (``append_episode`` raised ``ValueError``: a retry
+    would be refused again), as opposed to being unreachable or failing to write (retried).
+    Ray raises a task's error as an instance of both ``RayTaskError`` and its cause."""
+    return isinstance(err, ValueError) or isinstance(getattr(err, "cause", None), ValueError)
 
 
 class FleetMemoryReplica(SuccessMemory):
@@ -97,6 +94,8 @@ class FleetMemoryReplica(SuccessMemory):
             Defaults to ``5.0``.
         call_timeout_s (float, optional): timeout of one call to the host. Defaults to ``10.0``.
         poll_s (float, optional): the long poll's wait. Defaults to ``1.0``.
+        start_timeout_s (float, optional): how long the first contact with the host is
+            retried (it may be restarting). Defaults to ``120.0``.
         **kwargs: the :class:`~rts_torchrl.memory.SuccessMemory` settings (``capacity``
             must be the host's, ``num_envs``, ``estimator``, ``eta`` ...; no ``directory``:
             the host persists).
@@ -122,7 +121,8 @@ class FleetMemoryReplica(SuccessMemory):
     def __init__(self, host, key_dim: int, horizon: int, action_dim: int, *,
                  partition: str = "fleet", source: str = "robot-0",
                  acks: str | os.PathLike | None = None, commit_timeout_s: float = 5.0,
-                 call_timeout_s: float = 10.0, poll_s: float = 1.0, **kwargs: Any) -> None:
+                 call_timeout_s: float = 10.0, poll_s: float = 1.0,
+                 start_timeout_s: float = 120.0, **kwargs: Any) -> None:
         if kwargs.get("directory") is not None:
             raise ValueError("FleetMemoryReplica: the host persists the fleet's memory; a "
                              "replica lives in RAM (drop directory=).")
@@ -145,20 +145,33 @@ class FleetMemoryReplica(SuccessMemory):
         self._give_up = threading.Event()  # stop retrying the unacknowledged commits
         self._fleet = {"acknowledged": 0, "duplicates": 0, "late_commits": 0, "host_errors": 0,
                        "refused": 0, "applied_episodes": 0}
-        self.visible_delays_s: list[float] = []  # host commit -> applied here, other robots
         self.ack_delays_s: list[float] = []  # own commit queued -> acknowledged
-        last = call_host(host, "producer", self.partition, self.source,
-                         timeout=self.call_timeout_s)
+        self._counter_lock = threading.Lock()
+        self._applied_delays: list[tuple[int, float]] = []  # (episode, delay) of every applied one
+        # the host may be restarting (a robot restarted with it): retried up to start_timeout_s
+        last = self._call_until("producer", self.partition, self.source,
+                                timeout=start_timeout_s)
         self._next_sequence = int(last["sequence"]) + 1
         self._recover_ack(last)
-        self._apply(call_host(host, "changes", self.partition, -1, 0.0,
-                              timeout=self.call_timeout_s))
+        self._apply(self._call_until("changes", self.partition, -1, 0.0,
+                                     timeout=start_timeout_s))
         self._threads = [threading.Thread(target=self._pull_loop, daemon=True,
                                           name=f"rts-fleet-pull-{self.source}"),
                          threading.Thread(target=self._send_loop, daemon=True,
                                           name=f"rts-fleet-send-{self.source}")]
         for thread in self._threads:
             thread.start()
+
+    def _call_until(self, method: str, *args, timeout: float):
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return call_host(self.host, method, *args, timeout=self.call_timeout_s)
+            except Exception as err:
+                if _refused(err) or time.monotonic() > deadline:
+                    raise
+                self._host_error(method, err)
+                time.sleep(0.5)
 
     # ------------------------------------------------------------ the host's commits
     def apply_pending(self) -> int:
@@ -216,9 +229,8 @@ class FleetMemoryReplica(SuccessMemory):
         new = torch.unique(entries["episode"]).tolist()
         self._fleet["applied_episodes"] += len(new)
         for e in new:
-            if e not in self._own:
-                first = entries["time"][entries["episode"] == e][0]
-                self.visible_delays_s.append(now - float(first))
+            first = entries["time"][entries["episode"] == e][0]
+            self._applied_delays.append((int(e), now - float(first)))
         self._applied = max(self._applied, int(entries["episode"].max()))
         return n
 
@@ -248,7 +260,8 @@ class FleetMemoryReplica(SuccessMemory):
             self._outbox.append(item)
             self._wake.notify_all()
         if not item.done.wait(self.commit_timeout_s):
-            self._fleet["late_commits"] += 1
+            with self._counter_lock:
+                self._fleet["late_commits"] += 1
             log.warning("%s: the memory host did not acknowledge episode %d within %.1f s; it "
                         "is retried in the background, the robot goes on with its replica",
                         self.source, item.sequence, self.commit_timeout_s)
@@ -274,44 +287,63 @@ class FleetMemoryReplica(SuccessMemory):
                 ack = call_host(self.host, "commit", self.partition, self.source, item.sequence,
                                 item.payload, timeout=self.call_timeout_s)
             except Exception as err:
-                if _refused(err):  # the host raised: a retry would be refused again
-                    self._refuse(item, err)
+                if _refused(err) and self._refuse(item, err):
                     continue
-                # unreachable or restarting: retried with the same sequence, written once
+                # unreachable, restarting or a failed write: retried with the same sequence
+                # (written once); a refusal whose host record could not be read, too
                 self._host_error("commit", err)
                 if self._give_up.wait(0.2):
                     return
                 continue
-            self._own.add(int(ack["episode"]))
-            item.ack = ack
-            self._fleet["acknowledged"] += 1
-            self._fleet["duplicates"] += int(bool(ack["duplicate"]))
-            self.ack_delays_s.append(time.monotonic() - item.queued)
-            self._log_ack(item, ack)
-            with self._wake:
-                self._outbox.popleft()
-                self._wake.notify_all()
-            item.done.set()
+            try:
+                self._acknowledged(item, ack)
+            except Exception:  # noqa: BLE001 - e.g. the acks log's disk: never kill the sender
+                log.exception("%s: recording the acknowledgement of episode %d failed",
+                              self.source, item.sequence)
 
-    def _refuse(self, item: _Outgoing, err: BaseException) -> None:
-        """The host refused an episode (it raised): drop it, log it, and renumber the
-        episodes queued after it from the host's record, so that they are not refused as a
-        gap in the sequence."""
-        self._fleet["refused"] += 1
-        log.error("%s: the memory host refused episode %d (%s: %s); it is dropped", self.source,
-                  item.sequence, type(err).__name__, str(err).splitlines()[0][:300])
-        try:
-            last = int(call_host(self.host, "producer", self.partition, self.source,
-                                 timeout=self.call_timeout_s)["sequence"])
-        except Exception:  # noqa: BLE001 - keep the local numbering; the next refusal retries
-            last = item.sequence - 1
+    def _acknowledged(self, item: _Outgoing, ack: dict[str, Any], recovered: bool = False) -> None:
+        self._own.add(int(ack["episode"]))
+        item.ack = ack
+        with self._counter_lock:
+            self._fleet["acknowledged"] += 1
+            self._fleet["duplicates"] += int(bool(ack.get("duplicate", False)))
+        self.ack_delays_s.append(time.monotonic() - item.queued)
         with self._wake:
-            self._outbox.popleft()
-            for i, queued in enumerate(self._outbox):
-                queued.sequence = last + 1 + i
-            self._next_sequence = last + 1 + len(self._outbox)
+            if self._outbox and self._outbox[0] is item:
+                self._outbox.popleft()
             self._wake.notify_all()
         item.done.set()
+        self._log_ack(item, ack, recovered=recovered)
+
+    def _refuse(self, item: _Outgoing, err: BaseException) -> bool:
+        """The host refused an episode (``ValueError``): drop it, log it, and renumber the
+        episodes queued after it from the host's record, so that they are not refused as a
+        gap. Returns ``False`` (retry later) when that record cannot be read now."""
+        try:
+            last = call_host(self.host, "producer", self.partition, self.source,
+                             timeout=self.call_timeout_s)
+        except Exception:  # noqa: BLE001 - retried as an unreachable host
+            return False
+        cols = item.payload["columns"]
+        if int(last["sequence"]) == item.sequence and last.get("digest") == _episode_digest(
+                cols["key"], cols["actions"]):
+            # the host holds it after all (it raised after the write): that is the ack
+            self._acknowledged(item, {**last, "duplicate": True, "time": time.time()},
+                               recovered=True)
+            return True
+        with self._counter_lock:
+            self._fleet["refused"] += 1
+        log.error("%s: the memory host refused episode %d (%s: %s); it is dropped", self.source,
+                  item.sequence, type(err).__name__, str(err).splitlines()[0][:300])
+        with self._wake:
+            if self._outbox and self._outbox[0] is item:
+                self._outbox.popleft()
+            for i, queued in enumerate(self._outbox):
+                queued.sequence = int(last["sequence"]) + 1 + i
+            self._next_sequence = int(last["sequence"]) + 1 + len(self._outbox)
+            self._wake.notify_all()
+        item.done.set()
+        return True
 
     def _log_ack(self, item: _Outgoing, ack: dict[str, Any], recovered: bool = False) -> None:
         if self.acks is None:
@@ -353,13 +385,21 @@ class FleetMemoryReplica(SuccessMemory):
                           recovered=True)
 
     def _host_error(self, what: str, err: BaseException) -> None:
-        self._fleet["host_errors"] += 1
-        if self._fleet["host_errors"] in (1, 10, 100) or self._fleet["host_errors"] % 1000 == 0:
+        with self._counter_lock:
+            self._fleet["host_errors"] += 1
+            count = self._fleet["host_errors"]
+        if count in (1, 10, 100) or count % 1000 == 0:
             log.warning("%s: call %s to the memory host failed (%s: %s); retrying (%d errors "
                         "so far)", self.source, what, type(err).__name__, err,
-                        self._fleet["host_errors"])
+                        count)
 
     # ------------------------------------------------------------ state
+    @property
+    def visible_delays_s(self) -> list[float]:
+        """Seconds from the host's write to this replica applying it, for every episode of
+        the other robots applied so far (this robot's own are applied at their ack)."""
+        return [d for e, d in self._applied_delays if e not in self._own]
+
     @property
     def unacknowledged(self) -> int:
         """Committed episodes the host has not acknowledged yet."""

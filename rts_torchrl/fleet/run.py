@@ -38,9 +38,9 @@ def robot_seed(seed: int, robot: int, attempt: int = 0) -> int:
 
     Examples:
         >>> robot_seed(10_000, 0), robot_seed(10_000, 3), robot_seed(10_000, 3, attempt=1)
-        (10000, 13000, 13101)
+        (10000, 13000, 13100)
     """
-    return int(seed) + ROBOT_SEED_STRIDE * int(robot) + (0 if attempt == 0 else 100 + attempt)
+    return int(seed) + ROBOT_SEED_STRIDE * int(robot) + 100 * int(attempt)
 
 
 def start_host(directory, key_dim: int, horizon: int, action_dim: int, **kwargs):
@@ -69,11 +69,25 @@ class FleetRobot:
 
     def __init__(self, config: dict[str, Any], robot: int, host) -> None:
         self.config, self.robot, self.host = config, int(robot), host
+        self._running = False
 
     def pid(self) -> int:
         return os.getpid()
 
+    def busy(self) -> bool:
+        """Whether a :meth:`run` is in progress in this process."""
+        return self._running
+
     def run(self, episodes: int, seed: int, run_id: str) -> dict[str, Any]:
+        if self._running:
+            raise RuntimeError(f"{robot_name(self.robot)} is already running its episodes")
+        self._running = True
+        try:
+            return self._run(episodes, seed, run_id)
+        finally:
+            self._running = False
+
+    def _run(self, episodes: int, seed: int, run_id: str) -> dict[str, Any]:
         import torch
 
         from rts_torchrl.deploy.build import memory_settings
@@ -250,7 +264,7 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
                           index_nprobe=cfg.memory.index_nprobe)
         actor = ray.remote(num_cpus=0, max_restarts=cfg.restarts, max_concurrency=2)(FleetRobot)
         robots = [actor.remote(robot_cfg, r, host) for r in range(cfg.robots)]
-        ray.get([r.pid.remote() for r in robots])
+        pids = ray.get([r.pid.remote() for r in robots])
         if on_start is not None:
             on_start(host, robots)
         attempts = {r: 0 for r in range(cfg.robots)}
@@ -282,9 +296,22 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
                            f"episodes: {cause.strip().splitlines()[-1][:300]}")
                 log.error(lost[r])
                 continue
+            # a dead actor with no restart left never comes back: a short wait tells it apart
+            # from one that was only unreachable
+            alive = _wait_alive(ray, robots[r], 15.0 if attempts[r] >= cfg.restarts
+                                else _RESTART_WAIT_S)
+            if alive and ray.get(robots[r].pid.remote()) == pids[r]:
+                # the same process, only unreachable for a while: let its run finish
+                while _call(ray, robots[r].busy):
+                    time.sleep(0.5)
             finished = len(read_robot_rows(out, r, run_ids[r]))
             left = cfg.episodes - finished
             if left <= 0:
+                continue
+            if alive and ray.get(robots[r].pid.remote()) == pids[r]:
+                log.warning("%s was unreachable (%s); its run ended with %d episodes left: "
+                            "resumed", robot_name(r), cause, left)
+                pending[submit(r, left)] = r
                 continue
             if attempts[r] >= cfg.restarts:
                 lost[r] = (f"{robot_name(r)} died ({cause}) after {finished} of {cfg.episodes} "
@@ -292,19 +319,24 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
                            "fleet finished without it")
                 log.warning(lost[r])
                 continue
-            if not _wait_alive(ray, robots[r]):
+            if not alive:
                 lost[r] = (f"{robot_name(r)} died ({cause}) after {finished} of {cfg.episodes} "
                            f"episodes and Ray did not restart it within {_RESTART_WAIT_S:.0f} s; "
                            "the fleet finished without it")
                 log.warning(lost[r])
                 continue
+            pids[r] = ray.get(robots[r].pid.remote())
             attempts[r] += 1
             restarts.append({"robot": r, "after_episodes": finished, "cause": cause,
                              "seed": robot_seed(cfg.seed, r, attempts[r])})
             log.warning("%s died after %d episodes (%s): restarted for its %d remaining "
                         "episodes", robot_name(r), finished, cause, left)
             pending[submit(r, left)] = r
-        host_stats = ray.get(host.stats.remote())
+        try:  # the host may be restarting right now
+            host_stats = _call(ray, host.stats, timeout=_RESTART_WAIT_S)
+        except Exception as err:  # noqa: BLE001 - the results of the robots are on disk
+            log.warning("the memory host did not report its stats (%s)", err)
+            host_stats = None
     finally:
         if host is not None:
             try:
@@ -332,6 +364,18 @@ def _wait_alive(ray, actor, timeout: float = _RESTART_WAIT_S) -> bool:
                 ray.exceptions.GetTimeoutError):
             time.sleep(0.5)
     return False
+
+
+def _call(ray, method, *args, timeout: float = _RESTART_WAIT_S):
+    """``ray.get(method.remote(*args))``, retried while the actor is unreachable."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return ray.get(method.remote(*args), timeout=10)
+        except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
 
 
 def _quantiles(values: list[float]) -> dict[str, Any]:

@@ -714,6 +714,8 @@ def repair_directory(directory: str | os.PathLike) -> dict[str, Any]:
             "max_size": max_size, "length": n, "rows": n,
             "writer": {"_cursor": n % max_size, "_write_count": n},
             "counters": counters, "tasks": tasks, "commit": commit,
+            # the producers' last commits (exactly-once of SuccessMemory.append_episode)
+            "sources": dict(meta.get("sources", {})) if meta is not None else {},
             "checksums": {"block_rows": BLOCK_ROWS, "blocks": block_checksums(new, n)},
         }
         atomic_write_json(directory / META, new_meta)

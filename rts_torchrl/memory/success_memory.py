@@ -103,6 +103,16 @@ class AppendResult:
     duplicate: bool = False
 
 
+def _episode_digest(key: Any, actions: Any) -> str:
+    """A short hash of an episode's keys and actions as sent (a retry sends the same bytes)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=8)
+    for value in (key, actions):
+        h.update(torch.as_tensor(value).detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def _snapshot(value: Any) -> Any:
     """A copy of a signal value that later env steps cannot overwrite."""
     if isinstance(value, (bool, int, float)):
@@ -905,7 +915,8 @@ class SuccessMemory:
         commit whose acknowledgement was lost) writes nothing and returns the recorded result
         with ``duplicate=True``, and the last sequence of every producer is saved in the same
         commit record as the entries, so this holds across a kill and a reopen. A producer's
-        sequences must come in order: one past the last is written, a gap raises.
+        sequences must come in order: one past the last is written, a gap raises, and the
+        last one sent again with other entries raises (two producers with one name).
 
         Args:
             key (Tensor): ``[N, D]`` retrieval keys (normalised on the way in).
@@ -944,12 +955,21 @@ class SuccessMemory:
         if (source is None) != (sequence is None):
             raise ValueError("SuccessMemory.append_episode: pass source and sequence together "
                              f"(got source={source!r}, sequence={sequence!r}).")
+        digest = None
         if source is not None:
             sequence = int(sequence)
+            digest = _episode_digest(key, actions)
             last = self._sources.get(str(source))
-            expected = 0 if last is None else last["sequence"] + 1
+            # a producer this memory has no record of starts where it says (e.g. after a
+            # repair that lost the record)
+            expected = sequence if last is None else last["sequence"] + 1
             if last is not None and sequence <= last["sequence"]:
                 if sequence == last["sequence"]:
+                    if last.get("digest", digest) != digest:
+                        raise ValueError(
+                            f"SuccessMemory.append_episode: {source!r} sent sequence {sequence} "
+                            "again with other entries than the episode written under it: two "
+                            "producers share that name (give every robot its own).")
                     return AppendResult(last["episode"], last["written"], last["evicted"], True)
                 raise ValueError(
                     f"SuccessMemory.append_episode: {source!r} sent sequence {sequence}, older "
@@ -975,7 +995,8 @@ class SuccessMemory:
         self._counters["committed"] += 1
         if source is not None:
             self._sources[str(source)] = {"sequence": sequence, "episode": episode,
-                                          "written": written, "evicted": evicted}
+                                          "written": written, "evicted": evicted,
+                                          "digest": digest}
         self._flush()
         self._sync_index()
         return AppendResult(episode, written, evicted, False)

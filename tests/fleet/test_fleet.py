@@ -72,12 +72,17 @@ def test_shared_memory_every_commit_once_and_visible_to_the_other_robot(tmp_path
     acks = [a for r in range(2) for a in read_acks(out, r)]
     assert sorted({a["episode"] for a in acks}) == sorted(set(episodes)) and len(acks) == 6
     assert {s: v["sequence"] for s, v in sources.items()} == {"robot-0": 2, "robot-1": 2}
+    last = max(a["episode"] for a in acks)
     for r in range(2):
         fleet_stats = result["robots"][f"robot-{r}"]["fleet"][0]
         assert fleet_stats["unacknowledged"] == 0 and fleet_stats["duplicates"] == 0
-        # the robot applied all 6 episodes: its own at their acks, the other's by the sync
-        assert fleet_stats["applied_episodes"] == 6 or fleet_stats["applied_episode"] == max(
-            a["episode"] for a in read_acks(out, r))
+        # every episode committed up to its own last one was applied (its own at their
+        # acks, the other's by the sync, oldest first: nothing skipped)
+        mine = max(a["episode"] for a in read_acks(out, r))
+        assert fleet_stats["applied_episode"] >= mine
+        assert fleet_stats["applied_episodes"] >= mine + 1
+        if mine == last:  # the robot that committed last has seen the whole memory
+            assert fleet_stats["applied_episodes"] == 6
     assert result["visible_delay_s"]["n"] >= 1 and result["visible_delay_s"]["median"] < 5.0
     assert (out / "cumulative_success.png").stat().st_size > 0
     combined = (out / "episodes.csv").read_text().splitlines()

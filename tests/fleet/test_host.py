@@ -35,10 +35,9 @@ def record(replica, n, seed):
 class TestAppendEpisode:
     def test_exactly_once_per_source_and_sequence(self):
         memory = SuccessMemory(D, H, A)
-        first = memory.append_episode(torch.randn(4, D), torch.zeros(4, H, A), source="a",
-                                      sequence=0)
-        again = memory.append_episode(torch.randn(4, D), torch.zeros(4, H, A), source="a",
-                                      sequence=0)
+        keys, acts = torch.randn(4, D), torch.zeros(4, H, A)
+        first = memory.append_episode(keys, acts, source="a", sequence=0)
+        again = memory.append_episode(keys.clone(), acts.clone(), source="a", sequence=0)
         assert (first.episode, first.written, first.duplicate) == (0, 4, False)
         assert (again.episode, again.written, again.duplicate) == (0, 4, True)
         assert len(memory) == 4 and memory.stats()["episodes_committed"] == 1
@@ -50,10 +49,16 @@ class TestAppendEpisode:
 
     def test_out_of_order_sequences_are_refused_and_write_nothing(self):
         memory = SuccessMemory(D, H, A)
-        with pytest.raises(ValueError, match="sequence 1 but 0 is the next one"):
-            memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="a", sequence=1)
         for s in range(3):
             memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="a", sequence=s)
+        with pytest.raises(ValueError, match="sequence 4 but 3 is the next one"):
+            memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="a", sequence=4)
+        with pytest.raises(ValueError, match="two producers share that name"):
+            memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="a", sequence=2)
+        # a producer the memory has no record of starts where it says (a lost record)
+        assert memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="b",
+                                     sequence=7).episode == 3
+        memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="b", sequence=8)
         with pytest.raises(ValueError, match="older than its last written one"):
             memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A), source="a", sequence=0)
         with pytest.raises(ValueError, match="source and sequence together"):
@@ -63,16 +68,18 @@ class TestAppendEpisode:
         with pytest.raises(ValueError, match="actions must be"):
             memory.append_episode(torch.randn(2, D), torch.zeros(2, H, A + 1), source="a",
                                   sequence=3)
-        assert len(memory) == 6 and memory.sources()["a"]["sequence"] == 2
+        assert len(memory) == 10 and memory.sources()["a"]["sequence"] == 2
 
     def test_sources_are_persisted_with_the_entries(self, tmp_path):
+        keys = torch.randn(3, D)
         with SuccessMemory(D, H, A, directory=tmp_path) as memory:
-            memory.append_episode(torch.randn(3, D), torch.zeros(3, H, A), source="a", sequence=0)
+            memory.append_episode(keys, torch.zeros(3, H, A), source="a", sequence=0)
         meta = json.loads((tmp_path / "memory.json").read_text())
-        assert meta["sources"]["a"] == {"sequence": 0, "episode": 0, "written": 3, "evicted": 0}
+        record = dict(meta["sources"]["a"])
+        assert len(record.pop("digest")) == 16
+        assert record == {"sequence": 0, "episode": 0, "written": 3, "evicted": 0}
         with SuccessMemory(D, H, A, directory=tmp_path) as memory:
-            retry = memory.append_episode(torch.randn(3, D), torch.zeros(3, H, A), source="a",
-                                          sequence=0)
+            retry = memory.append_episode(keys, torch.zeros(3, H, A), source="a", sequence=0)
             assert retry.duplicate and len(memory) == 3
             assert memory.append_episode(torch.randn(3, D), torch.zeros(3, H, A), source="a",
                                          sequence=1).episode == 1
