@@ -32,6 +32,10 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 20_000, 30_000])
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--layout", type=float, default=0.1)
+    parser.add_argument("--nominal", action="store_true",
+                        help="the runs under env.shift=none instead of the layout shift")
+    parser.add_argument("--variants", nargs="+", default=None,
+                        help="only these variants (base and full RtS are always in)")
     parser.add_argument("--rts-latency", default="outputs/rts_latency",
                         help="rts deploy arms=[rts] runs (s<seed>/results.json) of the same "
                              "settings: the full RtS row's latency (its cached ablation runs "
@@ -40,10 +44,14 @@ def main() -> int:
     args = parser.parse_args()
     from torchrl.collectors import bootstrap_estimate, paired_comparison
 
-    deploy = {"episodes": args.episodes, "env": {"shift": {"layout": args.layout},
-                                                 "shift_seed": 0}, "logger": ""}
+    shift = "none" if args.nominal else {"layout": args.layout}
+    deploy = {"episodes": args.episodes, "env": {"shift": shift, "shift_seed": 0}, "logger": ""}
+    shift_arg = "env.shift=none" if args.nominal else \
+        f"'env.shift={{layout: {args.layout}}}' env.shift_seed=0"
     success, latency, reruns = {}, {}, []
     for name, override in study_variants("best_of_n"):
+        if args.variants and override and name not in args.variants and name != "full RtS":
+            continue
         arm = "base" if override is None else "rts"
         wins, ratios = [], []
         for seed in args.seeds:
@@ -52,8 +60,7 @@ def main() -> int:
             path = Path(args.out) / "runs" / _run_id(cfg, arm) / f"seed{seed}.json"
             if not path.exists():
                 raise SystemExit(f"{path} is missing: run rts ablate 'study=[best_of_n]' "
-                                 f"'seeds={args.seeds}' episodes={args.episodes} "
-                                 f"'env.shift={{layout: {args.layout}}}' env.shift_seed=0 "
+                                 f"'seeds={args.seeds}' episodes={args.episodes} {shift_arg} "
                                  f"out_dir={args.out} first.")
             run = json.loads(path.read_text())
             records = sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))
@@ -61,7 +68,7 @@ def main() -> int:
             lat = run.get("info", {}).get("latency")
             if lat is not None:
                 ratios.append(float(lat["paired_ratio"]))
-        if name == "full RtS" and not ratios:
+        if name == "full RtS" and not ratios and not args.nominal:
             for seed in args.seeds:
                 path = Path(args.rts_latency) / f"s{seed}" / "results.json"
                 if path.exists():
@@ -100,19 +107,20 @@ def main() -> int:
                       f"{', '.join(f'{x:.3f}' for x in cached)}).")
         print(rerun_line)
     if not args.no_write:
+        flags = " ".join(a for a in sys.argv[1:] if a != "--no-write")
         md = "\n".join([
             f"Command: `rts ablate 'study=[best_of_n]' 'seeds={args.seeds}' "
-            f"episodes={args.episodes} 'env.shift={{layout: {args.layout}}}' env.shift_seed=0 "
-            f"out_dir={args.out} name=best_of_n logger= report=false`, then "
-            "`python benchmarks/eval_best_of_n.py` "
-            f"({n} paired episodes per variant: {len(args.seeds)} seeds x {args.episodes}).",
+            f"episodes={args.episodes} {shift_arg} "
+            f"out_dir={args.out} logger= report=false`, then "
+            f"`{' '.join(['python benchmarks/eval_best_of_n.py', *([flags] if flags else [])])}`"
+            f" ({n} paired episodes per variant: {len(args.seeds)} seeds x {args.episodes}).",
             "",
             format_table(headers, rows, markdown=True),
             "",
             rerun_line,
         ])
-        write_section("Best-of-N vs RtS in one harness (issue 14, part 4)", md,
-                      path="docs/results.md")
+        title = "Best-of-N vs RtS in one harness (issue 14, part 4)"
+        write_section(f"{title}, nominal" if args.nominal else title, md, path="docs/results.md")
     return 0
 
 
