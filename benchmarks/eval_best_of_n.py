@@ -107,7 +107,9 @@ def main() -> int:
                       f"{', '.join(f'{x:.3f}' for x in cached)}).")
         print(rerun_line)
     if not args.no_write:
-        flags = " ".join(a for a in sys.argv[1:] if a != "--no-write")
+        import shlex
+
+        flags = shlex.join(a for a in sys.argv[1:] if a != "--no-write")
         md = "\n".join([
             f"Command: `rts ablate 'study=[best_of_n]' 'seeds={args.seeds}' "
             f"episodes={args.episodes} {shift_arg} "
