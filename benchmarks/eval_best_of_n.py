@@ -110,8 +110,12 @@ def main() -> int:
         import shlex
 
         flags = shlex.join(a for a in sys.argv[1:] if a != "--no-write")
+        picked = ""
+        if args.variants:
+            names = ",".join(f"'{v}'" for v in ["full RtS", *args.variants])
+            picked = f' "variant=[{names}]"'
         md = "\n".join([
-            f"Command: `rts ablate 'study=[best_of_n]' 'seeds={args.seeds}' "
+            f"Command: `rts ablate 'study=[best_of_n]'{picked} 'seeds={args.seeds}' "
             f"episodes={args.episodes} {shift_arg} "
             f"out_dir={args.out} logger= report=false`, then "
             f"`{' '.join(['python benchmarks/eval_best_of_n.py', *([flags] if flags else [])])}`"
