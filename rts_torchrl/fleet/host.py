@@ -114,6 +114,13 @@ class SuccessMemoryHost:
         """The host's process id (the fault tests kill it)."""
         return os.getpid()
 
+    def layout(self) -> dict[str, Any]:
+        """``{"key_dim", "horizon", "action_dim", "capacity"}`` of every partition: a replica
+        must hold the same (the same FIFO order needs the same capacity)."""
+        key_dim, horizon, action_dim = self._dims
+        return {"key_dim": key_dim, "horizon": horizon, "action_dim": action_dim,
+                "capacity": self._capacity}
+
     def commit(self, partition: str, source: str, sequence: int,
                episode: dict[str, Any]) -> dict[str, Any]:
         """Writes one verified episode of ``source`` into ``partition``, at most once.

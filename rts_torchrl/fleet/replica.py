@@ -149,6 +149,14 @@ class FleetMemoryReplica(SuccessMemory):
         self._counter_lock = threading.Lock()
         self._applied_delays: list[tuple[int, float]] = []  # (episode, delay) of every applied one
         # the host may be restarting (a robot restarted with it): retried up to start_timeout_s
+        layout = self._call_until("layout", timeout=start_timeout_s)
+        mine = {"key_dim": self.key_dim, "horizon": self.horizon,
+                "action_dim": self.action_dim, "capacity": self.capacity}
+        if layout != mine:
+            raise ValueError(
+                f"FleetMemoryReplica: the host's memory has {layout}, this replica {mine}; build "
+                "the replica with the host's dimensions and capacity (a different capacity "
+                "would evict other rows than the host does).")
         last = self._call_until("producer", self.partition, self.source,
                                 timeout=start_timeout_s)
         self._next_sequence = int(last["sequence"]) + 1

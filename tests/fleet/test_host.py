@@ -236,6 +236,10 @@ class TestFleetMemoryReplica:
             FleetMemoryReplica(host, D, H, A, directory=tmp_path / "x")
         with pytest.raises(ValueError, match="poll_s must be > 0"):
             FleetMemoryReplica(host, D, H, A, poll_s=0)
+        with pytest.raises(ValueError, match="the host's dimensions and capacity"):
+            FleetMemoryReplica(host, D, H, A, capacity=100)  # the host's is unlimited
+        with pytest.raises(ValueError, match="'key_dim': 6"):
+            FleetMemoryReplica(host, D + 1, H, A)
         memory = SuccessMemory(D, H, A)
         memory.extend(torch.randn(2, D), torch.zeros(2, H, A))
         payload = episode_payload(memory.get(slice(0, 2)), "t")
