@@ -20,7 +20,7 @@ import io
 import json
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -112,14 +112,12 @@ def load_records(out_dir: str | Path, run_id: str) -> dict[str, list[EpisodeReco
     Raises:
         ValueError: the file has no row of ``run_id``.
     """
-    types = {f.name: f.type for f in fields(EpisodeRecord) if f.name != "initial_state"}
-    cast = {"int": int, "float": float, "str": str, "bool": lambda v: bool(int(v))}
     records: dict[str, list[EpisodeRecord]] = {}
     with open(Path(out_dir) / "episodes.csv", newline="") as fh:
         for row in csv.DictReader(fh):
             if row.get("run_id") != run_id:
                 continue
-            rec = EpisodeRecord(**{k: cast[t](row[k]) for k, t in types.items()})
+            rec = EpisodeRecord.from_row(row)
             records.setdefault(rec.arm, []).append(rec)
     if not records:
         raise ValueError(f"rts report: {Path(out_dir) / 'episodes.csv'} has no row of run "

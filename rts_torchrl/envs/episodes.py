@@ -10,7 +10,7 @@ TorchRL's :class:`~torchrl.record.VideoRecorder`.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
@@ -57,6 +57,20 @@ class EpisodeRecord:
         row["success"] = int(self.success)
         row["committed"] = int(self.committed)
         return row
+
+    @classmethod
+    def from_row(cls, row: dict[str, str]) -> EpisodeRecord:
+        """The record of a CSV row written from :meth:`row` (extra columns are ignored).
+
+        Examples:
+            >>> rec = EpisodeRecord("rts", 0, 0, 0, True, 4, 1.0, 3, 30, 0.5, 0.7, 0.02, 9,
+            ...                     True, 1.0)
+            >>> EpisodeRecord.from_row({k: str(v) for k, v in rec.row().items()}) == rec
+            True
+        """
+        cast = {"int": int, "float": float, "str": str, "bool": lambda v: bool(int(v))}
+        return cls(**{f.name: cast[f.type](row[f.name]) for f in fields(cls)
+                      if f.name != "initial_state"})
 
 
 class _Running:

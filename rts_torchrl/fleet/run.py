@@ -164,20 +164,6 @@ def read_acks(out_dir, robot: int) -> list[dict[str, Any]]:
     return acks
 
 
-def _record(row: dict[str, Any]) -> EpisodeRecord:
-    kinds = {f.name: f.type for f in fields(EpisodeRecord)}
-    values = {}
-    for name in kinds:
-        if name == "initial_state" or name not in row:
-            continue
-        v = row[name]
-        t = str(kinds[name])
-        values[name] = (v in ("1", "True", "true") if t in ("bool", "<class 'bool'>") else
-                        int(v) if t in ("int", "<class 'int'>") else
-                        float(v) if t in ("float", "<class 'float'>") else v)
-    return EpisodeRecord(**values)
-
-
 def plot_fleet_success(curves: dict[str, list[bool]], path, title: str = "") -> None:
     """Cumulative success vs episodes per robot: one line per robot, and the fleet's (the
     success rate of every robot's first ``j`` episodes)."""
@@ -398,7 +384,7 @@ def _write_fleet_results(cfg, out: Path, fleet_id: str, run_ids, results, lost, 
     with fh:
         for r in range(cfg.robots):
             rows = read_robot_rows(out, r, set(run_ids[r]))
-            records = [_record(row) for row in rows]
+            records = [EpisodeRecord.from_row(row) for row in rows]
             for row in rows:
                 writer.writerow({**row, "run_id": fleet_id})
             name = robot_name(r)
