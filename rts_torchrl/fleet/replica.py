@@ -22,7 +22,7 @@ from rts_torchrl.fleet.host import episode_payload
 from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.memory.success_memory import _episode_digest
 
-__all__ = ["FleetMemoryReplica", "FleetMemorySync"]
+__all__ = ["FleetMemoryReplica", "FleetMemorySync", "delay_quantiles", "read_acks_file"]
 
 log = logging.getLogger("rts_torchrl.fleet")
 
@@ -34,6 +34,33 @@ class _Outgoing:
     queued: float
     done: threading.Event = field(default_factory=threading.Event)
     ack: dict[str, Any] | None = None
+
+
+def delay_quantiles(values: list[float]) -> dict[str, float | int | None]:
+    """``{"median", "p99", "n"}`` of delays in seconds (``None`` without any).
+
+    Examples:
+        >>> delay_quantiles([0.1, 0.2, 0.3])["median"], delay_quantiles([])
+        (0.2, {'median': None, 'p99': None, 'n': 0})
+    """
+    if not values:
+        return {"median": None, "p99": None, "n": 0}
+    v = np.asarray(values, dtype=float)
+    return {"median": float(np.median(v)), "p99": float(np.quantile(v, 0.99)), "n": int(v.size)}
+
+
+def read_acks_file(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The acknowledgements a :class:`FleetMemoryReplica` logged to ``path`` (JSON lines;
+    a line a kill cut short is skipped; no file: none)."""
+    path = Path(path)
+    acks = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                acks.append(json.loads(line))
+            except ValueError:
+                continue
+    return acks
 
 
 def call_host(host, method: str, *args, timeout: float):
@@ -220,17 +247,8 @@ class FleetMemoryReplica(SuccessMemory):
         local = {int(t): (self.task_id(names[str(int(t))]) if str(int(t)) in names else -1)
                  for t in np.unique(host_tasks)}
         tasks = torch.as_tensor([local[int(t)] for t in host_tasks], dtype=torch.int64)
-        entries = TensorDict({
-            "key": cols["key"][keep],
-            "actions": cols["actions"][keep],
-            "pad_mask": cols["pad_mask"][keep],
-            "episode": episodes[keep],
-            "step": cols["step"][keep],
-            "task": tasks,
-            "progress": cols["progress"][keep],
-            "score": cols["score"][keep],
-            "time": cols["time"][keep],
-        }, batch_size=[n])
+        entries = TensorDict({name: tasks if name == "task" else cols[name][keep]
+                              for name in self._fields}, batch_size=[n])
         self._write(entries)
         self._sync_index()
         now = time.time()
@@ -378,15 +396,9 @@ class FleetMemoryReplica(SuccessMemory):
         that the acks log holds every episode the host has of this robot."""
         if self.acks is None or last["sequence"] < 0:
             return
-        logged = -1
-        if self.acks.exists():
-            for line in self.acks.read_text().splitlines():
-                try:
-                    rec = json.loads(line)
-                except ValueError:  # a line cut by a kill: never counted
-                    continue
-                if rec.get("source") == self.source and rec.get("partition") == self.partition:
-                    logged = max(logged, int(rec["sequence"]))
+        logged = max((int(rec["sequence"]) for rec in read_acks_file(self.acks)
+                      if rec.get("source") == self.source
+                      and rec.get("partition") == self.partition), default=-1)
         if last["sequence"] > logged:
             item = _Outgoing(int(last["sequence"]), {}, time.monotonic())
             self._log_ack(item, {**last, "duplicate": False, "time": time.time()},
@@ -417,19 +429,12 @@ class FleetMemoryReplica(SuccessMemory):
     def fleet_stats(self) -> dict[str, Any]:
         """The replica's side of the fleet: its commits, what it applied, the delays."""
 
-        def quantiles(values: list[float]) -> dict[str, float | None]:
-            if not values:
-                return {"median": None, "p99": None, "n": 0}
-            v = np.asarray(values)
-            return {"median": float(np.median(v)), "p99": float(np.quantile(v, 0.99)),
-                    "n": int(v.size)}
-
         return {"source": self.source, "partition": self.partition,
                 "next_sequence": self._next_sequence, "applied_episode": self._applied,
                 "unacknowledged": self.unacknowledged, **self._fleet,
-                "visible_delay_s": quantiles(self.visible_delays_s),
+                "visible_delay_s": delay_quantiles(self.visible_delays_s),
                 "visible_delays": list(self.visible_delays_s),
-                "ack_delay_s": quantiles(self.ack_delays_s)}
+                "ack_delay_s": delay_quantiles(self.ack_delays_s)}
 
     def flush(self, timeout: float = 30.0) -> bool:
         """Waits up to ``timeout`` for every commit to be acknowledged; ``True`` if all were."""

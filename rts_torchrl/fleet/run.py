@@ -153,15 +153,9 @@ def read_robot_rows(out_dir, robot: int, run_ids=None) -> list[dict[str, Any]]:
 
 def read_acks(out_dir, robot: int) -> list[dict[str, Any]]:
     """The acknowledged commits ``robot`` logged (lines cut by a kill are skipped)."""
-    path = robot_dir(out_dir, robot) / "acks.jsonl"
-    acks = []
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                acks.append(json.loads(line))
-            except ValueError:
-                continue
-    return acks
+    from rts_torchrl.fleet.replica import read_acks_file
+
+    return read_acks_file(robot_dir(out_dir, robot) / "acks.jsonl")
 
 
 def plot_fleet_success(curves: dict[str, list[bool]], path, title: str = "") -> None:
@@ -364,18 +358,10 @@ def _call(ray, method, *args, timeout: float = _RESTART_WAIT_S):
             time.sleep(0.5)
 
 
-def _quantiles(values: list[float]) -> dict[str, Any]:
-    import numpy as np
-
-    if not values:
-        return {"median": None, "p99": None, "n": 0}
-    v = np.asarray(values, dtype=float)
-    return {"median": float(np.median(v)), "p99": float(np.quantile(v, 0.99)), "n": int(v.size)}
-
-
 def _write_fleet_results(cfg, out: Path, fleet_id: str, run_ids, results, lost, restarts,
                          host_stats, memory_dir: Path, summarize, atomic_write_json):
     from rts_torchrl.deploy.deployment import config_json, open_episodes_csv
+    from rts_torchrl.fleet.replica import delay_quantiles
 
     curves: dict[str, list[bool]] = {}
     per_robot: dict[str, Any] = {}
@@ -411,7 +397,7 @@ def _write_fleet_results(cfg, out: Path, fleet_id: str, run_ids, results, lost, 
         else None,
         "restarts": restarts,
         "lost": [lost[r] for r in sorted(lost)],
-        "visible_delay_s": _quantiles(visible),
+        "visible_delay_s": delay_quantiles(visible),
         "memory": {"dir": str(memory_dir), "partitions": host_stats},
     }
     plot_fleet_success(curves, out / "cumulative_success.png",
