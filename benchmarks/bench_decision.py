@@ -102,9 +102,7 @@ def main() -> int:
     cfg = ReferenceVLAConfig(cameras=CAMERAS)
     policy = ReferenceVLA(cfg)
     obs = observation(gen, cfg)
-    # The key dimension follows from the token grid: views * ceil(h/2) * ceil(w/2) * C.
-    gh, gw = cfg.token_grid
-    key_dim = len(CAMERAS) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
+    key_dim = RetrievalKeyEncoder.key_dim(policy.token_shape)  # pooled tokens of its views
     if args.key_dim is not None:
         key_dim = args.key_dim
     index = None if args.index_min_size is None else ApproximateKeyIndex(

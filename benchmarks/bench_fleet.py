@@ -42,7 +42,12 @@ from bench_decision import CAMERAS, fill_memory, observation  # noqa: E402
 from rts_torchrl.fleet import FleetMemoryReplica  # noqa: E402
 from rts_torchrl.fleet.run import import_ray, start_host  # noqa: E402
 from rts_torchrl.memory import SuccessMemory, calibrate_similarity  # noqa: E402
-from rts_torchrl.modules import ActionLayout, AdaptiveGuidance, RetrieveThenSteerPolicy  # noqa: E402
+from rts_torchrl.modules import (  # noqa: E402
+    ActionLayout,
+    AdaptiveGuidance,
+    RetrievalKeyEncoder,
+    RetrieveThenSteerPolicy,
+)
 from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig  # noqa: E402
 
 
@@ -77,8 +82,7 @@ def main() -> int:
     cfg = ReferenceVLAConfig(cameras=CAMERAS)
     policy = ReferenceVLA(cfg)
     obs = observation(gen, cfg)
-    gh, gw = cfg.token_grid
-    key_dim = len(CAMERAS) * ((gh + 1) // 2) * ((gw + 1) // 2) * cfg.channels
+    key_dim = RetrievalKeyEncoder.key_dim(policy.token_shape)
     seeded = SuccessMemory(key_dim, cfg.chunk_size, cfg.action_dim)
     probe = RetrieveThenSteerPolicy(policy, seeded, sampler="flow_euler")
     query_key = probe(obs.clone())["rts", "key"][0]

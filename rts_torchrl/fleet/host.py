@@ -193,7 +193,7 @@ class SuccessMemoryHost:
                 self._changed.wait(left)
             rows = memory.episodes_after(int(after))
             cols = {} if rows.shape[0] == 0 else {
-                name: rows.get(name).numpy().copy() for name in _SERVED_COLUMNS}
+                name: rows.get(name).numpy() for name in _SERVED_COLUMNS}  # a gathered copy
             tasks = {str(i): name for name, i in memory.stats()["tasks"].items()}
             return {"last": self._last(memory), "columns": cols, "tasks": tasks,
                     "size": len(memory)}
