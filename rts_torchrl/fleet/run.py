@@ -218,11 +218,9 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
     ``on_start(host, robots)`` is called with the actor handles once they serve (the fault
     tests use it to kill them).
     """
-    from rts_torchrl._io import atomic_write_json
     from rts_torchrl.deploy.build import memory_settings
     from rts_torchrl.deploy.config import resolve_checkpoint
     from rts_torchrl.deploy.deployment import config_json, new_run_id, remove_stale_results
-    from rts_torchrl.deploy.summary import summarize
     from rts_torchrl.policies import ReferenceVLA
 
     out = Path(cfg.out_dir).resolve()
@@ -327,27 +325,15 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
         if started:
             ray.shutdown()
     return _write_fleet_results(cfg, out, fleet_id, run_ids, results, lost, restarts,
-                                host_stats, memory_dir, summarize, atomic_write_json)
+                                host_stats, memory_dir)
 
 
 _RESTART_WAIT_S = 120.0
 
 
-def _wait_alive(ray, actor, timeout: float = _RESTART_WAIT_S) -> bool:
-    """Waits until a restarting actor answers again (``False`` after ``timeout``)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            ray.get(actor.pid.remote(), timeout=10)
-            return True
-        except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError,
-                ray.exceptions.GetTimeoutError):
-            time.sleep(0.5)
-    return False
-
-
 def _call(ray, method, *args, timeout: float = _RESTART_WAIT_S):
-    """``ray.get(method.remote(*args))``, retried while the actor is unreachable."""
+    """``ray.get(method.remote(*args))``, retried while the actor is unreachable (dead,
+    restarting or unavailable: all ``RayActorError``) or slow, for up to ``timeout``."""
     deadline = time.monotonic() + timeout
     while True:
         try:
@@ -358,9 +344,20 @@ def _call(ray, method, *args, timeout: float = _RESTART_WAIT_S):
             time.sleep(0.5)
 
 
+def _wait_alive(ray, actor, timeout: float = _RESTART_WAIT_S) -> bool:
+    """Waits until a restarting actor answers again (``False`` after ``timeout``)."""
+    try:
+        _call(ray, actor.pid, timeout=timeout)
+    except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+        return False
+    return True
+
+
 def _write_fleet_results(cfg, out: Path, fleet_id: str, run_ids, results, lost, restarts,
-                         host_stats, memory_dir: Path, summarize, atomic_write_json):
+                         host_stats, memory_dir: Path):
+    from rts_torchrl._io import atomic_write_json
     from rts_torchrl.deploy.deployment import config_json, open_episodes_csv
+    from rts_torchrl.deploy.summary import summarize
     from rts_torchrl.fleet.replica import delay_quantiles
 
     curves: dict[str, list[bool]] = {}
