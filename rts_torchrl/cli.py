@@ -65,12 +65,14 @@ def _schemas() -> dict[str, tuple[type, str | None]]:
     from rts_torchrl.deploy.toy import ToyConfig
     from rts_torchrl.envs.demos import DemosConfig
     from rts_torchrl.fleet.config import FleetConfig
+    from rts_torchrl.policies.lerobot_training import LeRobotDiffusionTrainConfig
     from rts_torchrl.policies.training import TrainConfig
 
     return {
         "toy": (ToyConfig, "toy"),
         "demos": (DemosConfig, None),
         "train": (TrainConfig, None),
+        "train-lerobot": (LeRobotDiffusionTrainConfig, None),
         "evaluate": (EvaluateConfig, None),
         "deploy": (DeployConfig, "deploy"),
         "ablate": (AblateConfig, "ablate"),
@@ -321,6 +323,15 @@ def _train(cfg) -> int:
     return 0
 
 
+def _train_lerobot(cfg) -> int:
+    from rts_torchrl.policies.lerobot_training import train_lerobot_diffusion
+
+    summary = train_lerobot_diffusion(cfg)
+    print(f"trained LeRobot DiffusionPolicy {summary['steps']} steps in {summary['minutes']:.1f} "
+          f"min; final loss (EMA) {summary['final_loss_ema']:.4f}; directory {cfg.out}")
+    return 0
+
+
 def _evaluate(cfg) -> int:
     from rts_torchrl.deploy.evaluate import evaluate_checkpoint
 
@@ -489,6 +500,7 @@ COMMANDS: dict[str, tuple[Callable[[Any], int], str]] = {
     "toy": (_toy, "toy end-to-end deployment on ToyVLAEnv (base vs RtS)"),
     "demos": (_demos, "record scripted ALOHA demonstrations to disk"),
     "train": (_train, "train the reference policy on a demo dataset"),
+    "train-lerobot": (_train_lerobot, "train LeRobot's DiffusionPolicy on a demo dataset"),
     "evaluate": (_evaluate, "success rate of a checkpoint with its base sampler"),
     "deploy": (_deploy, "continuous deployment: frozen base vs RtS, same seeds"),
     "ablate": (_ablate, "the paper's ablation studies over several seeds"),

@@ -192,7 +192,7 @@ def run_ablation(
     """
     from tqdm import tqdm
 
-    from rts_torchrl.policies import ReferenceVLA
+    from rts_torchrl.policies import load_policy
 
     out = Path(out_dir)
     plan = []
@@ -207,7 +207,7 @@ def run_ablation(
                 plan.append((study, name, seed, cfg, arm, out / "runs" / _run_id(cfg, arm)
                              / f"seed{seed}.json"))
     # every variant was validated when its config was built above, before anything runs
-    frozen = ReferenceVLA.load(str(resolve_checkpoint(plan[0][3].checkpoint)))
+    frozen = load_policy(resolve_checkpoint(plan[0][3].checkpoint))
     episodes = plan[0][3].episodes
     unique = {p[5] for p in plan if p[4] != "base"}
     bar = tqdm(total=(len(unique) + len(seeds)) * episodes, disable=not progress,

@@ -62,7 +62,7 @@ def make_estimator(cfg: MemoryConfig, task: str):
 
 def env_cameras(policy, memory=None) -> tuple[str, ...]:
     """Cameras the env renders: the policy's, plus those the memory's estimator reads."""
-    cams = list(policy.config.cameras)
+    cams = list(policy.cameras)
     extra = getattr(getattr(memory, "estimator", None), "cameras", ())
     cams += [c for c in extra if c not in cams]
     return tuple(cams)
@@ -103,15 +103,17 @@ def make_env(cfg: DeployConfig, policy, *, transforms=(), cameras=None, video_ep
     from rts_torchrl.envs import AlohaBimanualEnv
 
     shift = make_shifts(cfg.env)
-    cameras = tuple(policy.config.cameras) if cameras is None else tuple(cameras)
-    image_size = policy.config.image_size
+    cameras = tuple(policy.cameras) if cameras is None else tuple(cameras)
+    # a policy that reads no image (a state-conditioned LeRobot policy) renders at the
+    # estimator's size if the memory's estimator reads cameras
+    image_size = {} if policy.image_size is None else {"image_size": tuple(policy.image_size)}
     video = {} if video_episodes is None else {
         "video_camera": cfg.video.camera, "video_size": tuple(cfg.video.size),
         "video_episodes": list(video_episodes)}
 
     def make_one():
         return AlohaBimanualEnv(cfg.env.task, action_mode=cfg.env.action_mode, cameras=cameras,
-                                image_size=image_size, max_steps=cfg.env.max_steps,
+                                **image_size, max_steps=cfg.env.max_steps,
                                 actions_per_step=cfg.execute, shift=shift, **video)
 
     if cfg.env.num_envs == 1:
@@ -152,7 +154,7 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
         PolicyAgreementFilter,
         PolicyAgreementGate,
     )
-    from rts_torchrl.modules.samplers import FlowEulerSampler, make_sampler
+    from rts_torchrl.modules.samplers import DDIMSampler, FlowEulerSampler, make_sampler
 
     gen = torch.Generator().manual_seed(int(cfg.seed))
     key_encoder = RetrievalKeyEncoder(dim=cfg.memory.key_dim, seed=cfg.memory.key_seed)
@@ -173,11 +175,19 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
     else:
         guidance = AdaptiveGuidance(**schedule)
     gate = candidates = None
-    flow = isinstance(sampler, FlowEulerSampler)  # both read the flow sampler's first velocity
-    if r.policy_agreement and flow:
+    # both read the policy's mean action off the base chain's first evaluation: a flow
+    # sampler's first velocity or DDIM's first denoised estimate (DDPM and best-of-N have none)
+    flow = isinstance(sampler, FlowEulerSampler)
+    mean_action = flow or isinstance(sampler, DDIMSampler)
+    if r.policy_agreement and mean_action:
+        steps = dict(num_steps=frozen.num_steps)
+        if not flow:
+            grid = sampler.grid(frozen.alphas_cumprod.shape[0], frozen.num_steps).numel()
+            steps = dict(num_steps=grid, step_count=lambda t0: sampler.start_steps(
+                t0, frozen.alphas_cumprod.shape[0], frozen.num_steps))
         gate = PolicyAgreementGate(low=r.agreement_low, high=r.agreement_high,
-                                   num_steps=frozen.num_steps, action_transform=frozen.normalize)
-    if r.agreement_filter and flow:
+                                   action_transform=frozen.normalize, **steps)
+    if r.agreement_filter and mean_action:
         candidates = PolicyAgreementFilter(high=r.agreement_high, action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,

@@ -160,7 +160,17 @@ def checkpoint_config(path, owner: str, *, name: str = "checkpoint",
 
 
 def _check_execute(owner: str, execute: int, checkpoint: str) -> None:
-    chunk = checkpoint_config(checkpoint, owner).get("chunk_size")
+    from rts_torchrl.policies.loading import policy_chunk_size
+
+    path = resolve_checkpoint(str(checkpoint))
+    if path.is_dir():  # a LeRobot pretrained-policy directory
+        chunk = policy_chunk_size(path)
+        if chunk is None:
+            _fail(owner, f"checkpoint {str(checkpoint)!r} is a directory without a LeRobot "
+                         "config.json (horizon); pass a ReferenceVLA checkpoint file or a "
+                         "LeRobot pretrained-policy directory.")
+    else:
+        chunk = checkpoint_config(checkpoint, owner).get("chunk_size")
     if isinstance(chunk, int) and execute > chunk:
         _fail(owner, f"execute={execute} exceeds the chunk size {chunk} of {checkpoint}; "
                      f"pass execute=1..{chunk}.")

@@ -285,13 +285,13 @@ def run_deployment(cfg: DeployConfig) -> dict[str, Any]:
     from tqdm import tqdm
 
     from rts_torchrl._io import atomic_write_json
-    from rts_torchrl.policies import ReferenceVLA, parameter_hash
+    from rts_torchrl.policies import load_policy, parameter_hash
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     run_id = new_run_id()
     remove_stale_results(out)
-    frozen = ReferenceVLA.load(str(resolve_checkpoint(cfg.checkpoint)))
+    frozen = load_policy(resolve_checkpoint(cfg.checkpoint))
     frozen_hash = parameter_hash(frozen)
     logger = None
     if cfg.logger == "csv":

@@ -18,9 +18,9 @@ __all__ = ["evaluate_checkpoint", "evaluate_policy"]
 def evaluate_checkpoint(checkpoint: str, **kwargs) -> dict:
     """Loads ``checkpoint`` and runs :func:`evaluate_policy` on it."""
     from rts_torchrl.deploy.config import resolve_checkpoint
-    from rts_torchrl.policies import ReferenceVLA
+    from rts_torchrl.policies import load_policy
 
-    result = evaluate_policy(ReferenceVLA.load(str(resolve_checkpoint(checkpoint))), **kwargs)
+    result = evaluate_policy(load_policy(resolve_checkpoint(checkpoint)), **kwargs)
     return {"checkpoint": str(checkpoint), **result}
 
 

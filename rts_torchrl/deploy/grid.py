@@ -54,7 +54,7 @@ def run_grid(deploy: Mapping[str, Any], grid: str, seeds: Sequence[int], *, out_
     """
     from tqdm import tqdm
 
-    from rts_torchrl.policies import ReferenceVLA
+    from rts_torchrl.policies import load_policy
 
     if grid not in GRIDS:
         raise ValueError(f"rts ablate: unknown grid {grid!r}; valid grids: {sorted(GRIDS)}.")
@@ -65,7 +65,7 @@ def run_grid(deploy: Mapping[str, Any], grid: str, seeds: Sequence[int], *, out_
     out = Path(out_dir)
     plan = [(name, seed, arm, _cfg(deploy, env, seed, arm)) for name, env in chosen
             for seed in seeds for arm in arms]  # every config validated up front
-    frozen = ReferenceVLA.load(str(resolve_checkpoint(plan[0][3].checkpoint)))
+    frozen = load_policy(resolve_checkpoint(plan[0][3].checkpoint))
     episodes = plan[0][3].episodes
     bar = tqdm(total=len(plan) * episodes, disable=not progress, desc=f"grid {grid}")
     runs: dict[str, dict[str, dict[int, list]]] = {}

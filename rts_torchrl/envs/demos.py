@@ -5,7 +5,8 @@ Layout of a dataset directory::
     DIR/manifest.json      task, shift, seeds, resolution, cameras, counts, episode index
     DIR/storage/           LazyMemmapStorage of steps (one row per control step)
 
-A row holds ``observation`` (``image/<camera>`` uint8 ``[3, H, W]``, ``state``), ``action``,
+A row holds ``observation`` (``image/<camera>`` uint8 ``[3, H, W]``, ``state``, and
+``env_state`` — the object poses — when the env emits them), ``action``,
 ``stage`` and ``success`` after the step, ``done``, and the ``episode`` / ``step`` indices.
 Episodes are written whole: the steps go into the storage first and the manifest (rewritten
 atomically) is what makes them part of the dataset, so an interrupted run never leaves a
@@ -78,12 +79,15 @@ def make_demonstrator(task: str, action_mode: str, **env_kwargs) -> Demonstrator
 def _episode_rows(rollout: TensorDictBase, episode: int, cameras) -> TensorDict:
     steps = rollout.shape[0]
     obs = rollout.get("observation")
+    observation = {
+        "image": TensorDict({c: obs.get(("image", c)) for c in cameras}, batch_size=[steps]),
+        "state": obs.get("state"),
+    }
+    if "env_state" in obs.keys():  # object poses: what a state-conditioned policy reads
+        observation["env_state"] = obs.get("env_state")
     rows = TensorDict(
         {
-            "observation": {
-                "image": TensorDict({c: obs.get(("image", c)) for c in cameras}, batch_size=[steps]),
-                "state": obs.get("state"),
-            },
+            "observation": observation,
             "action": rollout.get("action").float(),
             "stage": rollout.get(("next", "stage"), torch.zeros(steps, 1, dtype=torch.int64)),
             "success": rollout.get(("next", "success")),

@@ -93,14 +93,14 @@ class FleetRobot:
         from rts_torchrl.deploy.build import memory_settings
         from rts_torchrl.deploy.deployment import config_json, open_episodes_csv, run_arm
         from rts_torchrl.fleet.replica import FleetMemoryReplica, FleetMemorySync
-        from rts_torchrl.policies import ReferenceVLA
+        from rts_torchrl.policies import load_policy
 
         torch.set_num_threads(1)
         cfg = FleetConfig.from_dict({**self.config, "episodes": int(episodes), "seed": int(seed),
                                      "progress": False, "logger": ""})
         out = robot_dir(cfg.out_dir, self.robot)
         out.mkdir(parents=True, exist_ok=True)
-        frozen = ReferenceVLA.load(cfg.checkpoint)
+        frozen = load_policy(cfg.checkpoint)
         dims, settings = memory_settings(cfg, frozen, cfg.env.num_envs)
         partition = robot_name(self.robot) if cfg.scope == "robot" else "fleet"
         replica = FleetMemoryReplica(self.host, *dims, partition=partition,
@@ -221,7 +221,7 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
     from rts_torchrl.deploy.build import memory_settings
     from rts_torchrl.deploy.config import resolve_checkpoint
     from rts_torchrl.deploy.deployment import config_json, new_run_id, remove_stale_results
-    from rts_torchrl.policies import ReferenceVLA
+    from rts_torchrl.policies import load_policy
 
     out = Path(cfg.out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -229,7 +229,7 @@ def run_fleet(cfg: FleetConfig, *, on_start: Callable[[Any, list[Any]], None] | 
     memory_dir = Path(cfg.memory.dir).resolve() if cfg.memory.dir else out / "memory"
     remove_stale_results(out)
     fleet_id = new_run_id()
-    frozen = ReferenceVLA.load(checkpoint)
+    frozen = load_policy(checkpoint)
     dims, settings = memory_settings(cfg, frozen, 1)
     index = settings["index"]
     robot_cfg = config_json(replace(cfg, checkpoint=checkpoint, out_dir=str(out)))

@@ -259,6 +259,10 @@ class PolicyAgreementGate(KeyedModule):
             and ``0.30`` (twice that).
         num_steps (int, optional): the sampler's Euler steps :math:`N`; ``None`` skips the
             step-saving rule.
+        step_count (callable, optional): ``t0 [B] -> [B]`` network evaluations of a chain
+            started at ``t0``, for a sampler whose count is not :math:`\lceil t_0 N \rceil`
+            (DDIM's nearest grid step, :meth:`~rts_torchrl.modules.PriorGuidedDDIMSampler.start_steps`);
+            a step is saved where it is below ``step_count(1)``. Needs ``num_steps``.
         action_transform (callable, optional): maps ``prior`` and ``mean_action`` (environment
             action space) to the space :math:`\delta` is measured in (the policy's
             ``normalize``). Defaults to the identity.
@@ -298,7 +302,7 @@ class PolicyAgreementGate(KeyedModule):
     _out = ("has_prior", "t0", "agreement")
 
     def __init__(self, *, low: float = 0.15, high: float = 0.30, num_steps: int | None = None,
-                 action_transform=None) -> None:
+                 action_transform=None, step_count=None) -> None:
         owner = "PolicyAgreementGate"
         check_number(low, owner, "low", low=0.0)
         check_number(high, owner, "high", low=0.0)
@@ -308,8 +312,11 @@ class PolicyAgreementGate(KeyedModule):
             raise ValueError(f"{owner}: num_steps must be >= 1, got {num_steps}.")
         super().__init__()
         self.low, self.high = float(low), float(high)
+        if step_count is not None and num_steps is None:
+            raise ValueError(f"{owner}: step_count needs num_steps (the chain's full length).")
         self.num_steps = None if num_steps is None else int(num_steps)
         self.action_transform = action_transform
+        self.step_count = step_count
 
     def saves_a_step(self, t0: torch.Tensor) -> torch.Tensor:
         r"""``[B]`` bool: whether starting at ``t0`` saves an Euler step of ``num_steps``
@@ -329,6 +336,8 @@ class PolicyAgreementGate(KeyedModule):
         """
         if self.num_steps is None:
             return torch.ones(t0.shape, dtype=torch.bool, device=t0.device)
+        if self.step_count is not None:
+            return self.step_count(t0) < self.step_count(torch.ones_like(t0))
         return torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

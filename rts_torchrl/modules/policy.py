@@ -45,7 +45,7 @@ from rts_torchrl.modules.evidence import (
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 from rts_torchrl.modules.key_encoder import RetrievalKeyEncoder
 from rts_torchrl.modules.retriever import SuccessRetriever
-from rts_torchrl.modules.samplers import FlowEulerSampler, Sampler, make_sampler
+from rts_torchrl.modules.samplers import DDIMSampler, FlowEulerSampler, Sampler, make_sampler
 from rts_torchrl.policies.base import GenerativePolicy, freeze
 
 __all__ = ["RetrieveThenSteerPolicy"]
@@ -271,11 +271,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
         self.guidance = guidance if guidance is not None else AdaptiveGuidance(s_ref=gamma_sim)
         for name, stage in (("agreement_gate", agreement_gate),
                             ("agreement_filter", agreement_filter)):
-            if stage is not None and not isinstance(sampler, FlowEulerSampler):
+            if stage is not None and not isinstance(sampler, (FlowEulerSampler, DDIMSampler)):
                 raise ValueError(
-                    f"RetrieveThenSteerPolicy: {name} reads the flow policy's first velocity "
-                    f"evaluation; the {type(sampler).__name__} sampler has none. Use a flow "
-                    f"sampler (prior_guided_flow) or drop the {name}."
+                    f"RetrieveThenSteerPolicy: {name} reads the policy's mean action from the "
+                    f"base chain's first evaluation (a flow sampler's first velocity, DDIM's "
+                    f"first denoised estimate); the {type(sampler).__name__} sampler has none. "
+                    f"Use prior_guided_flow or prior_guided_ddim, or drop the {name}."
                 )
         self.agreement_gate = agreement_gate
         self.agreement_filter = agreement_filter
@@ -554,10 +555,15 @@ class RetrieveThenSteerPolicy(KeyedModule):
             )
         extra = {}
         if self.agreement_gate is not None or self.agreement_filter is not None:
-            # the base path's first velocity: the policy's mean action, reused by the sampler
-            first = policy.velocity(noise, noise.new_ones(batch), cond)
-            td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
-            extra["first_velocity"] = first
+            # the base path's first evaluation: the policy's mean action, reused by the sampler
+            if policy.kind == "flow":
+                first = policy.velocity(noise, noise.new_ones(batch), cond)
+                td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
+                extra["first_velocity"] = first
+            else:  # DDIM: the denoised estimate from pure noise at the top grid step
+                first, mean = self.sampler.first_estimate(policy, cond, noise)
+                td.set(keys.mean_action, policy.unnormalize(mean))
+                extra["first_eps"] = first
         steer = td.get(keys.steer, None)  # the env's SteeringGuard: False runs unsteered
         if steer is not None:
             steer = steer.reshape(batch).to(torch.bool)

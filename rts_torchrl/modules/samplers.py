@@ -267,28 +267,86 @@ class DDIMSampler(Sampler):
         s = min(s, num_train)
         return torch.arange(s) * (num_train // s)
 
-    def run(self, policy, cond, x: Tensor, start: Tensor, grid: Tensor) -> Tensor:
+    def run(self, policy, cond, x: Tensor, start: Tensor, grid: Tensor,
+            first_eps: Tensor | None = None, noise_rows: Tensor | None = None) -> Tensor:
+        r"""DDIM from grid index ``start`` per row. ``first_eps`` (``[B, H, A]``, optional)
+        is :math:`\epsilon_	heta` of the pure noise at the top grid step, already computed
+        (:meth:`first_estimate`); the rows ``noise_rows`` (``[B]`` bool, default all) still
+        hold that noise and take their top step from it instead of evaluating it again."""
         abar = policy.alphas_cumprod.to(device=x.device, dtype=torch.float64)
+        top = grid.numel() - 1
+        if first_eps is not None and noise_rows is None:
+            noise_rows = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
         for i in range(int(start.max()), -1, -1):
             active = start >= i
             ab = float(abar[grid[i]])
             ab_prev = float(abar[grid[i - 1]]) if i > 0 else 1.0
             n = int(grid[i])
 
-            def step(x_sub, cond_sub, n=n, ab=ab, ab_prev=ab_prev):
-                steps = torch.full((x_sub.shape[0],), n, dtype=torch.long, device=x_sub.device)
-                eps = policy.denoise(x_sub, steps, cond_sub)
+            def step(x_sub, cond_sub, n=n, ab=ab, ab_prev=ab_prev, active=active, i=i):
+                reuse = first_eps is not None and i == top
+                if reuse and not bool((active & ~noise_rows).any()):
+                    eps = first_eps
+                else:
+                    steps = torch.full((x_sub.shape[0],), n, dtype=torch.long, device=x_sub.device)
+                    eps = policy.denoise(x_sub, steps, cond_sub)
+                    if reuse:  # a steered row starts at the top too (t0 near 1)
+                        eps = torch.where(noise_rows.reshape(-1, 1, 1), first_eps, eps)
                 x0 = (x_sub - math.sqrt(1.0 - ab) * eps) / math.sqrt(ab)
                 return math.sqrt(ab_prev) * x0 + math.sqrt(1.0 - ab_prev) * eps
 
             x = _masked_update(x, active, cond, step)
         return x
 
-    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+    def first_estimate(self, policy, cond, noise: Tensor) -> tuple[Tensor, Tensor]:
+        r"""The base chain's first evaluation and what it says of the data:
+        ``(eps, x0)`` with :math:`\epsilon = \epsilon_	heta(\epsilon_{noise}, 	au_{S-1}, z)`
+        and :math:`\hat x_0 = (\epsilon_{noise} - \sqrt{1 - arlpha}\,\epsilon) / \sqrt{arlpha}`
+        at the top grid step: the policy's denoised estimate from pure noise (its mean action
+        when :math:`arlpha_{	au_{S-1}}` is small, as with a cosine schedule), for
+        :class:`~rts_torchrl.modules.PolicyAgreementGate`. Pass ``eps`` back as
+        ``first_eps`` and the chain does not evaluate that step again.
+
+        Examples:
+            >>> import torch
+            >>> from rts_torchrl.policies import ReferenceVLA, ReferenceVLAConfig
+            >>> cfg = ReferenceVLAConfig(image_size=(32, 32), state_dim=2, action_dim=2,
+            ...                          chunk_size=4, d_model=16, num_heads=2, kind="diffusion")
+            >>> policy = ReferenceVLA(cfg)
+            >>> from tensordict import TensorDict
+            >>> td = TensorDict({("observation", "image", "top"): torch.zeros(1, 3, 32, 32),
+            ...                  ("observation", "state"): torch.zeros(1, 2)}, [1])
+            >>> cond, noise, ddim = policy.encode(td), torch.randn(1, 4, 2), DDIMSampler()
+            >>> eps, x0 = ddim.first_estimate(policy, cond, noise)
+            >>> torch.equal(ddim(policy, cond, noise, first_eps=eps), ddim(policy, cond, noise))
+            True
+        """
+        self._check(policy)
+        grid = self.grid(policy.alphas_cumprod.shape[0], policy.num_steps)
+        n = int(grid[-1])
+        ab = float(policy.alphas_cumprod.to(dtype=torch.float64)[n])
+        steps = torch.full((noise.shape[0],), n, dtype=torch.long, device=noise.device)
+        eps = policy.denoise(noise, steps, cond)
+        return eps, (noise - math.sqrt(1.0 - ab) * eps) / math.sqrt(ab)
+
+    def start_steps(self, t0: Tensor, num_train: int, num_steps: int) -> Tensor:
+        """``[B]`` network evaluations of :class:`PriorGuidedDDIMSampler` started at ``t0``
+        (the grid index closest to ``t0 * T``, plus one).
+
+        Examples:
+            >>> DDIMSampler().start_steps(torch.tensor([1.0, 0.9, 0.85, 0.5]), 100, 10)
+            tensor([10, 10,  9,  6])
+        """
+        grid = self.grid(num_train, num_steps)
+        target = DDPMSampler.start_index(t0, num_train)
+        return (grid.unsqueeze(0) - target.reshape(-1, 1)).abs().argmin(-1).reshape(t0.shape) + 1
+
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
+                 first_eps=None):
         self._check(policy)
         grid = self.grid(policy.alphas_cumprod.shape[0], policy.num_steps)
         start = torch.full((noise.shape[0],), grid.numel() - 1, dtype=torch.long)
-        return self.run(policy, cond, noise, start, grid)
+        return self.run(policy, cond, noise, start, grid, first_eps=first_eps)
 
 
 class PriorGuidedDDIMSampler(DDIMSampler):
@@ -296,10 +354,11 @@ class PriorGuidedDDIMSampler(DDIMSampler):
 
     uses_prior = True
 
-    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None):
+    def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
+                 first_eps=None):
         self._check(policy)
         if prior is None or t0 is None or has_prior is None:
-            return super().__call__(policy, cond, noise)
+            return super().__call__(policy, cond, noise, first_eps=first_eps)
         abar = policy.alphas_cumprod.to(noise)
         n_train = abar.shape[0]
         grid = self.grid(n_train, policy.num_steps)
@@ -307,7 +366,7 @@ class PriorGuidedDDIMSampler(DDIMSampler):
         start = (grid.unsqueeze(0) - target.unsqueeze(-1)).abs().argmin(-1)
         start = torch.where(has_prior, start, torch.full_like(start, grid.numel() - 1))
         x = _forward_noised(prior, noise, abar[grid[start]], has_prior)
-        return self.run(policy, cond, x, start, grid)
+        return self.run(policy, cond, x, start, grid, first_eps=first_eps, noise_rows=~has_prior)
 
 
 class DirectReplay(Sampler):

@@ -7,6 +7,7 @@ package never imports LeRobot. The progress critic lives in :mod:`rts_torchrl.cr
 from importlib import import_module
 
 from rts_torchrl.policies.base import GenerativePolicy, freeze, parameter_hash
+from rts_torchrl.policies.loading import load_policy, policy_chunk_size
 from rts_torchrl.policies.reference import ReferenceVLA, ReferenceVLAConfig
 from rts_torchrl.policies.torchrl_adapters import DiffusionActorAdapter, FlowMatchingPolicyAdapter
 
@@ -14,6 +15,8 @@ __all__ = [
     "GenerativePolicy",
     "freeze",
     "parameter_hash",
+    "load_policy",
+    "policy_chunk_size",
     "FlowMatchingPolicyAdapter",
     "DiffusionActorAdapter",
     "ReferenceVLA",

@@ -33,6 +33,10 @@ class GenerativePolicy(nn.Module):
     kind: Literal["flow", "diffusion"] = "flow"
     #: tensordict keys :meth:`encode` reads (declared as the RtS policy's ``in_keys``)
     observation_keys: tuple = ()
+    #: cameras the policy reads (``("observation", "image", <camera>)``): what the env renders
+    cameras: tuple[str, ...] = ()
+    #: ``(H, W)`` of those images; ``None`` when the policy reads no image
+    image_size: tuple[int, int] | None = None
     chunk_size: int
     action_dim: int
     num_steps: int

@@ -124,6 +124,13 @@ class _LeRobotAdapter(GenerativePolicy):
         self.preprocessor = preprocessor
         self.key_map = dict(key_map) if key_map is not None else default_key_map(config, language=language)
         self.observation_keys = tuple(dict.fromkeys(self.key_map.values()))
+        images = [(key, name) for name, key in self.key_map.items()
+                  if isinstance(key, tuple) and len(key) == len(IMAGE_KEY) + 1
+                  and key[:len(IMAGE_KEY)] == IMAGE_KEY]
+        self.cameras = tuple(key[-1] for key, _ in images)
+        shapes = [tuple(config.input_features[name].shape) for _, name in images
+                  if name in config.input_features]
+        self.image_size = tuple(int(d) for d in shapes[0][-2:]) if shapes else None
         action = config.output_features.get(_ACTION) if config.output_features else None
         if action is None:
             raise ValueError(f"{type(self).__name__}: the policy config declares no '{_ACTION}' output feature.")
@@ -419,6 +426,16 @@ class LeRobotDiffusionAdapter(_LeRobotAdapter):
     @property
     def alphas_cumprod(self) -> Tensor:
         return self.scheduler.alphas_cumprod
+
+    @property
+    def token_shape(self) -> tuple[int, int, int, int]:
+        """``(1, 1, 1, G)``: the global conditioning as one token, ``G`` read from the U-Net's
+        FiLM input (``cond_dim = diffusion_step_embed_dim + G``). With a ``token_fn`` the
+        size is that function's: encode one observation to read it."""
+        if self.token_fn is not None:
+            return super().token_shape
+        film = self.model.unet.down_modules[0][0].cond_encoder[-1]
+        return 1, 1, 1, int(film.in_features) - int(self.config.diffusion_step_embed_dim)
 
     @torch.no_grad()
     def encode(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -44,6 +44,11 @@ class ReferenceVLAConfig:
     kind: Literal["flow", "diffusion"] = "flow"
     num_steps: int = 10
     num_train_timesteps: int = 100
+    #: diffusion noise schedule: ``"linear"`` betas 1e-4..0.02 (the first checkpoints') or
+    #: ``"squaredcos_cap_v2"`` (the cosine schedule Diffusion Policy uses; with 100 timesteps
+    #: the linear one keeps 37 % of the signal at the last timestep, so sampling from pure
+    #: noise starts off the training distribution)
+    beta_schedule: Literal["linear", "squaredcos_cap_v2"] = "linear"
     channels: int = 32
     d_model: int = 128
     num_layers: int = 2
@@ -53,6 +58,9 @@ class ReferenceVLAConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("flow", "diffusion"):
             raise ValueError(f"ReferenceVLAConfig.kind must be 'flow' or 'diffusion', got {self.kind!r}.")
+        if self.beta_schedule not in ("linear", "squaredcos_cap_v2"):
+            raise ValueError("ReferenceVLAConfig.beta_schedule must be 'linear' or "
+                             f"'squaredcos_cap_v2', got {self.beta_schedule!r}.")
         if not self.cameras:
             raise ValueError("ReferenceVLAConfig.cameras must name at least one camera.")
         for name in ("state_dim", "action_dim", "chunk_size", "num_steps", "num_train_timesteps",
@@ -82,6 +90,17 @@ def _time_embedding(t: Tensor, dim: int) -> Tensor:
     freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device, dtype=t.dtype) / half)
     angles = 1000.0 * t.unsqueeze(-1) * freqs
     return torch.cat([angles.sin(), angles.cos()], -1)
+
+
+def _betas(schedule: str, steps: int) -> Tensor:
+    r"""The diffusion betas of ``schedule`` (diffusers' ``linear`` with 1e-4..0.02, or
+    ``squaredcos_cap_v2``: :math:`\bar\alpha(s) = \cos^2(\frac{s + 0.008}{1.008}\frac{\pi}{2})`,
+    :math:`\beta_i = \min(1 - \bar\alpha(\frac{i + 1}{T}) / \bar\alpha(\frac{i}{T}), 0.999)`)."""
+    if schedule == "linear":
+        return torch.linspace(1e-4, 0.02, steps)
+    s = torch.arange(steps + 1, dtype=torch.float64) / steps
+    abar = torch.cos((s + 0.008) / 1.008 * math.pi / 2) ** 2
+    return (1 - abar[1:] / abar[:-1]).clamp(max=0.999).float()
 
 
 class _PatchEncoder(nn.Module):
@@ -125,6 +144,7 @@ class ReferenceVLA(GenerativePolicy):
         self.kind = config.kind
         self.chunk_size, self.action_dim = config.chunk_size, config.action_dim
         self.num_steps = config.num_steps
+        self.cameras, self.image_size = config.cameras, config.image_size
         self.observation_keys = tuple((*IMAGE_KEY, c) for c in config.cameras) + (STATE_KEY,)
         d = config.d_model
         gh, gw = config.token_grid
@@ -143,8 +163,8 @@ class ReferenceVLA(GenerativePolicy):
         for name, size in (("action", config.action_dim), ("state", config.state_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(size))
             self.register_buffer(f"{name}_std", torch.ones(size))
-        betas = torch.linspace(1e-4, 0.02, config.num_train_timesteps)
-        self.register_buffer("_alphas_cumprod", torch.cumprod(1.0 - betas, 0))
+        self.register_buffer("_alphas_cumprod", torch.cumprod(
+            1.0 - _betas(config.beta_schedule, config.num_train_timesteps), 0))
 
     @property
     def token_shape(self) -> tuple[int, int, int, int]:

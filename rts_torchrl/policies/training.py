@@ -7,6 +7,7 @@ evaluate=...)``): this module never imports the deployment code that runs episod
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -51,6 +52,8 @@ class TrainConfig:
     kind: str = "flow"
     chunk_size: int = 50
     num_steps: int = 10
+    #: diffusion noise schedule (``ReferenceVLAConfig.beta_schedule``)
+    beta_schedule: str = "linear"
     d_model: int = 128
     num_layers: int = 2
     channels: int = 32
@@ -63,7 +66,10 @@ class TrainConfig:
     log_every: int = 50
     save_every: int = 250
     seed: int = 0
-    init_from: str | None = None  #: continue from this checkpoint's weights (same architecture)
+    #: continue from this checkpoint's weights (same architecture; its ``kind``,
+    #: ``num_steps`` and ``beta_schedule`` may differ: a diffusion policy can start from a flow
+    #: policy's weights; the noise schedule buffer is the new configuration's)
+    init_from: str | None = None
     eval_every: int = 0  #: run the policy in the env every this many steps (0 = never)
     eval_episodes: int = 10  #: episodes per periodic evaluation (seeds 10000.., not demo seeds)
     eval_shift: str = "none"  #: "none" or "default" (the task's default deployment shift)
@@ -194,7 +200,8 @@ def train_reference_policy(
     h, w = dataset.manifest["image_size"]
     config = ReferenceVLAConfig(
         cameras=tuple(cfg.cameras), image_size=(h, w), state_dim=14, action_dim=14,
-        chunk_size=cfg.chunk_size, kind=cfg.kind, num_steps=cfg.num_steps, channels=cfg.channels,
+        chunk_size=cfg.chunk_size, kind=cfg.kind, num_steps=cfg.num_steps,
+        beta_schedule=cfg.beta_schedule, channels=cfg.channels,
         d_model=cfg.d_model, num_layers=cfg.num_layers,
         instructions=(dataset.manifest["instruction"],),
     )
@@ -202,12 +209,17 @@ def train_reference_policy(
     policy.set_normalization(**stats)
     if cfg.init_from is not None:
         start_from = ReferenceVLA.load(cfg.init_from)
-        if start_from.config != config:
+        same_architecture = dataclasses.replace(
+            start_from.config, kind=config.kind, num_steps=config.num_steps,
+            beta_schedule=config.beta_schedule)
+        if same_architecture != config:
             raise ValueError(
                 f"train_reference_policy: TrainConfig.init_from={cfg.init_from} has configuration {start_from.config}, "
                 f"which differs from the requested {config}."
             )
-        policy.load_state_dict(start_from.state_dict())
+        state = start_from.state_dict()
+        state["_alphas_cumprod"] = policy.alphas_cumprod.clone()  # the schedule trained here
+        policy.load_state_dict(state)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warmup = max(1, min(100, cfg.steps // 10))
     sched = torch.optim.lr_scheduler.LambdaLR(  # linear warm-up, then cosine decay

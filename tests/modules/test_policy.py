@@ -574,11 +574,72 @@ def test_agreement_gate_drops_priors_the_policy_disagrees_with_at_no_extra_cost(
         assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
 
 
-def test_agreement_gate_needs_a_flow_sampler():
+def test_agreement_gate_needs_a_sampler_with_a_first_evaluation():
     _, policy = flow_policy()
-    with pytest.raises(ValueError, match="first velocity"):
+    with pytest.raises(ValueError, match="first velocity.*first denoised estimate"):
         RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A), sampler="direct_replay",
                                 agreement_gate=PolicyAgreementGate())
+    torch.manual_seed(0)
+    diffusion = DiffusionActorAdapter(DiffusionActor(action_dim=H * A, obs_dim=OBS, num_steps=20), H, A)
+    with pytest.raises(ValueError, match="DDPMSampler sampler has none"):
+        RetrieveThenSteerPolicy(diffusion, SuccessMemory(OBS, H, A), sampler=DDPMSampler(),
+                                agreement_gate=PolicyAgreementGate())
+
+
+class CountingDiffusion(DiffusionActorAdapter):
+    """A diffusion adapter that counts its denoiser evaluations."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.calls = 0
+
+    def denoise(self, x, n, cond):
+        self.calls += 1
+        return super().denoise(x, n, cond)
+
+
+@pytest.mark.parametrize("near", [True, False])
+def test_agreement_gate_on_ddim_reads_the_first_denoised_estimate_at_no_extra_cost(near):
+    torch.manual_seed(0)
+    actor = DiffusionActor(action_dim=H * A, obs_dim=OBS, num_steps=20)
+    plain, policy = DiffusionActorAdapter(actor, H, A), CountingDiffusion(actor, H, A)
+    obs, noise = torch.randn(1, OBS), torch.randn(1, H, A)
+    cond = plain.encode(TensorDict(observation=obs, batch_size=[1]))
+    sampler = PriorGuidedDDIMSampler()  # grid 0, 2, ..., 18 of T = 20
+    # x0_hat = (x - sqrt(1 - abar) eps) / sqrt(abar) at the top grid step, from pure noise
+    abar = plain.alphas_cumprod[18].double()
+    eps = plain.denoise(noise, torch.tensor([18]), cond)
+    mean = ((noise - (1 - abar).sqrt() * eps) / abar.sqrt()).float()[0]
+    chunk = mean + (0.01 if near else 3.0)
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs.expand(5, OBS), chunk.expand(5, H, A), episode=torch.arange(5))
+    gate = PolicyAgreementGate(low=0.15, high=0.30, num_steps=10, action_transform=policy.normalize,
+                               step_count=lambda t0: sampler.start_steps(t0, 20, 20))
+    rts = RetrieveThenSteerPolicy(policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
+                                  sampler=sampler, guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    td = decide(rts, obs, noise)
+    torch.testing.assert_close(td["rts", "mean_action"], mean.unsqueeze(0), rtol=1e-5, atol=1e-5)
+    base = DDIMSampler()(plain, cond, noise)
+    if near:
+        # t0 = 0.4: n0 = 7, the grid step closest is 6 (index 3): 1 + 4 evaluations (< 10)
+        assert td["rts", "has_prior"].item() and td["rts", "t0"].item() == pytest.approx(0.4)
+        assert policy.calls == 1 + 4
+        assert not torch.equal(td["vla_action", "chunk"], base)
+    else:
+        # a prior from elsewhere: the base chain bit for bit, with its 10 evaluations
+        assert not td["rts", "has_prior"].item() and td["rts", "t0"].item() == 1.0
+        assert policy.calls == 10
+        assert torch.equal(td["vla_action", "chunk"], base)
+
+
+def test_agreement_gate_step_count_follows_the_ddim_grid():
+    gate = PolicyAgreementGate(num_steps=10, step_count=lambda t0: DDIMSampler().start_steps(t0, 100, 10))
+    # n0 = round(100 t0) - 1; the closest grid step (the lower one on a tie) saves one only
+    # from n0 = 85 down (t0 = 0.87: n0 = 86, step 90, no step saved)
+    t0 = torch.tensor([1.0, 0.9, 0.87, 0.86, 0.5])
+    assert gate.saves_a_step(t0).tolist() == [False, False, False, True, True]
+    with pytest.raises(ValueError, match="step_count needs num_steps"):
+        PolicyAgreementGate(step_count=lambda t0: t0)
 
 
 def test_the_guards_switch_drops_the_prior_whatever_the_guidance():

@@ -327,6 +327,45 @@ class TestDDIM:
             DDIMSampler(num_inference_steps=0)
 
 
+class TestDDIMFirstEstimate:
+    """``first_estimate`` / ``first_eps``: the top grid step evaluated once, reused."""
+
+    def test_reuse_is_bit_for_bit_with_one_call_less(self):
+        _, policy = mlp_diffusion(num_steps=20)
+        cond = policy.encode(TensorDict(observation=torch.randn(4, 4), batch_size=[4]))
+        noise = torch.randn(4, H, A)
+        sampler = PriorGuidedDDIMSampler()
+        eps, x0 = sampler.first_estimate(policy, cond, noise)
+        abar = policy.alphas_cumprod.double()[18]
+        torch.testing.assert_close(
+            x0, ((noise - (1 - abar).sqrt() * policy.denoise(noise, torch.full((4,), 18), cond))
+                 / abar.sqrt()).float())
+        assert torch.equal(sampler(policy, cond, noise, first_eps=eps), DDIMSampler()(policy, cond, noise))
+        has = torch.tensor([True, False, True, False])
+        kwargs = dict(prior=torch.randn(4, H, A), t0=torch.tensor([0.3, 1.0, 0.95, 1.0]), has_prior=has)
+        assert torch.equal(sampler(policy, cond, noise, first_eps=eps, **kwargs),
+                           sampler(policy, cond, noise, **kwargs))
+
+    def test_evaluations(self):
+        policy = ZeroNoise(num_train=20, num_steps=5)
+        noise = torch.randn(1, H, A, dtype=F64)
+        eps, x0 = DDIMSampler().first_estimate(policy, empty_cond(policy, 1), noise)
+        torch.testing.assert_close(x0, noise / policy.abar[16].sqrt())  # eps = 0
+        policy.steps.clear()
+        DDIMSampler()(policy, empty_cond(policy, 1), noise, first_eps=eps)
+        assert [int(s[0]) for s in policy.steps] == [12, 8, 4, 0]
+
+    @pytest.mark.parametrize("t0, steps", [(1.0, 5), (0.7, 4), (0.5, 3), (0.1, 1)])
+    def test_start_steps_is_the_chains_length(self, t0, steps):
+        policy = ZeroNoise(num_train=20, num_steps=5)
+        sampler = PriorGuidedDDIMSampler()
+        assert sampler.start_steps(torch.tensor([t0]), 20, 5).item() == steps
+        sampler(policy, empty_cond(policy, 1), torch.randn(1, H, A, dtype=F64),
+                prior=torch.zeros(1, H, A, dtype=F64), t0=torch.tensor([t0], dtype=F64),
+                has_prior=torch.tensor([True]))
+        assert len(policy.steps) == steps
+
+
 class TestBaselines:
     def setup_method(self):
         _, self.policy = mlp_flow(num_steps=6)

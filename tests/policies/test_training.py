@@ -183,3 +183,29 @@ def test_token_shape_sizes_the_retrieval_key():
                      ("observation", "state"): torch.zeros(1, 14)}, batch_size=[1])
     assert tuple(policy.encode(td)["tokens"].shape[1:]) == policy.token_shape
     assert RetrievalKeyEncoder.key_dim(policy.token_shape) == 2 * 3 * 4 * 8
+
+
+def test_a_diffusion_policy_starts_from_a_flow_policys_weights(tiny_dataset, tmp_path):
+    train_reference_policy(tiny_config(tiny_dataset, tmp_path / "flow.pt", steps=2), progress=False)
+    flow = ReferenceVLA.load(tmp_path / "flow.pt")
+    cfg = tiny_config(tiny_dataset, tmp_path / "diff.pt", steps=0, kind="diffusion",
+                      beta_schedule="squaredcos_cap_v2", init_from=str(tmp_path / "flow.pt"))
+    train_reference_policy(cfg, progress=False)
+    diffusion = ReferenceVLA.load(tmp_path / "diff.pt")
+    assert diffusion.kind == "diffusion" and diffusion.config.beta_schedule == "squaredcos_cap_v2"
+    for name, value in flow.state_dict().items():
+        if name != "_alphas_cumprod":  # every weight carries over, the schedule is the new one
+            assert torch.equal(diffusion.state_dict()[name], value), name
+    # the cosine schedule is diffusers' squaredcos_cap_v2
+    from diffusers import DDPMScheduler
+
+    reference = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2")
+    torch.testing.assert_close(diffusion.alphas_cumprod, reference.alphas_cumprod)
+    # another architecture is still refused
+    with pytest.raises(ValueError, match="differs from the requested"):
+        train_reference_policy(TrainConfig(data=str(tiny_dataset), out=str(tmp_path / "x.pt"),
+                                           chunk_size=4, d_model=64, num_layers=1, channels=8,
+                                           steps=0, init_from=str(tmp_path / "flow.pt")),
+                               progress=False)
+    with pytest.raises(ValueError, match="beta_schedule"):
+        ReferenceVLAConfig(beta_schedule="sigmoid")
