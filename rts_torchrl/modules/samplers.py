@@ -225,7 +225,8 @@ class PriorGuidedDDPMSampler(DDPMSampler):
     r"""Forward-noises the prior to :math:`n_0` and denoises from there (App. B).
 
     :math:`x_{n_0} = \sqrt{\bar\alpha_{n_0}}\, a_{elite} + \sqrt{1 - \bar\alpha_{n_0}}\,\epsilon`,
-    :math:`n_0` the timestep closest to :math:`t_0 T`.
+    :math:`n_0` the timestep closest to :math:`t_0 T`. A row with :math:`t_0 = 1` (no
+    guidance) runs the base chain from the noise, as the flow sampler does.
     """
 
     uses_prior = True
@@ -234,6 +235,7 @@ class PriorGuidedDDPMSampler(DDPMSampler):
         self._check(policy)
         if prior is None or t0 is None or has_prior is None:
             return super().__call__(policy, cond, noise)
+        has_prior = has_prior & (t0 < 1)  # t0 = 1 (n0 = T): no guidance, the base chain
         abar = policy.alphas_cumprod.to(noise)
         n_train = abar.shape[0]
         n0 = torch.where(has_prior, self.start_index(t0, n_train),
@@ -350,7 +352,8 @@ class DDIMSampler(Sampler):
 
 
 class PriorGuidedDDIMSampler(DDIMSampler):
-    """DDIM started from the forward-noised prior at the grid step closest to ``t0 * T``."""
+    """DDIM started from the forward-noised prior at the grid step closest to ``t0 * T``; a row
+    with ``t0 = 1`` (no guidance) runs the base chain from the noise, as the flow sampler does."""
 
     uses_prior = True
 
@@ -359,6 +362,7 @@ class PriorGuidedDDIMSampler(DDIMSampler):
         self._check(policy)
         if prior is None or t0 is None or has_prior is None:
             return super().__call__(policy, cond, noise, first_eps=first_eps)
+        has_prior = has_prior & (t0 < 1)  # t0 = 1 (n0 = T): no guidance, the base chain
         abar = policy.alphas_cumprod.to(noise)
         n_train = abar.shape[0]
         grid = self.grid(n_train, policy.num_steps)

@@ -239,7 +239,7 @@ class TestDDPM:
         torch.testing.assert_close(out, x)
 
     @pytest.mark.parametrize(
-        "t0, n0", [(1.0, 19), (0.5, 9), (0.33, 6), (0.02, 0), (0.001, 0), (0.26, 4)]
+        "t0, n0", [(0.99, 19), (0.5, 9), (0.33, 6), (0.02, 0), (0.001, 0), (0.26, 4)]
     )
     def test_prior_guided_start_index(self, t0, n0):
         policy = ZeroNoise(num_train=20)
@@ -273,6 +273,19 @@ class TestDDPM:
         torch.testing.assert_close(out, prior + math.sqrt(beta0 / (1 - beta0)) * noise)
         torch.testing.assert_close(out, prior, atol=0.05, rtol=0)
 
+    @pytest.mark.parametrize("sampler", [PriorGuidedDDIMSampler(), PriorGuidedDDPMSampler()])
+    def test_t0_one_is_the_base_chain_bit_for_bit(self, sampler):
+        # n0 = T: no guidance, whatever the prior (the flow sampler's x_1 is the noise too)
+        _, policy = mlp_diffusion(num_steps=20)
+        cond = policy.encode(TensorDict(observation=torch.randn(3, 4), batch_size=[3]))
+        noise = torch.randn(3, H, A)
+        base = (DDIMSampler() if isinstance(sampler, DDIMSampler) else DDPMSampler(stochastic=False))
+        if isinstance(sampler, DDPMSampler):
+            sampler = PriorGuidedDDPMSampler(stochastic=False)
+        out = sampler(policy, cond, noise, prior=torch.randn(3, H, A), t0=torch.ones(3),
+                      has_prior=torch.ones(3, dtype=torch.bool))
+        assert torch.equal(out, base(policy, cond, noise))
+
     def test_rows_without_prior_are_bit_identical_to_base(self):
         _, policy = mlp_diffusion(num_steps=20)
         cond = policy.encode(TensorDict(observation=torch.randn(4, 4), batch_size=[4]))
@@ -298,7 +311,7 @@ class TestDDIM:
         # step ends at abar = 1, so the result is x_T / sqrt(abar_16)
         torch.testing.assert_close(out, noise / policy.abar[16].sqrt())
 
-    @pytest.mark.parametrize("t0, start_n", [(0.5, 8), (0.1, 0), (0.3, 4), (1.0, 16), (0.7, 12)])
+    @pytest.mark.parametrize("t0, start_n", [(0.5, 8), (0.1, 0), (0.3, 4), (0.99, 16), (0.7, 12)])
     def test_prior_guided_start(self, t0, start_n):
         policy = ZeroNoise(num_train=20, num_steps=5)
         prior = torch.randn(1, H, A, dtype=F64)
