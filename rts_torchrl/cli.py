@@ -251,6 +251,17 @@ def preflight(command: str, cfg) -> None:
         check_output_path(owner, "out", cfg.out, kind="file")
         if cfg.init_from is not None:
             checkpoint_config(cfg.init_from, owner, name="init_from")
+    elif command == "train-lerobot":
+        from rts_torchrl.policies._lerobot_import import LEROBOT_INSTALL, lerobot_available
+
+        if not lerobot_available():
+            raise ValueError(f"{owner}: LeRobot is not installed; install the lerobot extra "
+                             f"({LEROBOT_INSTALL}).")
+        dataset = _open_dataset(owner, "data", cfg.data)
+        check_output_path(owner, "out", cfg.out)
+        if dataset.num_episodes and ("observation", "env_state") not in dataset.episode(0).keys(True):
+            raise ValueError(f"{owner}: data {cfg.data} records no object poses "
+                             "(observation/env_state); record it again with `rts demos`.")
     elif command == "train-critic":
         _open_dataset(owner, "data", cfg.data, cfg.cameras)
         for path in cfg.failures:

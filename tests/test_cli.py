@@ -31,6 +31,7 @@ _A = ["episodes=1", "env.max_steps=5", "progress=false", "logger=", "seeds=[1]",
 _T = ["episodes=1", "train_steps=1", "progress=false", "out_dir={out}"]
 _M = ["episodes=1", "max_steps=5", "cameras=[top]", "image_size=[24,32]", "out={out}/demos"]
 _TR = ["steps=1", "data={demos}", "out={out}/p.pt"]
+_TL = ["steps=1", "data={demos}", "out={out}/dp"]
 _TC = ["steps=1", "data={demos}", "out={out}/c.pt", "cameras=[top]", "downsample=[1]"]
 _EC = ["episodes=1", "rollouts={out}/rollouts", "policy={root}/checkpoints/transfer_cube_ee_flow.pt",
        "critic={root}/checkpoints/transfer_cube_critic.pt"]
@@ -177,6 +178,15 @@ BATTERY: list[tuple[list[str], str]] = [
     (_cmd("train", _TR, "init_from={tmp}/nowhere.pt"), "nowhere.pt"),
     (_cmd("train", _TR, "eval_shift=fog"), "eval_shift must be"),
     (_cmd("train", _TR, "max_minutes=0"), "max_minutes must be > 0"),
+    # ---------------------------------------------------------------- train-lerobot
+    (_cmd("train-lerobot", _TL, "data={tmp}/nowhere"), "nowhere"),
+    (_cmd("train-lerobot", _TL, "data={pickled_demos}"), "other.pickle"),
+    (_cmd("train-lerobot", _TL, "horizon=30"), "multiple of"),
+    (_cmd("train-lerobot", _TL, "steps=-1"), "steps must be"),
+    (_cmd("train-lerobot", _TL, "lr=0"), "lr must be > 0"),
+    (_cmd("train-lerobot", _TL, "noise_scheduler_type=PNDM"), "noise_scheduler_type must be"),
+    (_cmd("train-lerobot", _TL, "out={file}/dp"), "which is a file"),
+    (_cmd("train-lerobot", _TL), "records no object poses"),  # the battery's demos have none
     # ---------------------------------------------------------------- train-critic
     (_cmd("train-critic", _TC, "data={tmp}/nowhere"), "nowhere"),
     (_cmd("train-critic", _TC, "steps=0"), "steps must be >= 1"),
@@ -283,7 +293,8 @@ def snapshot(root: Path) -> set[str]:
 def test_battery_is_large_and_covers_every_command():
     assert len(BATTERY) >= 58
     commands = {command_of(argv) for argv, _ in BATTERY}
-    assert commands == {"deploy", "ablate", "evaluate", "toy", "demos", "train", "train-critic",
+    assert commands == {"deploy", "ablate", "evaluate", "toy", "demos", "train", "train-lerobot",
+                        "train-critic",
                         "eval-critic", "critic-failures", "memory inspect", "report"}
 
 

@@ -1,0 +1,148 @@
+"""The cross table of docs/results.md: task x policy kind x {base, RtS, best-of-N}, paired.
+
+Reads the cached runs of ``rts ablate study=[best_of_n]`` (variants ``full RtS`` and
+``best-of-4, density verifier``; the study always runs the base too) for every shipped
+policy and setting, and pairs them episode by episode (same seeds, same initial states,
+same sampler noise): success, paired differences with TorchRL's bootstrap CIs, and the
+replayed decision latency of each steered arm relative to the base sampler
+(``summary.latency_ratio`` of its runs: the RtS arm's decisions replayed through both paths,
+interleaved). A missing run is printed with the command that makes it, and shown as
+"not run".
+
+Run: ``python benchmarks/eval_policies.py`` (``--out`` the ablation's out_dir).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _report import format_table, write_section  # noqa: E402
+
+from rts_torchrl.deploy.ablation import _merge, _run_id, study_variants  # noqa: E402
+from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
+
+#: (task, policy kind, checkpoint, RtS sampler)
+POLICIES = [
+    ("transfer_cube", "flow (ReferenceVLA)", "checkpoints/transfer_cube_ee_flow.pt",
+     "prior_guided_flow"),
+    ("transfer_cube", "diffusion (ReferenceVLA, DDIM)", "checkpoints/transfer_cube_ee_diffusion.pt",
+     "prior_guided_ddim"),
+    ("transfer_cube", "LeRobot DiffusionPolicy (DDIM)",
+     "checkpoints/transfer_cube_ee_lerobot_diffusion", "prior_guided_ddim"),
+]
+SETTINGS = [("nominal", "none"), ("layout 0.1", {"layout": 0.1})]
+ARMS = ("base", "full RtS", "best-of-4, density verifier")
+
+
+def _runs(out: Path, deploy: dict, seeds: list[int]) -> dict[str, dict | None]:
+    """Per variant: success (pooled, seed-major) and per-seed latency ratios, or ``None``."""
+    found = {}
+    for name, override in study_variants("best_of_n"):
+        if name not in ARMS:
+            continue
+        arm = "base" if override is None else "rts"
+        wins, ratios = [], []
+        for seed in seeds:
+            raw = _merge(dict(deploy), {"seed": seed, "progress": False})
+            cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
+            path = out / "runs" / _run_id(cfg, arm) / f"seed{seed}.json"
+            if not path.exists():
+                wins = None
+                break
+            run = json.loads(path.read_text())
+            records = sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))
+            wins += [float(r["success"]) for r in records]
+            lat = run.get("info", {}).get("latency")
+            if lat is not None:
+                ratios.append(float(lat["paired_ratio"]))
+        found[name] = None if wins is None else {"wins": torch.tensor(wins), "ratios": ratios}
+    return found
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="outputs/grid_crn")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 20_000, 30_000])
+    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args()
+    from torchrl.collectors import bootstrap_estimate, paired_comparison
+
+    gen = torch.Generator().manual_seed(0)
+    headers = ["task", "policy", "setting", "base", "RtS", "best-of-4", "RtS - base [95% CI]",
+               "best-of-4 - base [95% CI]", "RtS - best-of-4 [95% CI]",
+               "latency / base: RtS; best-of-4 (per seed)"]
+    rows, commands = [], []
+
+    def rate(v):
+        if v is None:
+            return "not run"
+        est = bootstrap_estimate(v["wins"], statistic="mean", generator=gen)
+        return f"{float(est['estimate']):.3f}"
+
+    def diff(a, b):
+        if a is None or b is None:
+            return ""
+        cmp = paired_comparison(a["wins"], b["wins"], generator=gen)
+        return (f"{float(cmp['estimate']):+.3f} [{float(cmp['ci_low']):+.3f}, "
+                f"{float(cmp['ci_high']):+.3f}]")
+
+    def lat(v):
+        if v is None or not v["ratios"]:
+            return "-"
+        return ", ".join(f"{r:.2f}x" for r in v["ratios"])
+
+    for task, kind, checkpoint, sampler in POLICIES:
+        for setting, shift in SETTINGS:
+            deploy = {"episodes": args.episodes, "checkpoint": checkpoint,
+                      "sampler": {"name": sampler}, "logger": "",
+                      "env": {"task": task, "shift": shift, "shift_seed": 0}}
+            if not resolve_checkpoint(checkpoint).exists():
+                print(f"{checkpoint} is missing: train it first (docs/policy.md)")
+                rows.append([task, kind, setting, *["no checkpoint"] * 3, "", "", "", ""])
+                continue
+            runs = _runs(Path(args.out), deploy, args.seeds)
+            shift_arg = "env.shift=none" if shift == "none" else \
+                f"'env.shift={{layout: {shift['layout']}}}' env.shift_seed=0"
+            command = (f"OMP_NUM_THREADS=1 rts ablate 'study=[best_of_n]' \"variant=['full RtS',"
+                       f"'best-of-4, density verifier']\" 'seeds={args.seeds}' "
+                       f"episodes={args.episodes} {shift_arg} checkpoint={checkpoint} "
+                       f"sampler={sampler} out_dir={args.out} logger= report=false")
+            commands.append(command)
+            if any(v is None for v in runs.values()):
+                print(f"missing runs for {kind} / {setting}: {command}")
+            b, r, n = (runs[a] for a in ARMS)
+            rows.append([task, kind, setting, rate(b), rate(r), rate(n), diff(r, b), diff(n, b),
+                         diff(r, n), f"{lat(r)}; {lat(n)}"])
+    print(format_table(headers, rows))
+    if not args.no_write:
+        n = len(args.seeds) * args.episodes
+        md = "\n".join([
+            f"Paired over {n} episodes per cell ({len(args.seeds)} deployment seeds "
+            f"{args.seeds} x {args.episodes}); every arm of a row runs the same initial states "
+            "and sampler noise. Best-of-4 is `sampler=best_of_n num_samples=4 verifier=density` "
+            "(RtS's gates and memory, four chunks, the one the memory's kernel density scores "
+            "highest). Latency: the steered arm's decisions replayed through the base sampler "
+            "and the arm, interleaved (median ratio per seed). Commands (one per row, the "
+            "`base` arm comes with the study), then `python benchmarks/eval_policies.py`:",
+            "",
+            "```bash",
+            *commands,
+            "```",
+            "",
+            format_table(headers, rows, markdown=True),
+        ])
+        write_section("Across policy kinds: base, RtS and best-of-N (issue 14)", md,
+                      path="docs/results.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
