@@ -253,12 +253,16 @@ def preflight(command: str, cfg) -> None:
             checkpoint_config(cfg.init_from, owner, name="init_from")
     elif command == "train-lerobot":
         from rts_torchrl.policies._lerobot_import import LEROBOT_INSTALL, lerobot_available
+        from rts_torchrl.policies.lerobot_training import is_lerobot_checkpoint
 
         if not lerobot_available():
             raise ValueError(f"{owner}: LeRobot is not installed; install the lerobot extra "
                              f"({LEROBOT_INSTALL}).")
         dataset = _open_dataset(owner, "data", cfg.data)
         check_output_path(owner, "out", cfg.out)
+        if cfg.init_from is not None and not is_lerobot_checkpoint(cfg.init_from):
+            raise ValueError(f"{owner}: init_from {cfg.init_from} is not a LeRobot "
+                             "pretrained-policy directory (no config.json with a 'type').")
         if dataset.num_episodes and ("observation", "env_state") not in dataset.episode(0).keys(True):
             raise ValueError(f"{owner}: data {cfg.data} records no object poses "
                              "(observation/env_state); record it again with `rts demos`.")

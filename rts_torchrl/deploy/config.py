@@ -328,7 +328,7 @@ class RtSConfig:
             full below a spread of ``spread_low``, none above ``spread_high``) or ``"paper"``
             (the paper's rule alone, for its ablations).
         policy_agreement: keep only priors close to the frozen policy's own mean action
-            (:class:`~rts_torchrl.modules.PolicyAgreementGate`, flow samplers): full strength
+            (:class:`~rts_torchrl.modules.PolicyAgreementGate`, flow and DDIM samplers): full strength
             up to an RMS distance of ``agreement_low``, none from ``agreement_high``
             (normalised action space), and only where steering saves an Euler step.
             ``false`` for the paper's pipeline. ``agreement_filter`` also drops each

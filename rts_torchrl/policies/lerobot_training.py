@@ -80,6 +80,9 @@ class LeRobotDiffusionTrainConfig:
     log_every: int = 50
     save_every: int = 1000
     seed: int = 0
+    #: continue from this pretrained directory's weights (same architecture; the
+    #: normalisation statistics are recomputed from ``data``)
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         owner = "LeRobotDiffusionTrainConfig"
@@ -209,6 +212,13 @@ def train_lerobot_diffusion(cfg: LeRobotDiffusionTrainConfig, *, progress: bool 
         optimizer_lr=float(cfg.lr), scheduler_warmup_steps=cfg.warmup_steps,
     )
     policy = dp.DiffusionPolicy(config)
+    if cfg.init_from is not None:
+        start = dp.DiffusionPolicy.from_pretrained(str(cfg.init_from))
+        try:
+            policy.load_state_dict(start.state_dict())
+        except RuntimeError as err:
+            raise ValueError(f"train_lerobot_diffusion: init_from={cfg.init_from} has another "
+                             f"architecture than the requested one ({str(err).splitlines()[0]}).") from None
     preprocessor, postprocessor = proc.make_diffusion_pre_post_processors(config, stats)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]),
                                     sampler=RandomSampler(), batch_size=cfg.batch_size)

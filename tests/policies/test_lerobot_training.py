@@ -2,6 +2,7 @@
 deployed through :class:`LeRobotDiffusionAdapter` (the optional ``lerobot`` extra)."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -20,6 +21,9 @@ from rts_torchrl.policies.lerobot_training import (  # noqa: E402
     load_lerobot_diffusion,
     train_lerobot_diffusion,
 )
+
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -93,31 +97,47 @@ def test_training_lowers_lerobots_own_loss_and_saves_a_pretrained_directory(trai
     assert policy.config.horizon == 8 and policy.config.clip_sample is False
 
 
-def test_the_adapter_is_lerobots_select_action_on_the_trained_weights(trained):
-    out, _ = trained
-    frozen = load_policy(out)
-    assert type(frozen).__name__ == "LeRobotDiffusionAdapter"
-    assert frozen.cameras == () and frozen.image_size is None
-    assert frozen.token_shape == (1, 1, 1, 14 + 7)
-    env = AlohaBimanualEnv("transfer_cube", cameras=(), seed=3)
-    td = env.reset().unsqueeze(0)
-    noise = torch.randn(1, 8, 14, generator=torch.Generator().manual_seed(1))
-    ours = frozen.unnormalize(DDIMSampler(num_inference_steps=frozen.num_steps)(
-        frozen, frozen.encode(td), noise))
-    # LeRobot's own path: preprocessor -> select_action (n_action_steps at a time) -> postprocessor
+def lerobot_select_actions(path, td, noise):
+    """LeRobot's own path on a saved policy: its preprocessor, ``select_action`` called
+    ``n_action_steps`` times (one chunk), its postprocessor; ``[B, n_action_steps, A]``."""
     dp = import_lerobot("lerobot.policies.diffusion.modeling_diffusion")
     processor = import_lerobot("lerobot.processor")
-    policy = dp.DiffusionPolicy.from_pretrained(str(out))
-    pre = processor.PolicyProcessorPipeline.from_pretrained(str(out), config_filename="policy_preprocessor.json")
+    policy = dp.DiffusionPolicy.from_pretrained(str(path))
+    pre = processor.PolicyProcessorPipeline.from_pretrained(str(path), config_filename="policy_preprocessor.json")
     post = processor.PolicyProcessorPipeline.from_pretrained(
-        str(out), config_filename="policy_postprocessor.json",
+        str(path), config_filename="policy_postprocessor.json",
         to_transition=processor.converters.policy_action_to_transition,
         to_output=processor.converters.transition_to_policy_action)
     policy.reset()
     batch = pre({"observation.state": td["observation", "state"],
                  "observation.environment_state": td["observation", "env_state"]})
-    actions = [post(policy.select_action(dict(batch), noise=noise.clone())) for _ in range(4)]
-    torch.testing.assert_close(torch.stack(actions, 1), ours[:, :4], rtol=1e-5, atol=1e-5)
+    steps = policy.config.n_action_steps
+    return torch.stack([post(policy.select_action(dict(batch), noise=noise.clone()))
+                        for _ in range(steps)], 1)
+
+
+def assert_adapter_is_select_action(path, seed):
+    frozen = load_policy(path)
+    assert type(frozen).__name__ == "LeRobotDiffusionAdapter"
+    assert frozen.cameras == () and frozen.image_size is None
+    assert frozen.token_shape == (1, 1, 1, 14 + 7)
+    env = AlohaBimanualEnv("transfer_cube", cameras=(), seed=seed)
+    td = env.reset().unsqueeze(0)
+    env.close()
+    noise = torch.randn(1, frozen.chunk_size, 14, generator=torch.Generator().manual_seed(seed))
+    ours = frozen.unnormalize(DDIMSampler(num_inference_steps=frozen.num_steps)(
+        frozen, frozen.encode(td), noise))
+    reference = lerobot_select_actions(path, td, noise)
+    torch.testing.assert_close(reference, ours[:, :reference.shape[1]], rtol=1e-5, atol=1e-5)
+
+
+def test_the_adapter_is_lerobots_select_action_on_the_trained_weights(trained):
+    assert_adapter_is_select_action(trained[0], seed=3)
+
+
+def test_the_adapter_is_lerobots_select_action_on_the_shipped_weights():
+    # checkpoints/transfer_cube_ee_lerobot_diffusion: docs/lerobot.md, docs/policy.md
+    assert_adapter_is_select_action(ROOT / "checkpoints" / "transfer_cube_ee_lerobot_diffusion", seed=5)
 
 
 def test_rts_deploy_runs_the_lerobot_policy(trained, tmp_path):
