@@ -28,27 +28,38 @@ from _report import format_table, write_section  # noqa: E402
 from rts_torchrl.deploy.ablation import _merge, _run_id, study_variants  # noqa: E402
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
 
-#: (task, policy kind, checkpoint, RtS sampler)
+_DIFFUSION = "checkpoints/transfer_cube_ee_diffusion.pt"
+_LEROBOT = "checkpoints/transfer_cube_ee_lerobot_diffusion"
+_ONLINE = {"agreement_scale": "online"}
+#: (task, policy kind, checkpoint, RtS sampler, RtS settings of the RtS column)
 POLICIES = [
     ("transfer_cube", "flow (ReferenceVLA)", "checkpoints/transfer_cube_ee_flow.pt",
-     "prior_guided_flow"),
-    ("transfer_cube", "diffusion (ReferenceVLA, DDIM)", "checkpoints/transfer_cube_ee_diffusion.pt",
-     "prior_guided_ddim"),
-    ("transfer_cube", "LeRobot DiffusionPolicy (DDIM)",
-     "checkpoints/transfer_cube_ee_lerobot_diffusion", "prior_guided_ddim"),
+     "prior_guided_flow", {}),
+    ("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale fixed", _DIFFUSION,
+     "prior_guided_ddim", {}),
+    ("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale online", _DIFFUSION,
+     "prior_guided_ddim", _ONLINE),
+    ("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale fixed", _LEROBOT,
+     "prior_guided_ddim", {}),
+    ("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale online", _LEROBOT,
+     "prior_guided_ddim", _ONLINE),
 ]
-SETTINGS = [("nominal", "none"), ("layout 0.1", {"layout": 0.1})]
+SETTINGS = [("nominal", "none"), ("layout 0.1", {"layout": 0.1}),
+            ("layout 0.3 (default shift)", {"layout": 0.3})]
 ARMS = ("base", "full RtS", "best-of-4, density verifier")
 
 
-def _runs(out: Path, deploy: dict, seeds: list[int]) -> dict[str, dict | None]:
-    """Per variant: success (pooled, seed-major) and per-seed latency ratios, or ``None``."""
+def _runs(out: Path, deploy: dict, seeds: list[int], rts: dict) -> dict[str, dict | None]:
+    """Per variant: success (pooled, seed-major) and per-seed latency ratios, or ``None``;
+    ``rts`` settings apply to the full RtS variant."""
     found = {}
     for name, override in study_variants("best_of_n"):
         if name not in ARMS:
             continue
+        if name == "full RtS" and rts:
+            override = _merge(dict(override), {"rts": dict(rts)})
         arm = "base" if override is None else "rts"
-        wins, ratios = [], []
+        wins, ratios, steered = [], [], []
         for seed in seeds:
             raw = _merge(dict(deploy), {"seed": seed, "progress": False})
             cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
@@ -59,10 +70,12 @@ def _runs(out: Path, deploy: dict, seeds: list[int]) -> dict[str, dict | None]:
             run = json.loads(path.read_text())
             records = sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))
             wins += [float(r["success"]) for r in records]
+            steered += [float(r.get("prior_fraction", 0.0)) for r in records]
             lat = run.get("info", {}).get("latency")
             if lat is not None:
                 ratios.append(float(lat["paired_ratio"]))
-        found[name] = None if wins is None else {"wins": torch.tensor(wins), "ratios": ratios}
+        found[name] = None if wins is None else {"wins": torch.tensor(wins), "ratios": ratios,
+                                                 "steered": sum(steered) / len(steered)}
     return found
 
 
@@ -77,7 +90,7 @@ def main() -> int:
 
     gen = torch.Generator().manual_seed(0)
     headers = ["task", "policy", "setting", "base", "RtS", "best-of-4", "RtS - base [95% CI]",
-               "best-of-4 - base [95% CI]", "RtS - best-of-4 [95% CI]",
+               "best-of-4 - base [95% CI]", "RtS - best-of-4 [95% CI]", "RtS: decisions steered",
                "latency / base: RtS; best-of-4 (per seed)"]
     rows, commands = [], []
 
@@ -99,28 +112,30 @@ def main() -> int:
             return "-"
         return ", ".join(f"{r:.2f}x" for r in v["ratios"])
 
-    for task, kind, checkpoint, sampler in POLICIES:
+    for task, kind, checkpoint, sampler, rts in POLICIES:
         for setting, shift in SETTINGS:
             deploy = {"episodes": args.episodes, "checkpoint": checkpoint,
                       "sampler": {"name": sampler}, "logger": "",
                       "env": {"task": task, "shift": shift, "shift_seed": 0}}
             if not resolve_checkpoint(checkpoint).exists():
                 print(f"{checkpoint} is missing: train it first (docs/policy.md)")
-                rows.append([task, kind, setting, *["no checkpoint"] * 3, "", "", "", ""])
+                rows.append([task, kind, setting, *["no checkpoint"] * 3, "", "", "", "", ""])
                 continue
-            runs = _runs(Path(args.out), deploy, args.seeds)
+            runs = _runs(Path(args.out), deploy, args.seeds, rts)
             shift_arg = "env.shift=none" if shift == "none" else \
                 f"'env.shift={{layout: {shift['layout']}}}' env.shift_seed=0"
             command = (f"OMP_NUM_THREADS=1 rts ablate 'study=[best_of_n]' \"variant=['full RtS',"
                        f"'best-of-4, density verifier']\" 'seeds={args.seeds}' "
                        f"episodes={args.episodes} {shift_arg} checkpoint={checkpoint} "
-                       f"sampler={sampler} out_dir={args.out} logger= report=false")
+                       f"sampler={sampler} out_dir={args.out} logger= report=false"
+                       + "".join(f" rts.{k}={v}" for k, v in rts.items()))
             commands.append(command)
             if any(v is None for v in runs.values()):
                 print(f"missing runs for {kind} / {setting}: {command}")
             b, r, n = (runs[a] for a in ARMS)
             rows.append([task, kind, setting, rate(b), rate(r), rate(n), diff(r, b), diff(n, b),
-                         diff(r, n), f"{lat(r)}; {lat(n)}"])
+                         diff(r, n), "" if r is None else f"{r['steered']:.2f}",
+                         f"{lat(r)}; {lat(n)}"])
     print(format_table(headers, rows))
     if not args.no_write:
         n = len(args.seeds) * args.episodes

@@ -125,7 +125,7 @@ _ADDED_LATER = (("rts", "agreement_filter", False), ("latency", "decisions", 20)
                 ("latency", "repeats", 3), ("memory", "index", "auto"),
                 ("memory", "index_min_size", 100_000), ("memory", "index_nprobe", 32),
                 ("memory", "key_dim", None), ("memory", "key_seed", 0),
-                ("rts", "same_task", False))
+                ("rts", "same_task", False), ("rts", "agreement_scale", "fixed"))
 
 
 def _run_id(cfg: DeployConfig, arm: str) -> str:

@@ -186,7 +186,9 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
             steps = dict(num_steps=grid, step_count=lambda t0: sampler.start_steps(
                 t0, frozen.alphas_cumprod.shape[0], frozen.num_steps))
         gate = PolicyAgreementGate(low=r.agreement_low, high=r.agreement_high,
-                                   action_transform=frozen.normalize, **steps)
+                                   action_transform=frozen.normalize,
+                                   calibrate=20 if r.agreement_scale == "online" else None,
+                                   **steps)
     if r.agreement_filter and mean_action:
         candidates = PolicyAgreementFilter(high=r.agreement_high, action_transform=frozen.normalize)
     return RetrieveThenSteerPolicy(

@@ -334,6 +334,11 @@ class RtSConfig:
             ``false`` for the paper's pipeline. ``agreement_filter`` also drops each
             retrieved candidate farther than ``agreement_high`` from that mean action before
             DTW and aggregation (:class:`~rts_torchrl.modules.PolicyAgreementFilter`).
+            ``agreement_scale``: ``"fixed"`` (``agreement_low`` / ``agreement_high``, the
+            shipped flow policy's measured scale) or ``"online"`` (``agreement_low`` becomes
+            the median distance of the policy's own unsteered chunks from its mean action
+            over the deployment's first decisions and on, ``agreement_high`` keeps its ratio
+            to it; no prior before 20 decisions): use ``online`` for any other policy.
         same_task: retrieve only the entries of ``env.task`` (a memory that several tasks
             write to, e.g. a fleet's with ``scope=task``); ``false`` retrieves from every
             entry.
@@ -361,6 +366,7 @@ class RtSConfig:
     agreement_low: float = 0.15
     agreement_high: float = 0.30
     agreement_filter: bool = False
+    agreement_scale: str = "fixed"
     same_task: bool = False
 
     def __post_init__(self) -> None:
@@ -374,6 +380,8 @@ class RtSConfig:
         if not 0 <= self.spread_low < self.spread_high:
             _fail(owner, f"need 0 <= spread_low < spread_high, got {self.spread_low} and "
                          f"{self.spread_high}.")
+        if self.agreement_scale not in ("fixed", "online"):
+            _fail(owner, f"agreement_scale must be 'fixed' or 'online', got {self.agreement_scale!r}.")
         if not 0 <= self.agreement_low < self.agreement_high:
             _fail(owner, f"need 0 <= agreement_low < agreement_high, got {self.agreement_low} "
                          f"and {self.agreement_high}.")

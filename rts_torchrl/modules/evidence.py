@@ -259,6 +259,14 @@ class PolicyAgreementGate(KeyedModule):
             and ``0.30`` (twice that).
         num_steps (int, optional): the sampler's Euler steps :math:`N`; ``None`` skips the
             step-saving rule.
+        calibrate (int, optional): measure the scale online instead: :math:`\delta_{low}` is
+            the median distance of the policy's own unsteered chunks from its mean-action
+            estimate over the decisions so far (:meth:`observe`, fed by
+            :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy`), :math:`\delta_{high}` that
+            times ``high / low``; no prior passes before ``calibrate`` such decisions. ``low``
+            and ``high`` (0.15 / 0.30) are the shipped flow policy's measured scale; another
+            policy has its own (the diffusion policies here: 0.24 and 0.54, docs/results.md).
+            Defaults to ``None`` (the fixed ``low`` / ``high``).
         step_count (callable, optional): ``t0 [B] -> [B]`` network evaluations of a chain
             started at ``t0``, for a sampler whose count is not :math:`\lceil t_0 N \rceil`
             (DDIM's nearest grid step, :meth:`~rts_torchrl.modules.PriorGuidedDDIMSampler.start_steps`);
@@ -301,8 +309,11 @@ class PolicyAgreementGate(KeyedModule):
     _in = ("prior", "mean_action", "has_prior", "t0")
     _out = ("has_prior", "t0", "agreement")
 
+    #: the most recent own-chunk distances kept for the online scale
+    SPREAD_WINDOW = 1000
+
     def __init__(self, *, low: float = 0.15, high: float = 0.30, num_steps: int | None = None,
-                 action_transform=None, step_count=None) -> None:
+                 action_transform=None, step_count=None, calibrate: int | None = None) -> None:
         owner = "PolicyAgreementGate"
         check_number(low, owner, "low", low=0.0)
         check_number(high, owner, "high", low=0.0)
@@ -314,9 +325,44 @@ class PolicyAgreementGate(KeyedModule):
         self.low, self.high = float(low), float(high)
         if step_count is not None and num_steps is None:
             raise ValueError(f"{owner}: step_count needs num_steps (the chain's full length).")
+        if calibrate is not None and (isinstance(calibrate, bool) or int(calibrate) < 1):
+            raise ValueError(f"{owner}: calibrate must be None or a number of decisions >= 1, "
+                             f"got {calibrate!r}.")
         self.num_steps = None if num_steps is None else int(num_steps)
         self.action_transform = action_transform
         self.step_count = step_count
+        self.calibrate = None if calibrate is None else int(calibrate)
+        self._spread: list[float] = []
+
+    def observe(self, chunk: torch.Tensor, mean_action: torch.Tensor) -> None:
+        """Records the distances of unsteered chunks ``[B, H, A]`` (the policy's own samples,
+        environment action space) from its mean-action estimates ``[B, H, A]``: the online
+        scale's data (a no-op without ``calibrate``)."""
+        if self.calibrate is None or chunk.shape[0] == 0:
+            return
+        if self.action_transform is not None:
+            chunk, mean_action = self.action_transform(chunk), self.action_transform(mean_action)
+        self._spread.extend(prior_disagreement(chunk, mean_action).tolist())
+        del self._spread[:-self.SPREAD_WINDOW]
+
+    def scale(self) -> tuple[float, float] | None:
+        r"""``(low, high)`` in use: the fixed ones, or the online ones (``None`` while fewer
+        than ``calibrate`` decisions were observed: no prior passes then).
+
+        Examples:
+            >>> gate = PolicyAgreementGate(calibrate=3)
+            >>> gate.scale() is None
+            True
+            >>> gate.observe(torch.zeros(3, 2, 1), torch.tensor([0.2, 0.4, 0.6]).reshape(3, 1, 1).expand(3, 2, 1))
+            >>> [round(v, 3) for v in gate.scale()]
+            [0.4, 0.8]
+        """
+        if self.calibrate is None:
+            return self.low, self.high
+        if len(self._spread) < self.calibrate:
+            return None
+        low = float(torch.tensor(self._spread).median())
+        return low, low * self.high / self.low
 
     def saves_a_step(self, t0: torch.Tensor) -> torch.Tensor:
         r"""``[B]`` bool: whether starting at ``t0`` saves an Euler step of ``num_steps``
@@ -356,7 +402,11 @@ class PolicyAgreementGate(KeyedModule):
         if self.action_transform is not None:
             prior, mean = self.action_transform(prior), self.action_transform(mean)
         delta = prior_disagreement(prior, mean)
-        strength = agreement_strength(delta, low=self.low, high=self.high)
+        scale = self.scale()
+        if scale is None:  # online scale not measured yet: no prior passes
+            strength = torch.zeros_like(delta)
+        else:
+            strength = agreement_strength(delta, low=scale[0], high=scale[1])
         t0 = evidence_t0(tensordict.get(keys.t0), strength)
         has = incoming & (strength > 0)
         if self.num_steps is not None:

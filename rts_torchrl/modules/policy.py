@@ -588,6 +588,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
             extra["weights"] = td.get(keys.weights)
         x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior, **extra)
         chunk = policy.unnormalize(x)
+        if self.agreement_gate is not None and self.agreement_gate.calibrate is not None:
+            # the policy's own (unsteered) chunks: the gate's online scale
+            own = ~has_prior
+            self.agreement_gate.observe(chunk[own], td.get(keys.mean_action)[own])
         try:
             check_finite(chunk, type(self).__name__, "the sampled chunk")
         except ValueError as err:

@@ -93,3 +93,16 @@ def test_cli_bad_input_is_one_line_before_anything_runs(tmp_path, argv, message)
     assert text.startswith(f"rts {' '.join(argv[:2]) if argv[0] == 'memory' else argv[0]}: ")
     assert "\n" not in text and "Traceback" not in text
     assert not (tmp_path / "out").exists()
+
+
+def test_agreement_scale_is_fixed_or_online_and_keeps_cached_run_ids():
+    from rts_torchrl.deploy.ablation import _run_id
+    from rts_torchrl.deploy.config import DeployConfig, RtSConfig
+
+    with pytest.raises(ValueError, match="agreement_scale must be 'fixed' or 'online'"):
+        RtSConfig(agreement_scale="median")
+    fixed = DeployConfig(logger="", progress=False)
+    online = DeployConfig(logger="", progress=False, rts={"agreement_scale": "online"})
+    # the default leaves the ids of runs cached before it existed unchanged; online is new
+    assert _run_id(fixed, "rts") != _run_id(online, "rts")
+    assert _run_id(fixed, "base") == _run_id(online, "base")

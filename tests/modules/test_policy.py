@@ -729,3 +729,33 @@ def test_dtw_is_skipped_when_too_few_source_episodes_are_left(episodes):
     assert td["rts", "source_episodes"].item() == episodes  # logged also where skipped
     if episodes == 2:
         assert torch.equal(td["vla_action", "chunk"], base_chunk(plain, obs, noise))
+
+
+def test_agreement_gate_online_scale_is_the_policys_own_spread():
+    actor, policy = flow_policy()
+    obs = torch.randn(1, OBS)
+    cond = policy.encode(TensorDict(observation=obs, batch_size=[1]))
+    noise = torch.randn(1, H, A)
+    mean = policy.unnormalize(noise - policy.velocity(noise, torch.ones(1), cond))[0]
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs.expand(5, OBS), mean.expand(5, H, A), episode=torch.arange(5))
+    gate = PolicyAgreementGate(low=0.15, high=0.30, num_steps=policy.num_steps,
+                               action_transform=policy.normalize, calibrate=2)
+    rts = RetrieveThenSteerPolicy(policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
+                                  guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    spreads = []
+    for step in range(3):
+        td = decide(rts, obs, noise)
+        if step < 2:
+            # not calibrated yet: no prior passes, the chunk is the policy's own
+            assert not td["rts", "has_prior"].item()
+            own = td["vla_action", "chunk"]
+            spreads.append(float((policy.normalize(own) - policy.normalize(td["rts", "mean_action"]))
+                                 .pow(2).mean().sqrt()))
+            assert torch.equal(own, base_chunk(policy, obs, noise))
+    # the scale after two own chunks: their median distance, twice that as the upper bound
+    low, high = gate.scale()
+    assert low == pytest.approx(float(torch.tensor(spreads).median()), rel=1e-5)
+    assert high == pytest.approx(2 * low, rel=1e-5)
+    assert td["rts", "has_prior"].item()  # the prior is the mean action itself: distance 0
+    assert gate._spread == pytest.approx(spreads)  # steered decisions are not observed
