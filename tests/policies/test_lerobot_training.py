@@ -22,7 +22,6 @@ from rts_torchrl.policies.lerobot_training import (  # noqa: E402
     train_lerobot_diffusion,
 )
 
-
 ROOT = Path(__file__).resolve().parents[2]
 
 
