@@ -265,7 +265,7 @@ class PolicyAgreementGate(KeyedModule):
             :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy`), :math:`\delta_{high}` that
             times ``high / low``; no prior passes before ``calibrate`` such decisions. ``low``
             and ``high`` (0.15 / 0.30) are the shipped flow policy's measured scale; another
-            policy has its own (the diffusion policies here: 0.24 and 0.54, docs/results.md).
+            policy has its own (the diffusion policies here: about 0.26 and 0.50, docs/guide.md).
             Defaults to ``None`` (the fixed ``low`` / ``high``).
         step_count (callable, optional): ``t0 [B] -> [B]`` network evaluations of a chain
             started at ``t0``, for a sampler whose count is not :math:`\lceil t_0 N \rceil`
