@@ -28,13 +28,14 @@ from _report import format_table, write_section  # noqa: E402
 from rts_torchrl.deploy.ablation import _merge, _run_id, study_variants  # noqa: E402
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
 
+_FLOW = "checkpoints/transfer_cube_ee_flow.pt"
 _DIFFUSION = "checkpoints/transfer_cube_ee_diffusion.pt"
 _LEROBOT = "checkpoints/transfer_cube_ee_lerobot_diffusion"
 _ONLINE = {"agreement_scale": "online"}
 #: (task, policy kind, checkpoint, RtS sampler, RtS settings of the RtS column)
 POLICIES = [
-    ("transfer_cube", "flow (ReferenceVLA)", "checkpoints/transfer_cube_ee_flow.pt",
-     "prior_guided_flow", {}),
+    ("transfer_cube", "flow (ReferenceVLA)", _FLOW, "prior_guided_flow", {}),
+    ("transfer_cube", "flow (ReferenceVLA), gate scale online", _FLOW, "prior_guided_flow", _ONLINE),
     ("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale fixed", _DIFFUSION,
      "prior_guided_ddim", {}),
     ("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale online", _DIFFUSION,
