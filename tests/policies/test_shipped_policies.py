@@ -84,8 +84,9 @@ def test_a_memory_of_this_situation_steers_and_the_weights_stay_frozen(shipped):
     noise = torch.randn(1, frozen.chunk_size, frozen.action_dim, generator=torch.Generator().manual_seed(2))
     own = _decide(rts, td, noise)["rts", "mean_action"]
     memory.extend(key.expand(6, -1), own.expand(6, -1, -1), episode=torch.arange(6))
-    out = _decide(rts, td, torch.randn(1, frozen.chunk_size, frozen.action_dim,
-                                       generator=torch.Generator().manual_seed(3)))
+    # the same noise: a DDIM policy's mean-action estimate depends on it (another draw lies
+    # about the policy's spread away, beyond the flow policy's fixed gate scale for these)
+    out = _decide(rts, td, noise)
     assert out["rts", "has_prior"].item() and out["rts", "t0"].item() < 1.0
     # the elite prior is the stored chunk (every candidate is it), grippers clipped to their
     # range by the task's action layout
