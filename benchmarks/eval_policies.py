@@ -125,8 +125,10 @@ def main() -> int:
             runs = _runs(Path(args.out), deploy, args.seeds, rts)
             shift_arg = "env.shift=none" if shift == "none" else \
                 f"'env.shift={{layout: {shift['layout']}}}' env.shift_seed=0"
-            command = (f"OMP_NUM_THREADS=1 rts ablate 'study=[best_of_n]' \"variant=['full RtS',"
-                       f"'best-of-4, density verifier']\" 'seeds={args.seeds}' "
+            # the best-of-4 column does not read the RtS settings: its runs are the fixed row's
+            variants = "'full RtS'" if rts else "'full RtS','best-of-4, density verifier'"
+            command = (f"OMP_NUM_THREADS=1 rts ablate 'study=[best_of_n]' \"variant=[{variants}]\" "
+                       f"'seeds={args.seeds}' "
                        f"episodes={args.episodes} {shift_arg} checkpoint={checkpoint} "
                        f"sampler={sampler} out_dir={args.out} logger= report=false"
                        + "".join(f" rts.{k}={v}" for k, v in rts.items()))
@@ -146,8 +148,12 @@ def main() -> int:
             "and sampler noise. Best-of-4 is `sampler=best_of_n num_samples=4 verifier=density` "
             "(RtS's gates and memory, four chunks, the one the memory's kernel density scores "
             "highest). Latency: the steered arm's decisions replayed through the base sampler "
-            "and the arm, interleaved (median ratio per seed). Commands (one per row, the "
-            "`base` arm comes with the study), then `python benchmarks/eval_policies.py`:",
+            "and the arm, interleaved (median ratio per seed; `-`: the cached run predates the "
+            "replay). Commands (one per row; the `base` arm comes with the study; a run "
+            "already cached by another study, e.g. the flow rows' best_of_n and shifts runs "
+            "above, is read, not re-run; a gate-scale-online row's best-of-4 column is the "
+            "fixed row's run, best-of-N has no agreement gate), then "
+            "`python benchmarks/eval_policies.py`:",
             "",
             "```bash",
             *commands,

@@ -338,7 +338,9 @@ class RtSConfig:
             shipped flow policy's measured scale) or ``"online"`` (``agreement_low`` becomes
             the median distance of the policy's own unsteered chunks from its mean action
             over the deployment's first decisions and on, ``agreement_high`` keeps its ratio
-            to it; no prior before 20 decisions): use ``online`` for any other policy.
+            to it; no prior before 20 decisions). ``online`` opens the gate for policies
+            with a wider spread (the diffusion ones here) but is stricter than ``fixed`` on
+            the shipped flow policy (docs/guide.md), so it is not the default.
         same_task: retrieve only the entries of ``env.task`` (a memory that several tasks
             write to, e.g. a fleet's with ``scope=task``); ``false`` retrieves from every
             entry.
