@@ -67,8 +67,9 @@ class TrainConfig:
     save_every: int = 250
     seed: int = 0
     #: continue from this checkpoint's weights (same architecture; its ``kind``,
-    #: ``num_steps`` and ``beta_schedule`` may differ: a diffusion policy can start from a flow
-    #: policy's weights; the noise schedule buffer is the new configuration's)
+    #: ``num_steps``, ``beta_schedule`` and, as many, ``instructions`` may differ: a diffusion
+    #: policy can start from a flow policy's weights, an insertion policy from a transfer-cube
+    #: one; the noise schedule buffer is the new configuration's)
     init_from: str | None = None
     eval_every: int = 0  #: run the policy in the env every this many steps (0 = never)
     eval_episodes: int = 10  #: episodes per periodic evaluation (seeds 10000.., not demo seeds)
@@ -211,7 +212,10 @@ def train_reference_policy(
         start_from = ReferenceVLA.load(cfg.init_from)
         same_architecture = dataclasses.replace(
             start_from.config, kind=config.kind, num_steps=config.num_steps,
-            beta_schedule=config.beta_schedule)
+            beta_schedule=config.beta_schedule,
+            # another task's instructions, as many: the embedding rows carry over
+            instructions=(config.instructions if len(config.instructions)
+                          == len(start_from.config.instructions) else start_from.config.instructions))
         if same_architecture != config:
             raise ValueError(
                 f"train_reference_policy: TrainConfig.init_from={cfg.init_from} has configuration {start_from.config}, "

@@ -209,3 +209,17 @@ def test_a_diffusion_policy_starts_from_a_flow_policys_weights(tiny_dataset, tmp
                                progress=False)
     with pytest.raises(ValueError, match="beta_schedule"):
         ReferenceVLAConfig(beta_schedule="sigmoid")
+
+
+def test_another_tasks_policy_starts_from_these_weights(tiny_dataset, tmp_path):
+    def make_env():
+        return AlohaBimanualEnv("insertion", cameras=("top",), image_size=(32, 32), max_steps=16)
+
+    record_demos(make_env, Wiggle(), 1, tmp_path / "insertion", keep_failures=True, progress=False)
+    train_reference_policy(tiny_config(tiny_dataset, tmp_path / "cube.pt", steps=2), progress=False)
+    train_reference_policy(tiny_config(tmp_path / "insertion", tmp_path / "peg.pt", steps=0,
+                                       init_from=str(tmp_path / "cube.pt")), progress=False)
+    cube, peg = ReferenceVLA.load(tmp_path / "cube.pt"), ReferenceVLA.load(tmp_path / "peg.pt")
+    assert cube.config.instructions != peg.config.instructions  # one each, another task's
+    assert torch.equal(cube.instruction_emb.weight, peg.instruction_emb.weight)
+    assert torch.equal(cube.expert.layers[0].linear1.weight, peg.expert.layers[0].linear1.weight)
