@@ -331,17 +331,22 @@ class DDIMSampler(Sampler):
         eps = policy.denoise(noise, steps, cond)
         return eps, (noise - math.sqrt(1.0 - ab) * eps) / math.sqrt(ab)
 
+    def start_index(self, t0: Tensor, num_train: int, num_steps: int) -> Tensor:
+        """``[B]`` index of the grid step closest to the timestep ``round(t0 T) - 1``
+        (:meth:`DDPMSampler.start_index`), where :class:`PriorGuidedDDIMSampler` starts."""
+        grid = self.grid(num_train, num_steps)
+        target = DDPMSampler.start_index(t0, num_train)
+        return (grid.unsqueeze(0) - target.reshape(-1, 1)).abs().argmin(-1).reshape(t0.shape)
+
     def start_steps(self, t0: Tensor, num_train: int, num_steps: int) -> Tensor:
         """``[B]`` network evaluations of :class:`PriorGuidedDDIMSampler` started at ``t0``
-        (the grid index closest to ``t0 * T``, plus one).
+        (:meth:`start_index` plus one).
 
         Examples:
             >>> DDIMSampler().start_steps(torch.tensor([1.0, 0.9, 0.85, 0.5]), 100, 10)
             tensor([10, 10,  9,  6])
         """
-        grid = self.grid(num_train, num_steps)
-        target = DDPMSampler.start_index(t0, num_train)
-        return (grid.unsqueeze(0) - target.reshape(-1, 1)).abs().argmin(-1).reshape(t0.shape) + 1
+        return self.start_index(t0, num_train, num_steps) + 1
 
     def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
                  first_eps=None):
@@ -366,8 +371,7 @@ class PriorGuidedDDIMSampler(DDIMSampler):
         abar = policy.alphas_cumprod.to(noise)
         n_train = abar.shape[0]
         grid = self.grid(n_train, policy.num_steps)
-        target = DDPMSampler.start_index(t0, n_train)
-        start = (grid.unsqueeze(0) - target.unsqueeze(-1)).abs().argmin(-1)
+        start = self.start_index(t0, n_train, policy.num_steps)
         start = torch.where(has_prior, start, torch.full_like(start, grid.numel() - 1))
         x = _forward_noised(prior, noise, abar[grid[start]], has_prior)
         return self.run(policy, cond, x, start, grid, first_eps=first_eps, noise_rows=~has_prior)
