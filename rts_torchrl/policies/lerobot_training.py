@@ -33,6 +33,7 @@ from torchrl.envs.transforms import ActionChunkTransform
 from rts_torchrl._io import atomic_write_json
 from rts_torchrl.keys import STATE_KEY
 from rts_torchrl.policies._lerobot_import import import_lerobot
+from rts_torchrl.policies.loading import lerobot_config
 
 __all__ = ["LeRobotDiffusionTrainConfig", "train_lerobot_diffusion", "load_lerobot_diffusion",
            "is_lerobot_checkpoint", "ENV_STATE_KEY"]
@@ -275,13 +276,7 @@ def train_lerobot_diffusion(cfg: LeRobotDiffusionTrainConfig, *, progress: bool 
 def is_lerobot_checkpoint(path) -> bool:
     """Whether ``path`` is a LeRobot pretrained-policy directory (``config.json`` with a
     ``type``), as :func:`train_lerobot_diffusion` writes."""
-    p = Path(path)
-    if not (p / "config.json").is_file():
-        return False
-    try:
-        return "type" in json.loads((p / "config.json").read_text())
-    except (OSError, ValueError):
-        return False
+    return lerobot_config(path) is not None
 
 
 def load_lerobot_diffusion(path):
@@ -295,14 +290,15 @@ def load_lerobot_diffusion(path):
     Raises:
         ValueError: ``path`` is not a LeRobot ``diffusion`` policy directory.
     """
-    from rts_torchrl.policies.lerobot_adapters import LeRobotDiffusionAdapter
+    from rts_torchrl.policies.lerobot_adapters import LeRobotDiffusionAdapter, default_key_map
 
     p = Path(path)
-    if not is_lerobot_checkpoint(p):
+    config = lerobot_config(p)
+    if config is None:
         raise ValueError(f"load_lerobot_diffusion: {path} is not a LeRobot pretrained-policy "
                          "directory (no config.json with a 'type'); train one with "
                          "`rts train-lerobot`.")
-    kind = json.loads((p / "config.json").read_text())["type"]
+    kind = config["type"]
     if kind != "diffusion":
         raise ValueError(f"load_lerobot_diffusion: {path} holds a LeRobot {kind!r} policy, not "
                          "'diffusion'.")
@@ -316,10 +312,9 @@ def load_lerobot_diffusion(path):
     if normalizer is None or _ACTION not in normalizer.stats:
         raise ValueError(f"load_lerobot_diffusion: {p / _PREPROCESSOR} holds no action "
                          "statistics (a NormalizerProcessorStep with 'action').")
-    key_map = {name: (ENV_STATE_KEY if name == _ENV else None) for name in policy.config.input_features}
-    from rts_torchrl.policies.lerobot_adapters import default_key_map
-
-    key_map = {**default_key_map(policy.config), **{k: v for k, v in key_map.items() if v is not None}}
+    key_map = default_key_map(policy.config)
+    if _ENV in key_map:  # the object poses live where the env and the demos keep them
+        key_map[_ENV] = ENV_STATE_KEY
     adapter = LeRobotDiffusionAdapter(policy, key_map=key_map, preprocessor=preprocessor,
                                       action_stats=normalizer.stats[_ACTION])
     adapter.extra = json.loads((p / _SUMMARY).read_text()) if (p / _SUMMARY).is_file() else {}

@@ -11,7 +11,23 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-__all__ = ["load_policy", "policy_chunk_size"]
+__all__ = ["load_policy", "policy_chunk_size", "lerobot_config"]
+
+
+def lerobot_config(path) -> dict | None:
+    """The ``config.json`` of the LeRobot pretrained-policy directory ``path`` (a mapping
+    with a ``type``), or ``None`` when ``path`` is not one (no file, unreadable, no type).
+
+    Examples:
+        >>> lerobot_config("no/such/directory") is None
+        True
+    """
+    p = Path(path) / "config.json"
+    try:
+        config = json.loads(p.read_text())
+    except (OSError, ValueError):
+        return None
+    return config if isinstance(config, dict) and "type" in config else None
 
 
 def load_policy(path):
@@ -45,11 +61,5 @@ def policy_chunk_size(path) -> int | None:
     """The chunk size of the policy at ``path`` read from its configuration alone (no
     weights loaded): a LeRobot directory's ``horizon``; ``None`` for a file (the caller
     reads a ReferenceVLA checkpoint's ``config``) or when the directory does not say."""
-    p = Path(path) / "config.json"
-    if not p.is_file():
-        return None
-    try:
-        horizon = json.loads(p.read_text()).get("horizon")
-    except (OSError, ValueError):
-        return None
+    horizon = (lerobot_config(path) or {}).get("horizon")
     return horizon if isinstance(horizon, int) and not isinstance(horizon, bool) else None
