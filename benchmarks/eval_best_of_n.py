@@ -22,8 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import format_table, write_section  # noqa: E402
 
-from rts_torchrl.deploy.ablation import _merge, _run_id, study_variants  # noqa: E402
-from rts_torchrl.deploy.config import DeployConfig  # noqa: E402
+from rts_torchrl.deploy.ablation import cached_runs, study_variants  # noqa: E402
 
 
 def main() -> int:
@@ -52,22 +51,15 @@ def main() -> int:
     for name, override in study_variants("best_of_n"):
         if args.variants and override and name not in args.variants and name != "full RtS":
             continue
-        arm = "base" if override is None else "rts"
-        wins, ratios = [], []
-        for seed in args.seeds:
-            raw = _merge(dict(deploy), {"seed": seed, "progress": False})
-            cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
-            path = Path(args.out) / "runs" / _run_id(cfg, arm) / f"seed{seed}.json"
-            if not path.exists():
-                raise SystemExit(f"{path} is missing: run rts ablate 'study=[best_of_n]' "
-                                 f"'seeds={args.seeds}' episodes={args.episodes} {shift_arg} "
-                                 f"out_dir={args.out} first.")
-            run = json.loads(path.read_text())
-            records = sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))
-            wins += [float(r["success"]) for r in records]
-            lat = run.get("info", {}).get("latency")
-            if lat is not None:
-                ratios.append(float(lat["paired_ratio"]))
+        runs = cached_runs(args.out, deploy, override, args.seeds)
+        if runs is None:
+            raise SystemExit(f"the runs of {name!r} are missing: run rts ablate "
+                             f"'study=[best_of_n]' 'seeds={args.seeds}' episodes={args.episodes} "
+                             f"{shift_arg} out_dir={args.out} first.")
+        wins = [float(r["success"]) for run in runs
+                for r in sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))]
+        ratios = [float(run["info"]["latency"]["paired_ratio"]) for run in runs
+                  if run.get("info", {}).get("latency") is not None]
         if name == "full RtS" and not ratios and not args.nominal:
             for seed in args.seeds:
                 path = Path(args.rts_latency) / f"s{seed}" / "results.json"

@@ -15,7 +15,6 @@ Run: ``python benchmarks/eval_policies.py`` (``--out`` the ablation's out_dir).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -25,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _report import format_table, write_section  # noqa: E402
 
-from rts_torchrl.deploy.ablation import _merge, _run_id, study_variants  # noqa: E402
-from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
+from rts_torchrl.deploy.ablation import _merge, cached_runs, study_variants  # noqa: E402
+from rts_torchrl.deploy.config import resolve_checkpoint  # noqa: E402
 
 _FLOW = "checkpoints/transfer_cube_ee_flow.pt"
 _DIFFUSION = "checkpoints/transfer_cube_ee_diffusion.pt"
@@ -51,32 +50,26 @@ ARMS = ("base", "full RtS", "best-of-4, density verifier")
 
 
 def _runs(out: Path, deploy: dict, seeds: list[int], rts: dict) -> dict[str, dict | None]:
-    """Per variant: success (pooled, seed-major) and per-seed latency ratios, or ``None``;
-    ``rts`` settings apply to the full RtS variant."""
+    """Per variant: success (pooled, seed-major), per-seed latency ratios and the share of
+    steered decisions, or ``None`` when not cached; ``rts`` settings apply to full RtS."""
     found = {}
     for name, override in study_variants("best_of_n"):
         if name not in ARMS:
             continue
         if name == "full RtS" and rts:
             override = _merge(dict(override), {"rts": dict(rts)})
-        arm = "base" if override is None else "rts"
-        wins, ratios, steered = [], [], []
-        for seed in seeds:
-            raw = _merge(dict(deploy), {"seed": seed, "progress": False})
-            cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
-            path = out / "runs" / _run_id(cfg, arm) / f"seed{seed}.json"
-            if not path.exists():
-                wins = None
-                break
-            run = json.loads(path.read_text())
-            records = sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))
-            wins += [float(r["success"]) for r in records]
-            steered += [float(r.get("prior_fraction", 0.0)) for r in records]
-            lat = run.get("info", {}).get("latency")
-            if lat is not None:
-                ratios.append(float(lat["paired_ratio"]))
-        found[name] = None if wins is None else {"wins": torch.tensor(wins), "ratios": ratios,
-                                                 "steered": sum(steered) / len(steered)}
+        runs = cached_runs(out, deploy, override, seeds)
+        if runs is None:
+            found[name] = None
+            continue
+        records = [r for run in runs
+                   for r in sorted(run["records"], key=lambda r: (r["env"], r["env_episode"]))]
+        ratios = [float(run["info"]["latency"]["paired_ratio"]) for run in runs
+                  if run.get("info", {}).get("latency") is not None]
+        found[name] = {"wins": torch.tensor([float(r["success"]) for r in records]),
+                       "ratios": ratios,
+                       "steered": sum(float(r.get("prior_fraction", 0.0)) for r in records)
+                       / len(records)}
     return found
 
 

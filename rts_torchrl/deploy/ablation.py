@@ -27,7 +27,8 @@ from rts_torchrl.deploy.plots import plot_study
 from rts_torchrl.deploy.summary import paired_difference
 from rts_torchrl.envs.episodes import EpisodeRecord
 
-__all__ = ["STUDIES", "study_variants", "run_ablation", "ablation_table", "plot_study"]
+__all__ = ["STUDIES", "study_variants", "variant_config", "run_path", "cached_runs",
+           "run_ablation", "ablation_table", "plot_study"]
 
 _UNVERIFIED = {"verify": False, "truncate": False}
 _CRITIC = "checkpoints/transfer_cube_critic.pt"
@@ -153,6 +154,33 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     return f"{arm}-{hashlib.sha1(text.encode()).hexdigest()[:12]}"
 
 
+def variant_config(deploy: Mapping[str, Any], override: Mapping | None,
+                   seed: int) -> tuple[DeployConfig, str]:
+    """``(config, arm)`` of a study variant at ``seed``: the deployment settings ``deploy``
+    with the variant's ``override`` on top; a ``None`` override is the frozen base arm."""
+    arm = "base" if override is None else "rts"
+    raw = _merge(dict(deploy), {"seed": int(seed), "progress": False})
+    return DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]})), arm
+
+
+def run_path(out_dir: str | Path, cfg: DeployConfig, arm: str) -> Path:
+    """The cache file of ``cfg``'s ``arm`` run under ``out_dir`` (one per settings and seed)."""
+    return Path(out_dir) / "runs" / _run_id(cfg, arm) / f"seed{cfg.seed}.json"
+
+
+def cached_runs(out_dir: str | Path, deploy: Mapping[str, Any], override: Mapping | None,
+                seeds: Sequence[int]) -> list[dict] | None:
+    """The cached runs (``{"config", "info", "records"}``, one per seed) of a variant, as
+    :func:`run_ablation` wrote them; ``None`` when a seed's run is not cached."""
+    runs = []
+    for seed in seeds:
+        path = run_path(out_dir, *variant_config(deploy, override, seed))
+        if not path.exists():
+            return None
+        runs.append(json.loads(path.read_text()))
+    return runs
+
+
 def _run_cached(path: Path, cfg: DeployConfig, frozen, arm: str, bar) -> tuple[list, dict]:
     if path.exists():
         data = json.loads(path.read_text())
@@ -201,11 +229,8 @@ def run_ablation(
             if variants and name not in variants and override is not None:
                 continue
             for seed in seeds:
-                raw = _merge(dict(deploy), {"seed": int(seed), "progress": False})
-                arm = "base" if override is None else "rts"
-                cfg = DeployConfig.from_dict(_merge(_merge(raw, override or {}), {"arms": [arm]}))
-                plan.append((study, name, seed, cfg, arm, out / "runs" / _run_id(cfg, arm)
-                             / f"seed{seed}.json"))
+                cfg, arm = variant_config(deploy, override, seed)
+                plan.append((study, name, seed, cfg, arm, run_path(out, cfg, arm)))
     # every variant was validated when its config was built above, before anything runs
     frozen = load_policy(resolve_checkpoint(plan[0][3].checkpoint))
     episodes = plan[0][3].episodes
@@ -218,9 +243,8 @@ def run_ablation(
     start = time.perf_counter()
     # the base runs first for every seed (a study without a base row still needs it)
     for seed in seeds:
-        cfg = DeployConfig.from_dict(_merge(_merge(dict(deploy), {"seed": int(seed), "progress": False}),
-                                            {"arms": ["base"]}))
-        path = out / "runs" / _run_id(cfg, "base") / f"seed{seed}.json"
+        cfg, _ = variant_config(deploy, None, seed)
+        path = run_path(out, cfg, "base")
         bar.set_description(f"base (seed {seed})")
         if cached_only and not path.exists():
             continue

@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from rts_torchrl.deploy.ablation import _merge, _run_cached, _run_id, _seeded
+from rts_torchrl.deploy.ablation import _merge, _run_cached, _seeded, run_path
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint
 from rts_torchrl.deploy.summary import paired_difference
 
@@ -72,7 +72,7 @@ def run_grid(deploy: Mapping[str, Any], grid: str, seeds: Sequence[int], *, out_
     infos: dict[str, dict[int, dict]] = {}
     start = time.perf_counter()
     for name, seed, arm, cfg in plan:
-        path = out / "runs" / _run_id(cfg, arm) / f"seed{seed}.json"
+        path = run_path(out, cfg, arm)
         bar.set_description(f"{name}: {arm} (seed {seed})")
         if cached_only and not path.exists():
             continue
