@@ -151,6 +151,19 @@ def test_rts_deploy_runs_the_lerobot_policy(trained, tmp_path):
     result = run_deployment(cfg)
     assert set(result["summary"]) >= {"base", "rts"}
     assert result["summary"]["base"]["episodes"] == 2
+    import csv
+
+    from rts_torchrl.envs.episodes import EpisodeRecord
+
+    with open(tmp_path / "run" / "episodes.csv") as fh:
+        rows = {(r.arm, r.env_episode): r for r in map(EpisodeRecord.from_row, csv.DictReader(fh))}
+    base, rts = rows["base", 0], rows["rts", 0]
+    # the first episode: an empty memory, the same initial state and sampler noise -> the RtS
+    # arm is the base arm decision for decision; the unverified memory then holds its entries
+    assert rts.prior_fraction == 0.0 and rts.mean_t0 == 1.0
+    assert (rts.success, rts.max_stage, rts.completion, rts.decisions, rts.control_steps) == (
+        base.success, base.max_stage, base.completion, base.decisions, base.control_steps)
+    assert rts.committed and rts.memory_size > 0 and base.memory_size == 0
 
 
 def test_bad_settings_and_paths(tmp_path):
