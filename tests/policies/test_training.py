@@ -223,3 +223,20 @@ def test_another_tasks_policy_starts_from_these_weights(tiny_dataset, tmp_path):
     assert cube.config.instructions != peg.config.instructions  # one each, another task's
     assert torch.equal(cube.instruction_emb.weight, peg.instruction_emb.weight)
     assert torch.equal(cube.expert.layers[0].linear1.weight, peg.expert.layers[0].linear1.weight)
+    # the normalization is the new task's: the old one would put its actions far out
+    from rts_torchrl.envs import DemoDataset
+
+    _, own = build_training_buffer(DemoDataset(tmp_path / "insertion"),
+                                   tiny_config(tmp_path / "insertion", tmp_path / "x.pt"))
+    expected = ReferenceVLA(peg.config)
+    expected.set_normalization(**own)
+    own = {name: expected.state_dict()[name] for name in own}
+    assert all(torch.equal(peg.state_dict()[name], value) for name, value in own.items())
+    cube.set_normalization(**{name: value + 1.0 for name, value in own.items()})  # another task's
+    cube.save(tmp_path / "far.pt")
+    train_reference_policy(tiny_config(tmp_path / "insertion", tmp_path / "peg2.pt", steps=0,
+                                       init_from=str(tmp_path / "far.pt")), progress=False)
+    peg2 = ReferenceVLA.load(tmp_path / "peg2.pt")
+    for name, value in own.items():
+        assert torch.equal(peg2.state_dict()[name], value), name
+    assert torch.equal(cube.expert.layers[0].linear1.weight, peg2.expert.layers[0].linear1.weight)
