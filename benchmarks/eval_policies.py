@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
@@ -30,22 +31,43 @@ from rts_torchrl.deploy.config import resolve_checkpoint  # noqa: E402
 _FLOW = "checkpoints/transfer_cube_ee_flow.pt"
 _DIFFUSION = "checkpoints/transfer_cube_ee_diffusion.pt"
 _LEROBOT = "checkpoints/transfer_cube_ee_lerobot_diffusion"
+_INSERTION = "checkpoints/insertion_ee_flow.pt"
 _ONLINE = {"agreement_scale": "online"}
-#: (task, policy kind, checkpoint, RtS sampler, RtS settings of the RtS column)
-POLICIES = [
-    ("transfer_cube", "flow (ReferenceVLA)", _FLOW, "prior_guided_flow", {}),
-    ("transfer_cube", "flow (ReferenceVLA), gate scale online", _FLOW, "prior_guided_flow", _ONLINE),
-    ("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale fixed", _DIFFUSION,
-     "prior_guided_ddim", {}),
-    ("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale online", _DIFFUSION,
-     "prior_guided_ddim", _ONLINE),
-    ("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale fixed", _LEROBOT,
-     "prior_guided_ddim", {}),
-    ("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale online", _LEROBOT,
-     "prior_guided_ddim", _ONLINE),
-]
 SETTINGS = [("nominal", "none"), ("layout 0.1", {"layout": 0.1}),
             ("layout 0.3 (default shift)", {"layout": 0.3})]
+
+
+class Row(NamedTuple):
+    """One policy row group of the cross table."""
+
+    task: str
+    kind: str
+    checkpoint: str
+    sampler: str  #: the RtS column's sampler
+    rts: dict = {}  #: RtS settings of the RtS column
+    settings: list = SETTINGS
+    base_sampler: str | None = None  #: the base column's sampler (``None``: the policy kind's)
+    best_of_n: bool = True  #: run the best-of-4 column
+
+
+POLICIES = [
+    Row("transfer_cube", "flow (ReferenceVLA)", _FLOW, "prior_guided_flow"),
+    Row("transfer_cube", "flow (ReferenceVLA), gate scale online", _FLOW, "prior_guided_flow", _ONLINE),
+    Row("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale fixed", _DIFFUSION,
+        "prior_guided_ddim"),
+    Row("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale online", _DIFFUSION,
+        "prior_guided_ddim", _ONLINE),
+    Row("transfer_cube", "diffusion (ReferenceVLA, DDPM 100 steps, no gate)", _DIFFUSION,
+        "prior_guided_ddpm", settings=SETTINGS[:2], base_sampler="ddpm",
+        best_of_n=False),
+    # not a competent policy (docs/lerobot.md): the default shift was not run
+    Row("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale fixed", _LEROBOT,
+        "prior_guided_ddim", settings=SETTINGS[:2]),
+    Row("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale online", _LEROBOT,
+        "prior_guided_ddim", _ONLINE, settings=SETTINGS[:2]),
+    Row("insertion", "flow (ReferenceVLA)", _INSERTION, "prior_guided_flow",
+        settings=[("nominal", "none"), ("layout 0.3 (default shift)", {"layout": 0.3})]),
+]
 ARMS = ("base", "full RtS", "best-of-4, density verifier")
 
 
@@ -106,27 +128,35 @@ def main() -> int:
             return "-"
         return ", ".join(f"{r:.2f}x" for r in v["ratios"])
 
-    for task, kind, checkpoint, sampler, rts in POLICIES:
-        for setting, shift in SETTINGS:
+    for task, kind, checkpoint, sampler, rts, settings, base_sampler, best_of_n in POLICIES:
+        for setting, shift in settings:
             deploy = {"episodes": args.episodes, "checkpoint": checkpoint,
                       "sampler": {"name": sampler}, "logger": "",
                       "env": {"task": task, "shift": shift, "shift_seed": 0}}
+            if base_sampler is not None:
+                deploy["base_sampler"] = base_sampler
             if not resolve_checkpoint(checkpoint).exists():
                 print(f"{checkpoint} is missing: train it first (docs/policy.md)")
                 rows.append([task, kind, setting, *["no checkpoint"] * 3, "", "", "", "", ""])
                 continue
             runs = _runs(Path(args.out), deploy, args.seeds, rts)
-            shift_arg = "env.shift=none" if shift == "none" else \
-                f"'env.shift={{layout: {shift['layout']}}}' env.shift_seed=0"
+            if not best_of_n:
+                runs[ARMS[2]] = None
+            shift_arg = "env.shift=none" if shift == "none" else (
+                "'env.shift={" + ", ".join(f"{k}: {v}" for k, v in shift.items())
+                + "}' env.shift_seed=0")
             # the best-of-4 column does not read the RtS settings: its runs are the fixed row's
-            variants = "'full RtS'" if rts else "'full RtS','best-of-4, density verifier'"
+            variants = "'full RtS'" if rts or not best_of_n else "'full RtS','best-of-4, density verifier'"
             command = (f"OMP_NUM_THREADS=1 rts ablate 'study=[best_of_n]' \"variant=[{variants}]\" "
                        f"'seeds={args.seeds}' "
                        f"episodes={args.episodes} {shift_arg} checkpoint={checkpoint} "
-                       f"sampler={sampler} out_dir={args.out} logger= report=false"
+                       f"sampler={sampler}"
+                       + ("" if base_sampler is None else f" base_sampler={base_sampler}")
+                       + (" env.task=" + task if task != "transfer_cube" else "")
+                       + f" out_dir={args.out} logger= report=false"
                        + "".join(f" rts.{k}={v}" for k, v in rts.items()))
             commands.append(command)
-            if any(v is None for v in runs.values()):
+            if any(v is None for name, v in runs.items() if best_of_n or name != ARMS[2]):
                 print(f"missing runs for {kind} / {setting}: {command}")
             b, r, n = (runs[a] for a in ARMS)
             rows.append([task, kind, setting, rate(b), rate(r), rate(n), diff(r, b), diff(n, b),

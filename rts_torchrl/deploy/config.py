@@ -29,6 +29,8 @@ __all__ = [
     "AblateConfig",
     "EvaluateConfig",
     "MAX_SEED",
+    "SHIPPED_CHECKPOINTS",
+    "default_checkpoint",
     "resolve_checkpoint",
     "checkpoint_config",
     "check_seed",
@@ -47,6 +49,10 @@ LOGGERS = ("csv", "tensorboard", "wandb", "")
 #: the largest seed a command takes: env batches seed ``seed, seed + 1, ...`` with NumPy,
 #: whose seeds end at 2**32 - 1, so this leaves room for the batch and the attempts
 MAX_SEED = 2**31 - 1
+#: the reference policy shipped for each task (docs/policy.md): what ``checkpoint`` means
+#: when a command leaves it out
+SHIPPED_CHECKPOINTS = {"transfer_cube": "checkpoints/transfer_cube_ee_flow.pt",
+                       "insertion": "checkpoints/insertion_ee_flow.pt"}
 
 
 def _fail(owner: str, message: str) -> None:
@@ -159,7 +165,9 @@ def checkpoint_config(path, owner: str, *, name: str = "checkpoint",
     return dict(_CHECKPOINTS[key])
 
 
-def _check_execute(owner: str, execute: int, checkpoint: str) -> None:
+def _check_execute(owner: str, execute: int, checkpoint: str, task: str | None = None) -> None:
+    """``execute`` fits the checkpoint's chunk, and a ReferenceVLA checkpoint that knows its
+    instructions knows ``task``'s (a policy of another task fails at its first decision)."""
     from rts_torchrl.policies.loading import policy_chunk_size
 
     path = resolve_checkpoint(str(checkpoint))
@@ -170,10 +178,41 @@ def _check_execute(owner: str, execute: int, checkpoint: str) -> None:
                          "config.json (horizon); pass a ReferenceVLA checkpoint file or a "
                          "LeRobot pretrained-policy directory.")
     else:
-        chunk = checkpoint_config(checkpoint, owner).get("chunk_size")
+        config = checkpoint_config(checkpoint, owner)
+        chunk = config.get("chunk_size")
+        known = list(config.get("instructions") or ())
+        if task is not None and known:
+            from rts_torchrl.envs.tasks import get_task
+
+            instruction = get_task(task).instruction
+            if instruction not in known:
+                shipped = SHIPPED_CHECKPOINTS.get(task)
+                _fail(owner, f"checkpoint {str(checkpoint)!r} was trained for {known}, not for "
+                             f"task {task!r} ({instruction!r}); pass a policy of that task"
+                             + (f", e.g. checkpoint={shipped}." if shipped else "."))
     if isinstance(chunk, int) and execute > chunk:
         _fail(owner, f"execute={execute} exceeds the chunk size {chunk} of {checkpoint}; "
                      f"pass execute=1..{chunk}.")
+
+
+def default_checkpoint(owner: str, task: str, action_mode: str) -> str:
+    """The shipped reference policy of ``task`` (a command that names no ``checkpoint``).
+
+    Examples:
+        >>> default_checkpoint("rts deploy", "insertion", "ee")
+        'checkpoints/insertion_ee_flow.pt'
+        >>> default_checkpoint("rts deploy", "insertion", "joint")
+        Traceback (most recent call last):
+        ...
+        ValueError: rts deploy: no policy is shipped for task 'insertion' in action mode 'joint' (the shipped ones act in 'ee'); pass checkpoint=<your checkpoint>.
+    """
+    if task not in SHIPPED_CHECKPOINTS:
+        _fail(owner, f"no policy is shipped for task {task!r} (shipped: {sorted(SHIPPED_CHECKPOINTS)}); "
+                     "pass checkpoint=<your checkpoint>.")
+    if action_mode != "ee":
+        _fail(owner, f"no policy is shipped for task {task!r} in action mode {action_mode!r} "
+                     "(the shipped ones act in 'ee'); pass checkpoint=<your checkpoint>.")
+    return SHIPPED_CHECKPOINTS[task]
 
 
 def resolve_checkpoint(path: str) -> Path:
@@ -506,7 +545,8 @@ class DeployConfig:
         ValueError: rts deploy: episodes must be >= 1, got 0.
     """
 
-    checkpoint: str = "checkpoints/transfer_cube_ee_flow.pt"
+    #: the frozen policy; ``None``: the task's shipped one (:data:`SHIPPED_CHECKPOINTS`)
+    checkpoint: str | None = None
     episodes: int = 60
     seed: int = 10_000
     execute: int = 10
@@ -539,6 +579,8 @@ class DeployConfig:
             value = getattr(self, name)
             if isinstance(value, Mapping):
                 setattr(self, name, _build(cls, value, f"{owner}: {name}"))
+        if self.checkpoint is None:
+            self.checkpoint = default_checkpoint(owner, self.env.task, self.env.action_mode)
         self.arms = list(self.arms)
         self.sampler = dict(self.sampler)
         _check_range(owner, "episodes", self.episodes, 1)
@@ -562,7 +604,7 @@ class DeployConfig:
 
             n = -(-int(self.episodes) // max(1, int(self.env.num_envs)))  # episodes per env
             resolve_episodes(self.video.episodes, n, f"{owner}: video.episodes")
-        _check_execute(owner, self.execute, self.checkpoint)
+        _check_execute(owner, self.execute, self.checkpoint, self.env.task)
         check_output_path(owner, "out_dir", self.out_dir)
 
     @classmethod
@@ -641,7 +683,8 @@ class EvaluateConfig:
     initial states of ``rts deploy seed=S``'s base arm.
     """
 
-    checkpoint: str = "checkpoints/transfer_cube_ee_flow.pt"
+    #: the policy; ``None``: the task's shipped one (:data:`SHIPPED_CHECKPOINTS`)
+    checkpoint: str | None = None
     episodes: int = 50
     seed: int = 10_000
     execute: int = 10
@@ -653,10 +696,12 @@ class EvaluateConfig:
         owner = "rts evaluate"
         if isinstance(self.env, Mapping):
             self.env = _build(EnvConfig, self.env, f"{owner}: env")
+        if self.checkpoint is None:
+            self.checkpoint = default_checkpoint(owner, self.env.task, self.env.action_mode)
         _check_range(owner, "episodes", self.episodes, 1)
         _check_range(owner, "execute", self.execute, 1)
         check_seed(owner, "seed", self.seed)
-        _check_execute(owner, self.execute, self.checkpoint)
+        _check_execute(owner, self.execute, self.checkpoint, self.env.task)
         if self.out is not None:
             check_output_path(owner, "out", self.out, kind="file")
 

@@ -5,18 +5,37 @@ from dataclasses import asdict
 import pytest
 
 from rts_torchrl.cli import build_config, load_config, main
-from rts_torchrl.deploy.config import AblateConfig, DeployConfig, EnvConfig, MemoryConfig, RtSConfig
+from rts_torchrl.deploy.config import (
+    AblateConfig,
+    DeployConfig,
+    EnvConfig,
+    EvaluateConfig,
+    MemoryConfig,
+    RtSConfig,
+)
 
 
 def test_yaml_holds_no_second_copy_of_the_defaults():
     # the composed default config is the dataclass's defaults, group by group
-    assert load_config("deploy", []) == asdict(DeployConfig())
+    # (checkpoint: None there, the task's shipped policy once built)
+    assert load_config("deploy", []) == {**asdict(DeployConfig()), "checkpoint": None}
     cfg = build_config("deploy", [])
     assert isinstance(cfg, DeployConfig) and isinstance(cfg.memory, MemoryConfig)
     assert cfg == DeployConfig()
     abl = build_config("ablate", ["study=[component]", "seeds=[5,6]"])
     assert isinstance(abl, AblateConfig) and abl.study == ["component"] and abl.seeds == [5, 6]
     assert abl.episodes == 40 and abl.deploy_config()["episodes"] == 40
+
+
+def test_a_command_without_checkpoint_runs_the_tasks_shipped_policy():
+    assert DeployConfig().checkpoint == "checkpoints/transfer_cube_ee_flow.pt"
+    assert build_config("deploy", ["env.task=insertion"]).checkpoint == "checkpoints/insertion_ee_flow.pt"
+    assert EvaluateConfig(env={"task": "insertion"}).checkpoint == "checkpoints/insertion_ee_flow.pt"
+    with pytest.raises(ValueError, match="in action mode 'joint'"):
+        DeployConfig(env={"action_mode": "joint"})
+    # another task's policy is refused before anything runs, naming the task's own
+    with pytest.raises(ValueError, match=r"trained for \['pick up the red cube.*checkpoint=checkpoints/insertion_ee_flow.pt"):
+        EvaluateConfig(env={"task": "insertion"}, checkpoint="checkpoints/transfer_cube_ee_flow.pt")
 
 
 def test_groups_and_overrides_compose_onto_the_schema():

@@ -24,6 +24,8 @@ _LEROBOT = pytest.mark.skipif(importlib.util.find_spec("lerobot") is None,
                               reason="needs the lerobot extra")
 SHIPPED = [
     pytest.param(("transfer_cube_ee_flow.pt", "prior_guided_flow", "flow_euler"), id="flow"),
+    pytest.param(("insertion_ee_flow.pt", "prior_guided_flow", "flow_euler", "insertion"),
+                 id="insertion-flow"),
     pytest.param(("transfer_cube_ee_diffusion.pt", "prior_guided_ddim", "ddim"), id="diffusion"),
     pytest.param(("transfer_cube_ee_lerobot_diffusion", "prior_guided_ddim", "ddim"),
                  id="lerobot-diffusion", marks=[_LEROBOT, pytest.mark.lerobot]),
@@ -32,12 +34,12 @@ SHIPPED = [
 
 @pytest.fixture(scope="module", params=SHIPPED)
 def shipped(request):
-    name, sampler, base = request.param
+    name, sampler, base, task = (*request.param, "transfer_cube")[:4]
     checkpoint = ROOT / "checkpoints" / name
     cfg = DeployConfig(checkpoint=str(checkpoint), sampler={"name": sampler}, episodes=1,
-                       env={"shift": "none"}, logger="", progress=False)
+                       env={"task": task, "shift": "none"}, logger="", progress=False)
     frozen = load_policy(checkpoint)
-    env = AlohaBimanualEnv("transfer_cube", cameras=frozen.cameras,
+    env = AlohaBimanualEnv(task, cameras=frozen.cameras,
                            **({"image_size": frozen.image_size} if frozen.image_size else {}),
                            seed=7)
     td = env.reset().unsqueeze(0)
