@@ -389,10 +389,11 @@ class DecisionNoise(_EpisodeTransform):
 
     The entry is ``[*B, H, A]`` at ``noise`` (the policy's ``("rts", "noise")``), written at
     reset and after every step; :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` reads
-    it instead of drawing its own. Only this initial noise is paired: random numbers a
-    sampler or an adapter draws itself (the stochastic DDPM sampler's per-step noise, the
-    LeRobot adapters' padding noise for ``max_action_dim > action_dim``) still come from
-    their own streams, so with those an unsteered RtS decision is not exactly the base arm's.
+    it instead of drawing its own. The stochastic DDPM sampler's per-step noise is a function
+    of this noise (:func:`~rts_torchrl.modules.samplers.chain_noise`), so it is paired too;
+    random numbers an adapter draws itself (the LeRobot adapters' padding noise for
+    ``max_action_dim > action_dim``) still come from their own streams, so with those an
+    unsteered RtS decision is not exactly the base arm's.
 
     Args:
         shape (tuple of int): ``(H, A)``, the policy's normalised chunk shape.

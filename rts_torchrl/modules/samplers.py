@@ -21,6 +21,7 @@ __all__ = [
     "Sampler",
     "FlowEulerSampler",
     "PriorGuidedFlowSampler",
+    "chain_noise",
     "DDPMSampler",
     "PriorGuidedDDPMSampler",
     "DDIMSampler",
@@ -54,6 +55,27 @@ def _forward_noised(prior: Tensor, noise: Tensor, abar: Tensor, has_prior: Tenso
     ab = abar.reshape(shape)
     noised = ab.sqrt() * prior + (1.0 - ab).sqrt() * noise
     return torch.where(has_prior.reshape(shape), noised, noise)
+
+
+def chain_noise(noise: Tensor, steps: int) -> Tensor:
+    r"""``[B, steps, *noise.shape[1:]]`` standard normal draws, row ``b`` from a generator
+    seeded by a hash of ``noise[b]``'s bytes: the per-step noise of a stochastic chain as a
+    function of its starting noise (the same row gives the same draws in any batch).
+
+    Examples:
+        >>> noise = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(0))
+        >>> z = chain_noise(noise, 5)
+        >>> z.shape, torch.equal(chain_noise(noise[1:2], 5)[0], z[1])
+        (torch.Size([3, 5, 4, 2]), True)
+    """
+    import hashlib
+
+    rows = []
+    for row in noise.detach().cpu().contiguous():
+        digest = hashlib.blake2b(row.reshape(-1).view(torch.uint8).numpy().tobytes(), digest_size=8)
+        gen = torch.Generator().manual_seed(int.from_bytes(digest.digest(), "little") >> 1)
+        rows.append(torch.randn((steps, *row.shape), generator=gen, dtype=noise.dtype))
+    return torch.stack(rows).to(noise.device) if rows else noise.new_empty((0, steps, *noise.shape[1:]))
 
 
 class Sampler:
@@ -178,7 +200,13 @@ class DDPMSampler(Sampler):
         stochastic (bool, optional): add :math:`\sigma_n z`. ``False`` gives the
             deterministic chain TorchRL's :class:`~torchrl.modules.DiffusionActor` runs under
             ``InteractionType.DETERMINISTIC``. Defaults to ``True``.
-        generator (torch.Generator, optional): source of the per-step noise.
+        generator (torch.Generator, optional): one stream the per-step noise is drawn from,
+            step after step. Without it (the default) each row's :math:`z_1 .. z_{T-1}` are
+            a function of that row's starting noise (:func:`chain_noise`): a chain is
+            reproducible from its noise tensor, whatever the batch, and two arms that share
+            the decision noise (``paired_noise``) share every :math:`z_n` too — a
+            prior-guided chain started at :math:`n_0` adds the base chain's :math:`z_n` at
+            each of its steps.
     """
 
     kind = "diffusion"
@@ -187,12 +215,19 @@ class DDPMSampler(Sampler):
         self.stochastic = stochastic
         self.generator = generator
 
+    def _chain_noise(self, noise: Tensor, num_train: int) -> Tensor | None:
+        if not self.stochastic or self.generator is not None:
+            return None
+        return chain_noise(noise, num_train)
+
     @staticmethod
     def start_index(t0: Tensor, num_train: int) -> Tensor:
         """Scheduler timestep closest to ``t0 * T``: ``n0 = round(t0 T) - 1`` clipped to ``[0, T-1]``."""
         return (torch.round(t0 * num_train) - 1).clamp(0, num_train - 1).to(torch.long)
 
-    def run(self, policy, cond, x: Tensor, n0: Tensor) -> Tensor:
+    def run(self, policy, cond, x: Tensor, n0: Tensor, z: Tensor | None = None) -> Tensor:
+        """The chain from timestep ``n0`` per row; ``z`` (``[B, T, H, A]``, optional) the
+        per-step noise, ``z[:, n]`` added at step ``n`` (else drawn from ``generator``)."""
         abar = policy.alphas_cumprod.to(device=x.device, dtype=torch.float64)
         prev = torch.cat([abar.new_ones(1), abar[:-1]])
         alphas = abar / prev
@@ -206,9 +241,9 @@ class DDPMSampler(Sampler):
                 eps = policy.denoise(x_sub, steps, cond_sub)
                 out = (x_sub - (b_n / math.sqrt(1.0 - ab_n)) * eps) / math.sqrt(a_n)
                 if self.stochastic and n > 0:
-                    z = torch.randn(x_sub.shape, generator=self.generator, dtype=x_sub.dtype,
-                                    device=x_sub.device)
-                    out = out + math.sqrt(b_n) * z
+                    z_n = z[:, n] if z is not None else torch.randn(
+                        x_sub.shape, generator=self.generator, dtype=x_sub.dtype, device=x_sub.device)
+                    out = out + math.sqrt(b_n) * z_n
                 return out
 
             x = _masked_update(x, active, cond, step)
@@ -218,7 +253,7 @@ class DDPMSampler(Sampler):
         self._check(policy)
         n_train = policy.alphas_cumprod.shape[0]
         n0 = torch.full((noise.shape[0],), n_train - 1, dtype=torch.long, device=noise.device)
-        return self.run(policy, cond, noise, n0)
+        return self.run(policy, cond, noise, n0, self._chain_noise(noise, n_train))
 
 
 class PriorGuidedDDPMSampler(DDPMSampler):
@@ -241,7 +276,7 @@ class PriorGuidedDDPMSampler(DDPMSampler):
         n0 = torch.where(has_prior, self.start_index(t0, n_train),
                          torch.full_like(has_prior, n_train - 1, dtype=torch.long))
         x = _forward_noised(prior, noise, abar[n0], has_prior)
-        return self.run(policy, cond, x, n0)
+        return self.run(policy, cond, x, n0, self._chain_noise(noise, n_train))
 
 
 class DDIMSampler(Sampler):

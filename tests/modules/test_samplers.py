@@ -296,6 +296,40 @@ class TestDDPM:
             policy, cond, noise, prior=torch.randn(4, H, A), t0=torch.full((4,), 0.4), has_prior=has)
         assert torch.equal(out[~has], base[~has])
 
+    def test_stochastic_chain_noise_is_the_decisions_and_shared_with_the_base(self):
+
+        _, policy = mlp_diffusion(num_steps=20)
+        cond = policy.encode(TensorDict(observation=torch.randn(4, 4), batch_size=[4]))
+        noise = torch.randn(4, H, A)
+        base = DDPMSampler()(policy, cond, noise)
+        # a function of the noise: the same call again, and each row alone, give the same chunk
+        assert torch.equal(DDPMSampler()(policy, cond, noise), base)
+        # (close, not equal: the network's matmuls round differently at another batch size)
+        torch.testing.assert_close(DDPMSampler()(policy, cond[2:3], noise[2:3])[0], base[2])
+        assert not torch.equal(DDPMSampler()(policy, cond, torch.randn(4, H, A)), base)
+        # a stochastic guided call: rows without a prior are the base chain bit for bit
+        has = torch.tensor([False, True, False, True])
+        out = PriorGuidedDDPMSampler()(policy, cond, noise, prior=torch.randn(4, H, A),
+                                       t0=torch.full((4,), 0.4), has_prior=has)
+        assert torch.equal(out[~has], base[~has])
+
+    def test_a_guided_chain_adds_the_base_chains_noise_at_each_step(self):
+        from rts_torchrl.modules.samplers import chain_noise
+
+        policy = ZeroNoise(num_train=20)
+        noise, prior = torch.randn(1, H, A, dtype=F64), torch.randn(1, H, A, dtype=F64)
+        out = PriorGuidedDDPMSampler()(policy, empty_cond(policy, 1), noise, prior=prior,
+                                       t0=torch.tensor([0.5], dtype=F64), has_prior=torch.tensor([True]))
+        abar = policy.abar
+        alphas = abar / torch.cat([abar.new_ones(1), abar[:-1]])
+        z = chain_noise(noise, 20)
+        x = abar[9].sqrt() * prior + (1 - abar[9]).sqrt() * noise  # n0 = round(0.5 * 20) - 1
+        for n in range(9, -1, -1):  # eps = 0: x_{n-1} = x_n / sqrt(alpha_n) + sigma_n z_n
+            x = x / alphas[n].sqrt()
+            if n > 0:
+                x = x + (1 - alphas[n]).sqrt() * z[:, n]
+        torch.testing.assert_close(out, x)
+
 
 class TestDDIM:
     def test_grid_and_chain_by_hand(self):
