@@ -57,6 +57,8 @@ POLICIES = [
         "prior_guided_ddim"),
     Row("transfer_cube", "diffusion (ReferenceVLA, DDIM), gate scale online", _DIFFUSION,
         "prior_guided_ddim", _ONLINE),
+    Row("transfer_cube", "diffusion (ReferenceVLA, DDIM), no agreement gate", _DIFFUSION,
+        "prior_guided_ddim", {"policy_agreement": False}, settings=SETTINGS[:2], best_of_n=False),
     Row("transfer_cube", "diffusion (ReferenceVLA, DDPM 100 steps, no gate)", _DIFFUSION,
         "prior_guided_ddpm", settings=SETTINGS[:2], base_sampler="ddpm",
         best_of_n=False),
@@ -66,7 +68,7 @@ POLICIES = [
     Row("transfer_cube", "LeRobot DiffusionPolicy (DDIM), gate scale online", _LEROBOT,
         "prior_guided_ddim", _ONLINE, settings=SETTINGS[:2]),
     Row("insertion", "flow (ReferenceVLA)", _INSERTION, "prior_guided_flow",
-        settings=[("nominal", "none"), ("layout 0.3 (default shift)", {"layout": 0.3})]),
+        settings=SETTINGS),
 ]
 ARMS = ("base", "full RtS", "best-of-4, density verifier")
 
@@ -154,7 +156,8 @@ def main() -> int:
                        + ("" if base_sampler is None else f" base_sampler={base_sampler}")
                        + (" env.task=" + task if task != "transfer_cube" else "")
                        + f" out_dir={args.out} logger= report=false"
-                       + "".join(f" rts.{k}={v}" for k, v in rts.items()))
+                       + "".join(f" rts.{k}={str(v).lower() if isinstance(v, bool) else v}"
+                                 for k, v in rts.items()))
             commands.append(command)
             if any(v is None for name, v in runs.items() if best_of_n or name != ARMS[2]):
                 print(f"missing runs for {kind} / {setting}: {command}")

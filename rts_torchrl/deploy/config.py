@@ -30,6 +30,7 @@ __all__ = [
     "EvaluateConfig",
     "MAX_SEED",
     "SHIPPED_CHECKPOINTS",
+    "IN_MEMORY_POLICY",
     "default_checkpoint",
     "resolve_checkpoint",
     "checkpoint_config",
@@ -53,6 +54,9 @@ MAX_SEED = 2**31 - 1
 #: when a command leaves it out
 SHIPPED_CHECKPOINTS = {"transfer_cube": "checkpoints/transfer_cube_ee_flow.pt",
                        "insertion": "checkpoints/insertion_ee_flow.pt"}
+#: the ``checkpoint`` of a config whose policy is handed over as a module
+#: (:func:`~rts_torchrl.deploy.evaluate.evaluate_policy`): no file is read or checked
+IN_MEMORY_POLICY = "<in-memory policy>"
 
 
 def _fail(owner: str, message: str) -> None:
@@ -604,7 +608,8 @@ class DeployConfig:
 
             n = -(-int(self.episodes) // max(1, int(self.env.num_envs)))  # episodes per env
             resolve_episodes(self.video.episodes, n, f"{owner}: video.episodes")
-        _check_execute(owner, self.execute, self.checkpoint, self.env.task)
+        if self.checkpoint != IN_MEMORY_POLICY:
+            _check_execute(owner, self.execute, self.checkpoint, self.env.task)
         check_output_path(owner, "out_dir", self.out_dir)
 
     @classmethod

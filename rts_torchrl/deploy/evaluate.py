@@ -54,13 +54,17 @@ def evaluate_policy(
     """
     from tqdm import tqdm
 
-    from rts_torchrl.deploy.config import DeployConfig, EnvConfig
+    from rts_torchrl.deploy.config import IN_MEMORY_POLICY, DeployConfig, EnvConfig
     from rts_torchrl.deploy.deployment import run_arm
 
+    chunk = getattr(policy, "chunk_size", None)
+    if isinstance(chunk, int) and execute > chunk:
+        raise ValueError(f"evaluate_policy: execute={execute} exceeds the policy's chunk size "
+                         f"{chunk}; pass execute=1..{chunk}.")
     env = EnvConfig(task=task, action_mode=action_mode, shift=shift, shift_seed=shift_seed,
                     max_steps=max_steps)
-    cfg = DeployConfig(episodes=episodes, seed=seed, execute=execute, arms=["base"], env=env,
-                       logger="", progress=False)
+    cfg = DeployConfig(checkpoint=IN_MEMORY_POLICY, episodes=episodes, seed=seed,
+                       execute=execute, arms=["base"], env=env, logger="", progress=False)
     bar = tqdm(total=episodes, disable=not progress, desc=f"eval {env.resolved_shift() or 'nominal'}")
     with torch.no_grad():
         records, _ = run_arm(cfg, policy, "base", bar=bar)
