@@ -73,12 +73,13 @@ POLICIES = [
 ARMS = ("base", "full RtS", "best-of-4, density verifier")
 
 
-def _runs(out: Path, deploy: dict, seeds: list[int], rts: dict) -> dict[str, dict | None]:
-    """Per variant: success (pooled, seed-major), per-seed latency ratios and the share of
-    steered decisions, or ``None`` when not cached; ``rts`` settings apply to full RtS."""
+def _runs(out: Path, deploy: dict, seeds: list[int], rts: dict,
+          arms: tuple[str, ...]) -> dict[str, dict | None]:
+    """Per variant of ``arms``: success (pooled, seed-major), per-seed latency ratios and the
+    share of steered decisions, or ``None`` when not cached; ``rts`` settings apply to full RtS."""
     found = {}
     for name, override in study_variants("best_of_n"):
-        if name not in ARMS:
+        if name not in arms:
             continue
         if name == "full RtS" and rts:
             override = _merge(dict(override), {"rts": dict(rts)})
@@ -141,9 +142,7 @@ def main() -> int:
                 print(f"{checkpoint} is missing: train it first (docs/policy.md)")
                 rows.append([task, kind, setting, *["no checkpoint"] * 3, "", "", "", "", ""])
                 continue
-            runs = _runs(Path(args.out), deploy, args.seeds, rts)
-            if not best_of_n:
-                runs[ARMS[2]] = None
+            runs = _runs(Path(args.out), deploy, args.seeds, rts, ARMS if best_of_n else ARMS[:2])
             shift_arg = "env.shift=none" if shift == "none" else (
                 "'env.shift={" + ", ".join(f"{k}: {v}" for k, v in shift.items())
                 + "}' env.shift_seed=0")
@@ -159,9 +158,9 @@ def main() -> int:
                        + "".join(f" rts.{k}={str(v).lower() if isinstance(v, bool) else v}"
                                  for k, v in rts.items()))
             commands.append(command)
-            if any(v is None for name, v in runs.items() if best_of_n or name != ARMS[2]):
+            if any(v is None for v in runs.values()):
                 print(f"missing runs for {kind} / {setting}: {command}")
-            b, r, n = (runs[a] for a in ARMS)
+            b, r, n = (runs.get(a) for a in ARMS)
             rows.append([task, kind, setting, rate(b), rate(r), rate(n), diff(r, b), diff(n, b),
                          diff(r, n), "" if r is None else f"{r['steered']:.2f}",
                          f"{lat(r)}; {lat(n)}"])

@@ -34,6 +34,7 @@ __all__ = [
     "default_checkpoint",
     "resolve_checkpoint",
     "checkpoint_config",
+    "check_execute",
     "check_seed",
     "check_output_path",
 ]
@@ -169,7 +170,15 @@ def checkpoint_config(path, owner: str, *, name: str = "checkpoint",
     return dict(_CHECKPOINTS[key])
 
 
-def _check_execute(owner: str, execute: int, checkpoint: str, task: str | None = None) -> None:
+def check_execute(owner: str, execute: int, chunk, source: str) -> None:
+    """``execute`` chunk actions per decision fit a chunk of ``chunk`` (``None``: unknown) of
+    the policy ``source`` names."""
+    if isinstance(chunk, int) and not isinstance(chunk, bool) and execute > chunk:
+        _fail(owner, f"execute={execute} exceeds the chunk size {chunk} of {source}; "
+                     f"pass execute=1..{chunk}.")
+
+
+def _check_checkpoint(owner: str, execute: int, checkpoint: str, task: str | None = None) -> None:
     """``execute`` fits the checkpoint's chunk, and a ReferenceVLA checkpoint that knows its
     instructions knows ``task``'s (a policy of another task fails at its first decision)."""
     from rts_torchrl.policies.loading import policy_chunk_size
@@ -194,9 +203,7 @@ def _check_execute(owner: str, execute: int, checkpoint: str, task: str | None =
                 _fail(owner, f"checkpoint {str(checkpoint)!r} was trained for {known}, not for "
                              f"task {task!r} ({instruction!r}); pass a policy of that task"
                              + (f", e.g. checkpoint={shipped}." if shipped else "."))
-    if isinstance(chunk, int) and execute > chunk:
-        _fail(owner, f"execute={execute} exceeds the chunk size {chunk} of {checkpoint}; "
-                     f"pass execute=1..{chunk}.")
+    check_execute(owner, execute, chunk, str(checkpoint))
 
 
 def default_checkpoint(owner: str, task: str, action_mode: str) -> str:
@@ -609,7 +616,7 @@ class DeployConfig:
             n = -(-int(self.episodes) // max(1, int(self.env.num_envs)))  # episodes per env
             resolve_episodes(self.video.episodes, n, f"{owner}: video.episodes")
         if self.checkpoint != IN_MEMORY_POLICY:
-            _check_execute(owner, self.execute, self.checkpoint, self.env.task)
+            _check_checkpoint(owner, self.execute, self.checkpoint, self.env.task)
         check_output_path(owner, "out_dir", self.out_dir)
 
     @classmethod
@@ -706,7 +713,7 @@ class EvaluateConfig:
         _check_range(owner, "episodes", self.episodes, 1)
         _check_range(owner, "execute", self.execute, 1)
         check_seed(owner, "seed", self.seed)
-        _check_execute(owner, self.execute, self.checkpoint, self.env.task)
+        _check_checkpoint(owner, self.execute, self.checkpoint, self.env.task)
         if self.out is not None:
             check_output_path(owner, "out", self.out, kind="file")
 

@@ -54,13 +54,10 @@ def evaluate_policy(
     """
     from tqdm import tqdm
 
-    from rts_torchrl.deploy.config import IN_MEMORY_POLICY, DeployConfig, EnvConfig
+    from rts_torchrl.deploy.config import IN_MEMORY_POLICY, DeployConfig, EnvConfig, check_execute
     from rts_torchrl.deploy.deployment import run_arm
 
-    chunk = getattr(policy, "chunk_size", None)
-    if isinstance(chunk, int) and execute > chunk:
-        raise ValueError(f"evaluate_policy: execute={execute} exceeds the policy's chunk size "
-                         f"{chunk}; pass execute=1..{chunk}.")
+    check_execute("evaluate_policy", execute, getattr(policy, "chunk_size", None), "the policy")
     env = EnvConfig(task=task, action_mode=action_mode, shift=shift, shift_seed=shift_seed,
                     max_steps=max_steps)
     cfg = DeployConfig(checkpoint=IN_MEMORY_POLICY, episodes=episodes, seed=seed,

@@ -107,9 +107,6 @@ class TrainConfig:
             raise ValueError(f"{owner}.eval_shift must be one of {list(_EVAL_SHIFTS)}, got {self.eval_shift!r}.")
 
 
-_NORMALIZATION_BUFFERS = ("action_mean", "action_std", "state_mean", "state_std")
-
-
 def build_training_buffer(dataset, cfg: TrainConfig) -> tuple[TensorDictReplayBuffer, dict]:
     """Chunk targets per episode (TorchRL ``ActionChunkTransform``) in a replay buffer.
 
@@ -225,12 +222,11 @@ def train_reference_policy(
                 f"which differs from the requested {config}."
             )
         state = start_from.state_dict()
-        # the weights carry over; the schedule and the normalization are this run's (another
-        # task's actions normalized by the old task's statistics can sit hundreds of sigma out)
-        own = policy.state_dict()
-        for name in ("_alphas_cumprod", *_NORMALIZATION_BUFFERS):
-            state[name] = own[name].clone()
+        state["_alphas_cumprod"] = policy.alphas_cumprod.clone()  # the schedule trained here
         policy.load_state_dict(state)
+        # the weights carry over, the normalization is this dataset's (another task's actions
+        # normalized by the old task's statistics can sit hundreds of sigma out)
+        policy.set_normalization(**stats)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warmup = max(1, min(100, cfg.steps // 10))
     sched = torch.optim.lr_scheduler.LambdaLR(  # linear warm-up, then cosine decay

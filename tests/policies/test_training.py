@@ -158,7 +158,7 @@ def test_periodic_evaluation_runs_the_policy_in_the_env_and_keeps_training(tiny_
     assert parameter_hash(ReferenceVLA.load(tmp_path / "p.pt")) == parameter_hash(
         ReferenceVLA.load(tmp_path / "q.pt"))
     # an in-memory policy needs no checkpoint file; its own chunk bounds execute
-    with pytest.raises(ValueError, match="exceeds the policy's chunk size 4"):
+    with pytest.raises(ValueError, match="execute=5 exceeds the chunk size 4 of the policy"):
         evaluate_policy(ReferenceVLA.load(tmp_path / "p.pt"), action_mode="joint", execute=5)
     with pytest.raises(ValueError, match="eval_shift"):
         train_reference_policy(tiny_config(tiny_dataset, tmp_path / "q.pt", steps=1,
