@@ -31,6 +31,7 @@ import os
 import re
 import tempfile
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -373,6 +374,8 @@ class ApproximateKeyIndex:
         except (OSError, ValueError, RuntimeError, TypeError, KeyError) as err:
             reason = f"{type(err).__name__}: {err}"
         if reason is None:
+            if not mapped:
+                _reserve_slack(index)
             self._index = index
             self._rows = int(meta["rows"])
             self._trained_size = int(meta.get("trained_size", index.ntotal)) or index.ntotal
@@ -393,3 +396,54 @@ class ApproximateKeyIndex:
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(min_size={self.min_size}, nlist={self.nlist}, "
                 f"nprobe={self.nprobe}, ntotal={self.ntotal})")
+
+
+def _reserve_slack(index, batch: int = 128) -> None:
+    """Gives every inverted list of a loaded IVF index spare capacity, untouched.
+
+    ``read_index`` sizes each list exactly, so after a reopen the first vector added to a
+    list reallocates and copies it whole (~1 MB at 1M entries / 1000 cells): a 20-entry
+    commit touching 20 lists took 20-70 ms in faiss alone for the first ~50 commits
+    (0.2-0.4 ms once every list had grown). Growing each list by one entry and shrinking it
+    back makes that one reallocation here: ``std::vector`` doubles its capacity, leaves the
+    new half untouched (not resident) and keeps it on the shrink; the lists' contents are
+    unchanged. The old lists' memory goes back to the system after every ``batch`` cells
+    (:func:`_release_freed`): without that the allocator kept it (+1 GB resident at 1M).
+    """
+    faiss = _faiss()
+    invlists = faiss.downcast_InvertedLists(faiss.extract_index_ivf(index).invlists)
+    if not hasattr(invlists, "resize"):  # pragma: no cover - not ArrayInvertedLists
+        return
+
+    def grow(cells) -> None:
+        for cell in cells:
+            size = int(invlists.list_size(cell))
+            invlists.resize(cell, size + 1)
+            invlists.resize(cell, size)
+
+    # faiss releases the GIL in resize: two threads share the copies and page faults
+    workers = min(2, os.cpu_count() or 1) if invlists.nlist >= 64 else 1
+    pool = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
+    try:
+        for start in range(0, invlists.nlist, batch):
+            stop = min(invlists.nlist, start + batch)
+            if pool is None:
+                grow(range(start, stop))
+            else:
+                list(pool.map(grow, [range(start + w, stop, workers) for w in range(workers)]))
+            _release_freed()
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _release_freed() -> None:
+    """Returns freed heap memory to the system (glibc's ``malloc_trim``; a no-op elsewhere)."""
+    try:
+        import ctypes
+        import ctypes.util
+
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim(0)
+    except (OSError, AttributeError):  # pragma: no cover - not glibc
+        pass

@@ -285,10 +285,13 @@ def _release_rows(arrays: dict[str, np.ndarray], r0: int, r1: int) -> None:
 
 
 def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
-                    previous: list[int] | None = None, *, release: bool = False) -> list[int]:
+                    previous: list[int] | None = None, *, previous_length: int | None = None,
+                    release: bool = False) -> list[int]:
     """CRC32 of each block of :data:`BLOCK_ROWS` rows of ``[0, length)`` over every field.
 
-    Only ``blocks`` are recomputed when ``previous`` is given (the others are kept). With
+    Only ``blocks`` are recomputed when ``previous`` is given (the others are kept), and
+    the last block, whose row range ends at ``length``, unless ``previous_length`` (the
+    length ``previous`` was computed at) says the length has not changed. With
     ``release``, the pages of each block are unmapped from this process once read (a full
     pass over a large memory then never holds it all resident).
     """
@@ -298,8 +301,8 @@ def block_checksums(arrays: dict[str, np.ndarray], length: int, blocks=None,
     else:
         kept = min(len(previous), count)
         out = list(previous[:kept]) + [0] * (count - kept)
-        todo = sorted({b for b in blocks if b < count} | set(range(kept, count))
-                      | ({count - 1} if count else set()))
+        last = {count - 1} if count and previous_length != length else set()
+        todo = sorted({b for b in blocks if b < count} | set(range(kept, count)) | last)
     def one(b: int) -> int:
         r0, r1 = b * BLOCK_ROWS, min((b + 1) * BLOCK_ROWS, length)
         crc = 0

@@ -259,6 +259,7 @@ class SuccessMemory:
         self._fields = files.schema(self.key_dim, self.horizon, self.action_dim)
         self._commit = 0  # commit id recorded in memory.json
         self._checksums: list[int] = []  # CRC32 per block of rows, as in memory.json
+        self._checksum_length = 0  # the length they were computed at
         self._dirty: set[int] = set()  # blocks written since the last commit record
         self._journaled = False
         if index is not None and not isinstance(index, ApproximateKeyIndex):
@@ -494,6 +495,7 @@ class SuccessMemory:
         files.flush(self._arrays)
         self._generation = new
         self._checksums = files.block_checksums(self._arrays, len(self))
+        self._checksum_length = len(self)
         self._dirty.clear()
         self._commit_record()
         files.remove_journal(self.directory)
@@ -1270,7 +1272,9 @@ class SuccessMemory:
     def _commit_record(self) -> None:
         """Writes ``memory.json`` (atomically): from now on it is what a reopen serves."""
         self._commit += 1
-        atomic_write_json(self.directory / _META, self._meta())
+        # compact: json's C encoder (an indented dump runs the pure-Python one, ~2 ms a
+        # commit for the block checksums of a 1M-entry memory)
+        atomic_write_json(self.directory / _META, self._meta(), indent=None)
 
     def _flush(self) -> None:
         """Commits what was written: storage rows to disk, then (atomically) ``memory.json``."""
@@ -1279,7 +1283,9 @@ class SuccessMemory:
         self._check_writable("commit")
         files.flush(self._arrays, self._dirty)  # only the rows this commit wrote
         self._checksums = files.block_checksums(self._arrays, len(self), self._dirty,
-                                                self._checksums)
+                                                self._checksums,
+                                                previous_length=self._checksum_length)
+        self._checksum_length = len(self)
         self._dirty.clear()
         self._commit_record()
         if self._journaled:
@@ -1373,6 +1379,7 @@ class SuccessMemory:
         recorded = meta.get("checksums")
         if recorded is None:  # written before checksums: sizes were checked
             self._checksums = files.block_checksums(arrays, length, release=release)
+            self._checksum_length = length
         else:
             blocks = recorded.get("blocks") if isinstance(recorded, dict) else None
             if not isinstance(blocks, list) or recorded.get("block_rows") != files.BLOCK_ROWS:
@@ -1388,6 +1395,7 @@ class SuccessMemory:
                     path, f"{rows} of {length} entries in storage_{generation}/ do not match the "
                     f"checksums {_META} records (commit {self._commit})")
             self._checksums = list(blocks)
+            self._checksum_length = length
         if not self.read_only:
             files.remove_stale(path, generation)
         files.warn_unknown(path, files.unknown_files(path, generation, self._fields))

@@ -461,8 +461,10 @@ class BestOfNSampler(Sampler):
     Sample ``0`` is drawn from the decision's noise; samples ``1..N-1`` from noises derived
     from it deterministically (a generator seeded with a hash of its bytes), so the choice is
     reproducible and a decision without a verdict (no candidates behind it: empty memory, a
-    closed gate) is exactly the base sampler's chunk for that noise. The ``N`` chunks run as
-    one batch of the base sampler.
+    closed gate) is exactly the base sampler's chunk for that noise, also beside rows with a
+    verdict in the same batch. The ``N`` chunks run as one batch of the base sampler (in a
+    batch where only some rows have a verdict: the base call on the batch, then the ``N - 1``
+    extra chunks of the rows with one).
 
     Verifiers, in the policy's normalised action space, over the retrieved candidates
     :math:`c_k` that passed the pipeline's filters with the aggregation's weights :math:`w_k`:
@@ -547,9 +549,21 @@ class BestOfNSampler(Sampler):
             return self.base(policy, cond, noise)
         n = self.num_samples
         noises = self.noises(noise)  # [N, B, H, A]
-        many = cond.unsqueeze(0).expand(n, *cond.batch_size).reshape(n * b)
-        samples = self.base(policy, many, noises.reshape(n * b, *noise.shape[1:]))
-        samples = samples.reshape(n, b, *noise.shape[1:])
+        if bool(has_prior.all()):  # the N chunks as one batch of the base sampler
+            many = cond.unsqueeze(0).expand(n, *cond.batch_size).reshape(n * b)
+            samples = self.base(policy, many, noises.reshape(n * b, *noise.shape[1:]))
+            samples = samples.reshape(n, b, *noise.shape[1:])
+        else:
+            # rows without a verdict keep the base sampler's own call on this batch (a row's
+            # bits can depend on the batch it runs in); the others' N - 1 extra chunks after
+            rows = has_prior.nonzero(as_tuple=True)[0]
+            first = (self.base(policy, cond, noise, first_velocity=first_velocity)
+                     if first_velocity is not None and isinstance(self.base, FlowEulerSampler)
+                     else self.base(policy, cond, noise))
+            many = cond[rows].unsqueeze(0).expand(n - 1, rows.numel()).reshape(-1)
+            extra = self.base(policy, many, noises[1:, rows].reshape(-1, *noise.shape[1:]))
+            samples = first.unsqueeze(0).repeat(n, *([1] * first.ndim))
+            samples[1:, rows] = extra.reshape(n - 1, rows.numel(), *noise.shape[1:])
         if self.verifier == "density":
             score = self.scores(samples, candidates.to(samples), weights.to(samples),
                                 bandwidth=self.bandwidth)

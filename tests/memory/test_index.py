@@ -145,6 +145,40 @@ def test_persisted_index_is_saved_loaded_and_caught_up(tmp_path):
         assert_same_as_exact(memory, clustered(4, seed=14))
 
 
+def lists(index):
+    """Every cell's (ids, codes) of an IVF index."""
+    import faiss
+
+    invlists = faiss.extract_index_ivf(index).invlists
+    out = []
+    for cell in range(invlists.nlist):
+        n = invlists.list_size(cell)
+        ids = faiss.rev_swig_ptr(invlists.get_ids(cell), n).copy() if n else []
+        codes = faiss.rev_swig_ptr(invlists.get_codes(cell), n * invlists.code_size).copy() \
+            if n else []
+        out.append((list(ids), bytes(codes)))
+    return out
+
+
+@pytest.mark.parametrize("nlist", [None, 64])  # 64 cells and more: two threads grow them
+def test_a_loaded_writer_index_keeps_its_lists_and_takes_adds(tmp_path, nlist):
+    # the writer's lists get spare capacity on load (no reallocation on the next commits'
+    # adds); their contents are those of the saved file, read without it
+    import faiss
+
+    d = tmp_path / "mem"
+    persisted(d, 450, seed=31, capacity=500, nlist=nlist)
+    saved = faiss.read_index(str(d / json.loads((d / "index.json").read_text())["file"]))
+    assert saved.nlist == (21 if nlist is None else 64)
+    index = ApproximateKeyIndex(min_size=50, nprobe=10_000, nlist=nlist)
+    with SuccessMemory.open(d, index=index) as memory:
+        assert lists(index._index) == lists(saved)
+        assert_same_as_exact(memory, clustered(4, seed=32))
+        fill(memory, clustered(120, seed=33), episode=1)  # FIFO: 70 evicted, 120 added
+        assert index.ntotal == 500
+        assert_same_as_exact(memory, clustered(4, seed=34))
+
+
 def test_a_reader_maps_a_current_index_and_reads_a_stale_one(tmp_path):
     d = tmp_path / "mem"
     persisted(d, 450, seed=22, capacity=500)
