@@ -26,6 +26,7 @@ saying why: the index is a cache of the entries, never the record.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import re
@@ -439,11 +440,18 @@ def _reserve_slack(index, batch: int = 128) -> None:
 
 def _release_freed() -> None:
     """Returns freed heap memory to the system (glibc's ``malloc_trim``; a no-op elsewhere)."""
-    try:
-        import ctypes
-        import ctypes.util
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        libc.malloc_trim(0)
+
+@functools.cache
+def _malloc_trim():
+    """glibc's ``malloc_trim`` from the process's own symbols, looked up once (``None``
+    where the C library has none)."""
+    import ctypes
+
+    try:
+        return ctypes.CDLL(None).malloc_trim
     except (OSError, AttributeError):  # pragma: no cover - not glibc
-        pass
+        return None

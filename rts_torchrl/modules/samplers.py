@@ -543,10 +543,8 @@ class BestOfNSampler(Sampler):
         if verdict and self.verifier == "density" and (candidates is None or weights is None):
             raise ValueError("BestOfNSampler: the density verifier needs the candidates and "
                              "their weights (RetrieveThenSteerPolicy passes them).")
-        if not verdict:  # the base sampler's chunk (its first velocity reused, as RtS does)
-            if first_velocity is not None and isinstance(self.base, FlowEulerSampler):
-                return self.base(policy, cond, noise, first_velocity=first_velocity)
-            return self.base(policy, cond, noise)
+        if not verdict:  # the base sampler's chunk
+            return self._base_chunk(policy, cond, noise, first_velocity)
         n = self.num_samples
         noises = self.noises(noise)  # [N, B, H, A]
         if bool(has_prior.all()):  # the N chunks as one batch of the base sampler
@@ -557,9 +555,7 @@ class BestOfNSampler(Sampler):
             # rows without a verdict keep the base sampler's own call on this batch (a row's
             # bits can depend on the batch it runs in); the others' N - 1 extra chunks after
             rows = has_prior.nonzero(as_tuple=True)[0]
-            first = (self.base(policy, cond, noise, first_velocity=first_velocity)
-                     if first_velocity is not None and isinstance(self.base, FlowEulerSampler)
-                     else self.base(policy, cond, noise))
+            first = self._base_chunk(policy, cond, noise, first_velocity)
             many = cond[rows].unsqueeze(0).expand(n - 1, rows.numel()).reshape(-1)
             extra = self.base(policy, many, noises[1:, rows].reshape(-1, *noise.shape[1:]))
             samples = first.unsqueeze(0).repeat(n, *([1] * first.ndim))
@@ -572,6 +568,12 @@ class BestOfNSampler(Sampler):
         best = score.argmax(0)  # [B]
         best = torch.where(has_prior, best, torch.zeros_like(best))  # no verdict: sample 0
         return samples[best, torch.arange(b)]
+
+    def _base_chunk(self, policy, cond, noise, first_velocity):
+        """The base sampler's own call on the batch (its first velocity reused, as RtS does)."""
+        if first_velocity is not None and isinstance(self.base, FlowEulerSampler):
+            return self.base(policy, cond, noise, first_velocity=first_velocity)
+        return self.base(policy, cond, noise)
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(base={self.base!r}, num_samples={self.num_samples}, "
