@@ -20,6 +20,15 @@ With ``--key-dim 256 --index-min-size 0`` the memory holds compact keys and retr
 through the approximate index (:class:`rts_torchrl.memory.ApproximateKeyIndex`): the
 fleet-scale configuration, e.g. ``--entries 1000000``; that run writes its own section.
 
+With ``--agreement-gate`` both RtS paths carry the deployment's
+:class:`rts_torchrl.modules.PolicyAgreementGate` (scale wide open, so every prior agrees: the
+random-weight policy's mean action says nothing about the synthetic memory; the forced-t0 path
+without the gate's step rule, so every stage runs), whose first network evaluation comes before
+retrieval: the memory search then runs beside it on a background thread where torch's threads
+leave a core free (``background_search``), and each RtS path is also timed with the search
+kept serial (``background_search=False``), interleaved in the same run. That run writes its
+own section.
+
 Run: ``python benchmarks/bench_decision.py`` (targets: full <= 1.05x, sampler alone < 1.0x).
 """
 
@@ -41,6 +50,7 @@ from rts_torchrl.modules import (  # noqa: E402
     ActionLayout,
     AdaptiveGuidance,
     FlowEulerSampler,
+    PolicyAgreementGate,
     PriorGuidedFlowSampler,
     RetrievalKeyEncoder,
     RetrieveThenSteerPolicy,
@@ -94,6 +104,8 @@ def main() -> int:
     parser.add_argument("--key-dim", type=int, default=None, help="compact key size")
     parser.add_argument("--index-min-size", type=int, default=None,
                         help="attach an ApproximateKeyIndex with this min_size")
+    parser.add_argument("--agreement-gate", action="store_true",
+                        help="the deployment pipeline: RtS paths with the policy-agreement gate")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
     args = parser.parse_args()
 
@@ -117,6 +129,14 @@ def main() -> int:
     fill_memory(memory, query_key, args.episodes, args.entries, gen)
     cal = calibrate_similarity(memory, k=10, seed=args.seed)
     layout = ActionLayout(cfg.action_dim, grippers=[6, 13])
+
+    def gated(num_steps, background=None):
+        if not args.agreement_gate:
+            return {}
+        return dict(agreement_gate=PolicyAgreementGate(low=1e6, high=2e6, num_steps=num_steps,
+                                                       action_transform=policy.normalize),
+                    background_search=background)
+
     rts = RetrieveThenSteerPolicy(
         policy,
         memory,
@@ -125,14 +145,25 @@ def main() -> int:
         gamma_sim=cal.gamma_sim,
         guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
         key_encoder=encoder(),
+        **gated(cfg.num_steps),
     )
     # The same pipeline with t0 forced to 1: every Euler step runs, so this row is the pure
     # cost of retrieval, DTW and aggregation on top of the base sampler.
     rts_t1 = RetrieveThenSteerPolicy(
         policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
         guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=1.0),
-        key_encoder=encoder(),
+        key_encoder=encoder(), **gated(None),
     )
+    serial = {}
+    if args.agreement_gate:  # the same two paths with the search on the calling thread
+        serial["full RtS, serial search"] = RetrieveThenSteerPolicy(
+            policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
+            guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
+            key_encoder=encoder(), **gated(cfg.num_steps, False))
+        serial["full RtS, t0 forced to 1, serial search"] = RetrieveThenSteerPolicy(
+            policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
+            guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=1.0),
+            key_encoder=encoder(), **gated(None, False))
     noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=gen)
     ready = rts(obs.clone().set(("rts", "noise"), noise))
     prior = policy.normalize(ready["rts", "prior"])
@@ -155,9 +186,14 @@ def main() -> int:
     def run_full_t1():
         return rts_t1(obs.clone().set(("rts", "noise"), noise))
 
+    def runner(module):
+        return lambda: module(obs.clone().set(("rts", "noise"), noise))
+
+    paths = {"base": run_base, "prior-guided sampler": run_guided, "full RtS": run_full,
+             "full RtS, t0 forced to 1": run_full_t1}
+    paths.update({name: runner(module) for name, module in serial.items()})
     timings = timeit_interleaved(
-        {"base": run_base, "prior-guided sampler": run_guided, "full RtS": run_full,
-         "full RtS, t0 forced to 1": run_full_t1},
+        paths,
         repeats=args.repeats,
         warmup=5,
         rounds=10,
@@ -181,6 +217,10 @@ def main() -> int:
         f"({steps} of {cfg.num_steps} Euler steps); gamma_sim = {cal.gamma_sim:.5f}, "
         f"s_scale = {cal.s_scale:.2e} (calibrated)"
     )
+    if args.agreement_gate:
+        detail += (f"; agreement gate on (wide open); background search in use: "
+                   f"{rts_t1._search_in_background(None)} (torch threads "
+                   f"{torch.get_num_threads()})")
     print(detail)
     ok = ratio_full <= 1.05 and ratio_guided < 1.0
     print(f"targets (full <= 1.05x, sampler alone < 1.0x): {'met' if ok else 'NOT met'}")
@@ -210,8 +250,11 @@ def main() -> int:
             ]
         )
         default = args.key_dim is None and index is None and args.entries == 5000
-        write_section("Decision overhead" if default else
-                      f"Decision overhead at {args.entries:,} entries", md)
+        title = ("Decision overhead" if default else
+                 f"Decision overhead at {args.entries:,} entries")
+        if args.agreement_gate:
+            title += ", deployment pipeline (agreement gate)"
+        write_section(title, md)
     return 0 if ok else 1
 
 

@@ -69,6 +69,13 @@ def cosine_topk(
     if threshold != threshold:
         raise ValueError("cosine_topk: threshold must not be NaN (use -inf for no gate).")
     check_finite(query, "cosine_topk", "query")
+    return _cosine_topk(query, keys, k, threshold, valid, normalized=normalized)
+
+
+def _cosine_topk(query: Tensor, keys: Tensor, k: int, threshold: float, valid: Tensor | None,
+                 *, normalized: bool) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`cosine_topk` on arguments its caller has checked (shapes, ``k``, the threshold
+    and a finite query); the keys are checked here, at no extra pass."""
     batch, n = query.shape[0], keys.shape[0]
     if not normalized:
         query = torch.nn.functional.normalize(query, dim=-1)
@@ -112,8 +119,9 @@ def gate_topk(sims: Tensor, indices: Tensor, k: int,
         sims = torch.cat([sims, sims.new_full((batch, k - n), float("-inf"))], dim=-1)
         indices = torch.cat([indices, indices.new_zeros(batch, k - n)], dim=-1)
     sims, indices = sims[:, :k], indices[:, :k]
-    mask = torch.isfinite(sims) & (sims >= threshold)
-    return sims, indices.masked_fill(~torch.isfinite(sims), 0), mask
+    finite = torch.isfinite(sims)
+    mask = finite if threshold == float("-inf") else finite & (sims >= threshold)
+    return sims, indices.masked_fill(~finite, 0), mask
 
 
 def projection_matrix(in_dim: int, out_dim: int, seed: int = 0) -> Tensor:

@@ -152,11 +152,13 @@ class DirectoryLock:
             return "unknown"
         return int(text) if text.isdigit() else "unknown"
 
-    def release(self) -> None:
+    def release(self, _close=os.close) -> None:
+        # ``os.close`` bound at definition: a memory collected at interpreter exit (its
+        # ``__del__``) may run after the ``os`` module's globals are cleared
         fd, self.fd = self.fd, None
         if fd is not None:
             try:
-                os.close(fd)  # closing the last descriptor releases the flock
+                _close(fd)  # closing the last descriptor releases the flock
             except OSError:
                 pass
 

@@ -17,7 +17,8 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, RoundRobinWriter, Tens
 from torchrl.envs.transforms import ActionChunkTransform
 
 from rts_torchrl._io import atomic_write_json
-from rts_torchrl.functional.retrieval import cosine_topk, gate_topk
+from rts_torchrl.functional._checks import check_finite
+from rts_torchrl.functional.retrieval import _cosine_topk, cosine_topk, gate_topk
 from rts_torchrl.memory import persistence as files
 from rts_torchrl.memory.index import ApproximateKeyIndex
 from rts_torchrl.memory.progress import (
@@ -1136,12 +1137,11 @@ class SuccessMemory:
             raise ValueError(f"SuccessMemory.search: k must be >= 1, got {k}.")
         if threshold != threshold:
             raise ValueError("SuccessMemory.search: threshold must not be NaN (use -inf).")
-        if not torch.isfinite(query).all():
-            raise ValueError("SuccessMemory.search: the query contains NaN or Inf.")
+        check_finite(query, "SuccessMemory.search", "the query")
         if not normalized:
             query = torch.nn.functional.normalize(query, dim=-1)
         if self.index is None or not self.index.ready(self):
-            return cosine_topk(query, self.keys(), k, threshold, valid=valid, normalized=True)
+            return _cosine_topk(query, self.keys(), k, threshold, valid, normalized=True)
         fetch = k if valid is None else min(len(self), 4 * k)
         sims, rows = self.index.search(query, fetch)
         if valid is not None:

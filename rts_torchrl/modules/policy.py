@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import Future, wait
 from dataclasses import dataclass
 
 import torch
@@ -34,6 +35,7 @@ from rts_torchrl.keys import (
     rename_keys,
 )
 from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.modules._background import background_worker, spare_core
 from rts_torchrl.modules._keys import KeyedModule
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
@@ -120,6 +122,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
         key_encoder (RetrievalKeyEncoder, optional): how observations become retrieval keys
             (e.g. ``RetrievalKeyEncoder(dim=256)`` for compact keys); its key size must be the
             memory's ``key_dim``. Defaults to ``RetrievalKeyEncoder()``.
+        background_search (bool, optional): with an ``agreement_gate`` or ``agreement_filter``
+            (whose first network evaluation comes before retrieval), run the memory search on
+            a background thread during that evaluation. ``None`` (default) does so where it
+            pays: torch's threads leave a core free (e.g. ``torch.set_num_threads(1)`` on two
+            cores) and the search is large (an approximate index in use, or at least
+            :attr:`BACKGROUND_SEARCH_MIN_VALUES` key values to scan); ``False`` never. The
+            candidates, and so the chunks, are the same either way.
 
     Examples:
         >>> import torch
@@ -207,6 +216,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
     #: fields of ``_AcceptedKeys`` that belong to the frozen policy (forwarded to its adapter)
     OBSERVATION_FIELDS = ("observation", "image", "state", "instruction")
+    #: smallest exact scan (memory entries x key size) that ``background_search=None`` moves
+    #: to the background thread: a thread hand-off costs ~0.2 ms, a cache-cold scan of 1M
+    #: float32 values ~0.5 ms (4 MB)
+    BACKGROUND_SEARCH_MIN_VALUES = 1 << 20
     _in = ()
 
     def __init__(
@@ -227,6 +240,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         task: str | int | None = None,
         generator: torch.Generator | None = None,
         key_encoder: RetrievalKeyEncoder | None = None,
+        background_search: bool | None = None,
     ) -> None:
         if not isinstance(policy, GenerativePolicy):
             raise TypeError(
@@ -280,6 +294,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 )
         self.agreement_gate = agreement_gate
         self.agreement_filter = agreement_filter
+        if background_search not in (None, True, False):
+            raise ValueError(f"RetrieveThenSteerPolicy: background_search must be None, True or "
+                             f"False, got {background_search!r}.")
+        self.background_search = background_search
         self.generator = generator
         self._pull_observation_keys()
         self._forward_stage_keys()
@@ -427,7 +445,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         return gate
 
     def _steer(self, td: TensorDictBase, shape: tuple[int, int, int],
-               steer: torch.Tensor | None) -> None:
+               steer: torch.Tensor | None, found: Future | None = None) -> None:
         """Retrieval, candidate filters, guidance and aggregation, each run only where a prior
         can still come out of it (the chunks are those of the full pipeline):
 
@@ -440,8 +458,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
           or (with an agreement gate) whose ``t0`` saves no Euler step, get no prior, and the
           aggregation runs only where a row keeps one (their ``weights`` and ``prior`` are
           zero, as without candidates).
+
+        ``found``: the retriever's search, already started on the background thread.
         """
-        self.retriever(td)
+        if found is None:
+            self.retriever(td)
+        else:
+            self.retriever.write(td, found.result())
         if self.agreement_filter is not None:
             self.agreement_filter(td)
         keys = self.tensor_keys
@@ -482,6 +505,24 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if skipped is not None:
             rows, n = skipped
             td.set(keys.source_episodes, torch.where(rows, n, td.get(keys.source_episodes)))
+
+    def _search_in_background(self, steer: torch.Tensor | None) -> bool:
+        """Whether this decision's memory search runs on the background thread, during the
+        first network evaluation of the agreement stages (see ``background_search``)."""
+        if self.background_search is False or (self.agreement_gate is None
+                                                and self.agreement_filter is None):
+            return False
+        if not (self.sampler.uses_prior and len(self.memory) > 0
+                and (steer is None or bool(steer.any()))):
+            return False  # no retrieval runs
+        if type(self.retriever).forward is not SuccessRetriever.forward:
+            return False  # a retriever of its own: its forward runs as it is
+        if self.background_search:
+            return True
+        memory = self.memory
+        large = (memory.index is not None and memory.index.ready(memory)) or (
+            len(memory) * memory.key_dim >= self.BACKGROUND_SEARCH_MIN_VALUES)
+        return large and spare_core()
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""
@@ -553,23 +594,32 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{type(self).__name__}: noise at {keys.noise} must have shape "
                 f"{shape}, got {tuple(noise.shape)}."
             )
-        extra = {}
-        if self.agreement_gate is not None or self.agreement_filter is not None:
-            # the base path's first evaluation: the policy's mean action, reused by the sampler
-            if policy.kind == "flow":
-                first = policy.velocity(noise, noise.new_ones(batch), cond)
-                td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
-                extra["first_velocity"] = first
-            else:  # DDIM: the denoised estimate from pure noise at the top grid step
-                first, mean = self.sampler.first_estimate(policy, cond, noise)
-                td.set(keys.mean_action, policy.unnormalize(mean))
-                extra["first_eps"] = first
         steer = td.get(keys.steer, None)  # the env's SteeringGuard: False runs unsteered
         if steer is not None:
             steer = steer.reshape(batch).to(torch.bool)
+        extra, found = {}, None
+        if self.agreement_gate is not None or self.agreement_filter is not None:
+            if self._search_in_background(steer):
+                # the search reads only the key and the memory: it runs during the evaluation
+                found = background_worker().submit(self.retriever.search, key)
+            try:
+                # the base path's first evaluation: the policy's mean action, reused by the
+                # sampler
+                if policy.kind == "flow":
+                    first = policy.velocity(noise, noise.new_ones(batch), cond)
+                    td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
+                    extra["first_velocity"] = first
+                else:  # DDIM: the denoised estimate from pure noise at the top grid step
+                    first, mean = self.sampler.first_estimate(policy, cond, noise)
+                    td.set(keys.mean_action, policy.unnormalize(mean))
+                    extra["first_eps"] = first
+            except BaseException:
+                if found is not None:  # nothing of this decision runs on after it fails
+                    wait([found])
+                raise
         if (self.sampler.uses_prior and len(self.memory) > 0
                 and (steer is None or bool(steer.any()))):
-            self._steer(td, shape, steer)
+            self._steer(td, shape, steer, found)
             if steer is not None:
                 has = td.get(keys.has_prior) & steer
                 td.set(keys.has_prior, has)

@@ -83,27 +83,39 @@ class SuccessRetriever(KeyedModule):
         self.task = task
         super().__init__()
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        query = tensordict.get(self.tensor_keys.key)
+    def search(self, query: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(sims, cand_index, cand_mask)`` ``[B, K]`` of the query keys ``[B, D]`` (checked
+        and normalised here): the search half of :meth:`forward`, with no TensorDict traffic
+        and no Python state touched, so it can run on another thread (the RtS policy runs it
+        beside the frozen policy's first network evaluation for large memories)."""
         check_finite(query, type(self).__name__, f"the query key at {self.tensor_keys.key}")
         query = torch.nn.functional.normalize(query, dim=-1)
-        batch = query.shape[0]
         memory = self.memory
-        horizon, adim = memory.horizon, memory.action_dim
         if len(memory) == 0:
-            sims = query.new_full((batch, self.k), float("-inf"))
-            index = torch.zeros(batch, self.k, dtype=torch.long, device=query.device)
-            mask = torch.zeros(batch, self.k, dtype=torch.bool, device=query.device)
-            actions = query.new_zeros(batch, self.k, horizon, adim)
+            batch = query.shape[0]
+            return (query.new_full((batch, self.k), float("-inf")),
+                    torch.zeros(batch, self.k, dtype=torch.long, device=query.device),
+                    torch.zeros(batch, self.k, dtype=torch.bool, device=query.device))
+        # exact, or the memory's approximate index once it is large enough
+        return memory.search(query, self.k, self.gamma_sim, valid=memory.task_mask(self.task),
+                             normalized=True)
+
+    def write(self, tensordict: TensorDictBase,
+              found: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> TensorDictBase:
+        """Writes the candidates of :meth:`search`'s ``found`` (with their action windows)."""
+        sims, index, mask = found
+        memory = self.memory
+        batch, horizon, adim = sims.shape[0], memory.horizon, memory.action_dim
+        if len(memory) == 0:
+            actions = sims.new_zeros(batch, self.k, horizon, adim)
         else:
-            # exact, or the memory's approximate index once it is large enough
-            sims, index, mask = memory.search(
-                query, self.k, self.gamma_sim, valid=memory.task_mask(self.task),
-                normalized=True)
             actions = memory.column("actions", index.reshape(-1))
-            actions = actions.reshape(batch, self.k, horizon, adim).to(query)
+            actions = actions.reshape(batch, self.k, horizon, adim).to(sims)
         tensordict.set(self.tensor_keys.sims, sims)
         tensordict.set(self.tensor_keys.cand_index, index)
         tensordict.set(self.tensor_keys.cand_actions, actions)
         tensordict.set(self.tensor_keys.cand_mask, mask)
         return tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.write(tensordict, self.search(tensordict.get(self.tensor_keys.key)))

@@ -90,6 +90,25 @@ def test_a_second_writer_in_the_same_process_is_refused(tmp_path):
     SuccessMemory.open(tmp_path)
 
 
+LEFT_OPEN = textwrap.dedent("""
+    import sys, torch
+    from rts_torchrl.memory import SuccessMemory
+    memory = SuccessMemory(3, 2, 1, directory=sys.argv[1])
+    memory.extend(torch.ones(1, 3), torch.zeros(1, 2, 1))
+    holder = [memory]  # still referenced when the interpreter shuts down
+""")
+
+
+def test_a_writer_left_open_at_exit_releases_its_lock_quietly(tmp_path):
+    done = subprocess.run([sys.executable, "-c", LEFT_OPEN, str(tmp_path)], cwd=faults.REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    # its __del__ ran at shutdown (after the os module's globals were cleared) without noise
+    assert "Exception ignored" not in done.stderr and "Traceback" not in done.stderr, done.stderr
+    with SuccessMemory.open(tmp_path) as memory:  # the lock went with the process
+        assert len(memory) == 1
+
+
 def test_temporary_files_are_unique_per_writer_and_cleaned(tmp_path):
     with SuccessMemory(3, 2, 1, capacity=4, directory=tmp_path) as memory:
         for _ in range(6):

@@ -262,3 +262,15 @@ def test_bad_settings_fail_clearly():
     memory = SuccessMemory(D, H, A, index=ApproximateKeyIndex(min_size=1))
     with pytest.raises(ValueError, match=r"query must be \[B, 16\]"):
         memory.search(torch.zeros(1, 3), 2)
+
+
+def test_a_non_finite_query_names_where_it_is_bad():
+    """The exact and the approximate search both refuse NaN/Inf queries, naming the value."""
+    for index in (None, ApproximateKeyIndex(min_size=50)):
+        memory = SuccessMemory(D, H, A, index=index)
+        fill(memory, clustered(100))
+        query = clustered(2, seed=3)
+        query[1, 5] = float("nan")
+        with pytest.raises(ValueError, match=r"SuccessMemory.search: the query must be finite, "
+                                             r"got 1 NaN and 0 Inf .*first at index \(1, 5\)"):
+            memory.search(query, 3)

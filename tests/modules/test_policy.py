@@ -1,6 +1,9 @@
 """RetrieveThenSteerPolicy end to end on real TorchRL actors, memories and environments."""
 
 import dataclasses
+import multiprocessing
+import os
+import threading
 
 import pytest
 import torch
@@ -24,7 +27,9 @@ from rts_torchrl.modules import (
     PriorGuidedDDIMSampler,
     PriorGuidedFlowSampler,
     RetrieveThenSteerPolicy,
+    SuccessRetriever,
 )
+from rts_torchrl.modules._background import background_worker, spare_core
 from rts_torchrl.policies import DiffusionActorAdapter, FlowMatchingPolicyAdapter, parameter_hash
 
 OBS, H, A = 5, 3, 2
@@ -759,3 +764,113 @@ def test_agreement_gate_online_scale_is_the_policys_own_spread():
     assert high == pytest.approx(2 * low, rel=1e-5)
     assert td["rts", "has_prior"].item()  # the prior is the mean action itself: distance 0
     assert gate._spread == pytest.approx(spreads)  # steered decisions are not observed
+
+
+class ThreadRecordingRetriever(SuccessRetriever):
+    """The stock retriever (its own ``forward``), recording which thread ran each search."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.threads = []
+
+    def search(self, query):
+        self.threads.append(threading.current_thread().name)
+        return super().search(query)
+
+
+def _rts_with_gate(policy, memory, kind, background, retriever=None):
+    gate = PolicyAgreementGate(low=0.15, high=0.30, num_steps=10,
+                               action_transform=policy.normalize)
+    sampler = "prior_guided_flow" if kind == "flow" else "prior_guided_ddim"
+    rts = RetrieveThenSteerPolicy(policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
+                                  sampler=sampler, background_search=background,
+                                  guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+    if retriever is not None:
+        rts.retriever = retriever
+        rts.set_keys()
+    return rts
+
+
+@pytest.mark.parametrize("kind", ["flow", "ddim"])
+def test_background_search_decides_as_the_serial_search(kind):
+    if kind == "flow":
+        _, policy = flow_policy()
+    else:
+        torch.manual_seed(0)
+        policy = DiffusionActorAdapter(DiffusionActor(action_dim=H * A, obs_dim=OBS, num_steps=20),
+                                       H, A)
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.randn(6, OBS, generator=gen)
+    noise = torch.randn(6, H, A, generator=gen)
+    memory = SuccessMemory(OBS, H, A)
+    # rows 0-2 have matching entries near and far from the policy's own action, 3-5 none
+    cond = policy.encode(TensorDict(observation=obs[:3], batch_size=[3]))
+    near = policy.unnormalize(torch.zeros(3, H, A)) if kind == "ddim" else policy.unnormalize(
+        noise[:3] - policy.velocity(noise[:3], torch.ones(3), cond))
+    chunks = torch.cat([near[:2] + 0.01, near[2:] + 3.0])
+    memory.extend(obs[:3].repeat(4, 1), chunks.repeat(4, 1, 1), episode=torch.arange(12))
+    serial = _rts_with_gate(policy, memory, kind, False)
+    recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5)
+    background = _rts_with_gate(policy, memory, kind, True, recorder)
+    a, b = decide(serial, obs, noise), decide(background, obs, noise)
+    assert recorder.threads == ["rts-search_0"]  # the search ran on the worker thread
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
+    if kind == "flow":
+        assert a["rts", "has_prior"].tolist() == [True, True, False, False, False, False]
+
+
+def test_background_search_runs_where_it_pays():
+    _, policy = flow_policy()
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(40, OBS), torch.randn(40, H, A), episode=torch.arange(40))
+    auto = _rts_with_gate(policy, memory, "flow", None)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert not auto._search_in_background(None)  # 200 key values: a hand-off costs more
+        auto.BACKGROUND_SEARCH_MIN_VALUES = 40 * OBS
+        assert auto._search_in_background(None) == spare_core()
+        assert not auto._search_in_background(torch.tensor([False]))  # no retrieval at all
+        torch.set_num_threads(len(os.sched_getaffinity(0)))
+        assert not auto._search_in_background(None)  # torch's threads take every core
+    finally:
+        torch.set_num_threads(threads)
+    assert not _rts_with_gate(policy, memory, "flow", False)._search_in_background(None)
+    plain = RetrieveThenSteerPolicy(policy, memory, background_search=True)
+    assert not plain._search_in_background(None)  # no evaluation comes before retrieval
+    with pytest.raises(ValueError, match="background_search must be None, True or False"):
+        RetrieveThenSteerPolicy(policy, memory, background_search="yes")
+
+
+class FailingFlow(FlowMatchingPolicyAdapter):
+    def velocity(self, x, t, cond):
+        raise RuntimeError("the policy failed")
+
+
+def test_a_failing_first_evaluation_waits_for_the_background_search():
+    actor, _ = flow_policy()
+    policy = FailingFlow(actor, H, A)
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(8, OBS), torch.randn(8, H, A), episode=torch.arange(8))
+    recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5)
+    rts = _rts_with_gate(policy, memory, "flow", True, recorder)
+    with pytest.raises(RuntimeError, match="the policy failed"):
+        decide(rts, torch.randn(1, OBS), torch.randn(1, H, A))
+    # the search had finished when the error came out: nothing of the decision runs on
+    assert recorder.threads == ["rts-search_0"]
+    assert background_worker().submit(lambda: 1).result(timeout=5) == 1
+
+
+def test_a_forked_child_gets_its_own_background_thread():
+    ctx = multiprocessing.get_context("fork")
+    background_worker().submit(lambda: None).result()  # the parent's thread exists
+    with ctx.Pool(1) as pool:
+        name, pid = pool.apply(_child_runs_on_its_worker)
+    assert name == "rts-search_0" and pid != os.getpid()
+
+
+def _child_runs_on_its_worker():
+    return background_worker().submit(
+        lambda: (threading.current_thread().name, os.getpid())).result(timeout=10)
