@@ -139,7 +139,10 @@ def main() -> int:
             "`t0_floor`), and the row *every stage* turns the gate's step rule off to time "
             "the whole pipeline.",
         ])
-        write_section("Decision overhead in a real deployment", md)
+        title = "Decision overhead in a real deployment"
+        if args.layout != parser.get_default("layout"):  # another memory: its own section
+            title += f", layout {args.layout}"
+        write_section(title, md)
     return 0 if ok else 1
 
 

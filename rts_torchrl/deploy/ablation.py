@@ -139,6 +139,8 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     # an ablation records no videos (AblateConfig refuses video.episodes); ``False`` is the
     # value the field had before it took settings, so runs cached before keep their ids
     settings["video"] = False
+    # where the memory search runs (a background thread or not) changes no result
+    settings["rts"].pop("background_search", None)
     # settings added later leave the ids of runs cached before unchanged at their default
     for group, name, default in _ADDED_LATER:
         if settings.get(group, {}).get(name, object()) == default:

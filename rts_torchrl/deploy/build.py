@@ -196,4 +196,5 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
         key_encoder=key_encoder, task=cfg.env.task if r.same_task else None,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
         agreement_gate=gate, agreement_filter=candidates, generator=gen,
+        background_search=r.background_search,
     )

@@ -394,6 +394,12 @@ class RtSConfig:
         same_task: retrieve only the entries of ``env.task`` (a memory that several tasks
             write to, e.g. a fleet's with ``scope=task``); ``false`` retrieves from every
             entry.
+        background_search: run the memory search on a background thread during the frozen
+            policy's first network evaluation (with ``policy_agreement`` or
+            ``agreement_filter``): ``null`` where it pays (torch leaves a core free and the
+            memory is large), ``true`` always, ``false`` never. Where the search runs
+            changes no candidate and no chunk, so runs differing only in it share their
+            cached results.
     """
 
     k: int = 10
@@ -420,9 +426,13 @@ class RtSConfig:
     agreement_filter: bool = False
     agreement_scale: str = "fixed"
     same_task: bool = False
+    background_search: bool | None = None
 
     def __post_init__(self) -> None:
         owner = "rts"
+        if self.background_search not in (None, True, False):
+            _fail(owner, f"background_search must be true, false or null, got "
+                         f"{self.background_search!r}.")
         if self.confidence not in CONFIDENCE_RULES:
             _fail(owner, f"confidence must be one of {list(CONFIDENCE_RULES)}, got {self.confidence!r}.")
         _check_range(owner, "min_episodes", self.min_episodes, 1)

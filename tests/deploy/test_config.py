@@ -125,3 +125,24 @@ def test_agreement_scale_is_fixed_or_online_and_keeps_cached_run_ids():
     # the default leaves the ids of runs cached before it existed unchanged; online is new
     assert _run_id(fixed, "rts") != _run_id(online, "rts")
     assert _run_id(fixed, "base") == _run_id(online, "base")
+
+
+def test_background_search_reaches_the_policy_and_keeps_cached_run_ids(tmp_path):
+    from pathlib import Path
+
+    from rts_torchrl.deploy.ablation import _run_id
+    from rts_torchrl.deploy.build import make_memory, make_policy
+    from rts_torchrl.deploy.config import DeployConfig, RtSConfig
+    from rts_torchrl.policies import ReferenceVLA
+
+    with pytest.raises(ValueError, match="background_search must be true, false or null"):
+        RtSConfig(background_search="yes")
+    auto = DeployConfig(logger="", progress=False)
+    never = DeployConfig(logger="", progress=False, rts={"background_search": False})
+    # where the search runs changes no result: one cached run serves both
+    assert _run_id(auto, "rts") == _run_id(never, "rts")
+    frozen = ReferenceVLA.load(Path(__file__).resolve().parents[2] / never.checkpoint)
+    memory = make_memory(never, frozen, 1)
+    assert make_policy(never, frozen, memory, "rts").background_search is False
+    assert make_policy(auto, frozen, memory, "rts").background_search is None
+    memory.close()
