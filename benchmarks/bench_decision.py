@@ -20,6 +20,12 @@ With ``--key-dim 256 --index-min-size 0`` the memory holds compact keys and retr
 through the approximate index (:class:`rts_torchrl.memory.ApproximateKeyIndex`): the
 fleet-scale configuration, e.g. ``--entries 1000000``; that run writes its own section.
 
+With ``--near-entries K`` only ``K`` entries are noisy copies of the query's key and the
+rest come from ``--situations`` other situations (keys around random directions): a fleet
+memory where most entries are irrelevant to this decision, which the approximate index's
+cells separate (the all-near memory puts most entries in a few cells, and every query scans
+its cap).
+
 With ``--agreement-gate`` both RtS paths carry the deployment's
 :class:`rts_torchrl.modules.PolicyAgreementGate` (scale wide open, so every prior agrees: the
 random-weight policy's mean action says nothing about the synthetic memory; the forced-t0 path
@@ -95,6 +101,26 @@ def fill_memory(
         memory.extend(keys, base_traj + drift, episode=ep, step=torch.arange(per))
 
 
+def fill_other_situations(memory: SuccessMemory, query_key: torch.Tensor, entries: int,
+                          situations: int, first_episode: int, gen: torch.Generator) -> None:
+    """``entries`` entries from ``situations`` other situations: keys around random
+    directions (cosine ~0 to the query's), with the near entries' relative noise, so the
+    query's neighbours stay among the near entries (a fleet memory where most entries come
+    from elsewhere)."""
+    horizon, adim = memory.horizon, memory.action_dim
+    d, scale = query_key.shape[-1], query_key.abs().mean()
+    centres = torch.randn(situations, d, generator=gen) * (query_key.norm() / d ** 0.5)
+    traj = torch.cumsum(torch.randn(horizon, adim, generator=gen) * 0.05, 0)
+    block = 20_000
+    for i, start in enumerate(range(0, entries, block)):
+        n = min(block, entries - start)
+        which = torch.randint(0, situations, (n,), generator=gen)
+        noise = torch.rand(n, 1, generator=gen) * 0.6
+        keys = centres[which] + noise * torch.randn(n, d, generator=gen) * scale
+        memory.extend(keys, traj.expand(n, horizon, adim), episode=first_episode + i,
+                      step=torch.arange(n))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--entries", type=int, default=5000)
@@ -104,6 +130,11 @@ def main() -> int:
     parser.add_argument("--key-dim", type=int, default=None, help="compact key size")
     parser.add_argument("--index-min-size", type=int, default=None,
                         help="attach an ApproximateKeyIndex with this min_size")
+    parser.add_argument("--near-entries", type=int, default=None,
+                        help="only this many entries near the query's key; the rest of "
+                             "--entries from --situations other situations")
+    parser.add_argument("--situations", type=int, default=1000,
+                        help="other situations the far entries come from")
     parser.add_argument("--agreement-gate", action="store_true",
                         help="the deployment pipeline: RtS paths with the policy-agreement gate")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
@@ -126,7 +157,13 @@ def main() -> int:
 
     probe = RetrieveThenSteerPolicy(policy, memory, sampler="flow_euler", key_encoder=encoder())
     query_key = probe(obs.clone())["rts", "key"][0]
-    fill_memory(memory, query_key, args.episodes, args.entries, gen)
+    near = args.entries if args.near_entries is None else args.near_entries
+    if not 0 < near <= args.entries:
+        parser.error(f"--near-entries must be in [1, --entries], got {near}")
+    fill_memory(memory, query_key, args.episodes, near, gen)
+    if near < args.entries:
+        fill_other_situations(memory, query_key, args.entries - near, args.situations,
+                              args.episodes, gen)
     cal = calibrate_similarity(memory, k=10, seed=args.seed)
     layout = ActionLayout(cfg.action_dim, grippers=[6, 13])
 
@@ -209,7 +246,10 @@ def main() -> int:
     ratio_full = timings["full RtS"].median / base_ms
     ratio_guided = timings["prior-guided sampler"].median / base_ms
     detail = (
-        f"memory: {len(memory):,} entries, key dim {key_dim}"
+        f"memory: {len(memory):,} entries"
+        + ("" if near == args.entries else
+           f" ({near:,} near the query, the rest from {args.situations:,} other situations)")
+        + f", key dim {key_dim}"
         + (f", approximate index (IVF, {index.nlist_trained} cells, nprobe {index.nprobe}, in "
            f"use: {index.ready(memory)})" if index is not None else ", exact retrieval")
         + "; kept candidates "
@@ -252,6 +292,8 @@ def main() -> int:
         default = args.key_dim is None and index is None and args.entries == 5000
         title = ("Decision overhead" if default else
                  f"Decision overhead at {args.entries:,} entries")
+        if near < args.entries:
+            title += f", {near:,} near the query"
         if args.agreement_gate:
             title += ", deployment pipeline (agreement gate)"
         write_section(title, md)

@@ -126,7 +126,8 @@ _ADDED_LATER = (("rts", "agreement_filter", False), ("latency", "decisions", 20)
                 ("latency", "repeats", 3), ("memory", "index", "auto"),
                 ("memory", "index_min_size", 100_000), ("memory", "index_nprobe", 32),
                 ("memory", "key_dim", None), ("memory", "key_seed", 0),
-                ("rts", "same_task", False), ("rts", "agreement_scale", "fixed"))
+                ("rts", "same_task", False), ("rts", "agreement_scale", "fixed"),
+                ("rts", "background_search", None))
 
 
 def _run_id(cfg: DeployConfig, arm: str) -> str:
@@ -139,8 +140,6 @@ def _run_id(cfg: DeployConfig, arm: str) -> str:
     # an ablation records no videos (AblateConfig refuses video.episodes); ``False`` is the
     # value the field had before it took settings, so runs cached before keep their ids
     settings["video"] = False
-    # where the memory search runs (a background thread or not) changes no result
-    settings["rts"].pop("background_search", None)
     # settings added later leave the ids of runs cached before unchanged at their default
     for group, name, default in _ADDED_LATER:
         if settings.get(group, {}).get(name, object()) == default:

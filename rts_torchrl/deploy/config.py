@@ -396,10 +396,9 @@ class RtSConfig:
             entry.
         background_search: run the memory search on a background thread during the frozen
             policy's first network evaluation (with ``policy_agreement`` or
-            ``agreement_filter``): ``null`` where it pays (torch leaves a core free and the
-            memory is large), ``true`` always, ``false`` never. Where the search runs
-            changes no candidate and no chunk, so runs differing only in it share their
-            cached results.
+            ``agreement_filter``): ``null`` where it pays (the cores hold twice torch's
+            threads, e.g. ``OMP_NUM_THREADS=1`` on two, and the memory is large), ``true`` always, ``false`` never. Where the search runs
+            changes no candidate and no chunk, only the latency.
     """
 
     k: int = 10
@@ -430,7 +429,7 @@ class RtSConfig:
 
     def __post_init__(self) -> None:
         owner = "rts"
-        if self.background_search not in (None, True, False):
+        if self.background_search is not None and not isinstance(self.background_search, bool):
             _fail(owner, f"background_search must be true, false or null, got "
                          f"{self.background_search!r}.")
         if self.confidence not in CONFIDENCE_RULES:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
+import sys
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import torch
 
@@ -19,11 +20,29 @@ def background_worker() -> ThreadPoolExecutor:
     return _WORKER[1]
 
 
+def submit(fn, *args) -> Future:
+    """``fn(*args)`` on the background thread, with the caller's torch thread count (a
+    thread keeps the count it had at its first parallel op, so a later
+    ``torch.set_num_threads`` would not reach it) and, where faiss is loaded, as many faiss
+    OpenMP threads (its setting is per thread)."""
+    return background_worker().submit(_with_threads, torch.get_num_threads(), fn, *args)
+
+
+def _with_threads(threads: int, fn, *args):
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    faiss = sys.modules.get("faiss")
+    if faiss is not None:
+        faiss.omp_set_num_threads(threads)
+    return fn(*args)
+
+
 def spare_core() -> bool:
-    """Whether torch's intra-op threads leave a core of this process's CPU set free (a
-    background scan then runs beside them instead of taking their core)."""
+    """Whether this process's CPU set holds a second set of torch's intra-op threads: the
+    background thread runs its work on that many threads beside the caller's instead of
+    taking their cores (one torch thread on two cores: yes; torch's default on two: no)."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
-    return torch.get_num_threads() < cores
+    return 2 * torch.get_num_threads() <= cores

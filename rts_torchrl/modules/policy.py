@@ -35,7 +35,7 @@ from rts_torchrl.keys import (
     rename_keys,
 )
 from rts_torchrl.memory import SuccessMemory
-from rts_torchrl.modules._background import background_worker, spare_core
+from rts_torchrl.modules._background import spare_core, submit
 from rts_torchrl.modules._keys import KeyedModule
 from rts_torchrl.modules.aggregator import ActionLayout, EliteAggregator
 from rts_torchrl.modules.dtw_filter import DTWConsistencyFilter
@@ -125,10 +125,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
         background_search (bool, optional): with an ``agreement_gate`` or ``agreement_filter``
             (whose first network evaluation comes before retrieval), run the memory search on
             a background thread during that evaluation. ``None`` (default) does so where it
-            pays: torch's threads leave a core free (e.g. ``torch.set_num_threads(1)`` on two
-            cores) and the search is large (an approximate index in use, or at least
-            :attr:`BACKGROUND_SEARCH_MIN_VALUES` key values to scan); ``False`` never. The
-            candidates, and so the chunks, are the same either way.
+            pays: the process's cores hold twice torch's intra-op threads (e.g.
+            ``torch.set_num_threads(1)`` on two cores; the search runs on as many threads as
+            the caller) and the search is large (an approximate index in use, or at least
+            :attr:`BACKGROUND_SEARCH_MIN_VALUES` key values to scan); ``False`` never. A
+            retriever with its own ``forward`` or with hooks always runs on the calling
+            thread. The candidates, and so the chunks, are the same either way.
 
     Examples:
         >>> import torch
@@ -294,7 +296,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 )
         self.agreement_gate = agreement_gate
         self.agreement_filter = agreement_filter
-        if background_search not in (None, True, False):
+        if background_search is not None and not isinstance(background_search, bool):
             raise ValueError(f"RetrieveThenSteerPolicy: background_search must be None, True or "
                              f"False, got {background_search!r}.")
         self.background_search = background_search
@@ -515,8 +517,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if not (self.sampler.uses_prior and len(self.memory) > 0
                 and (steer is None or bool(steer.any()))):
             return False  # no retrieval runs
-        if type(self.retriever).forward is not SuccessRetriever.forward:
-            return False  # a retriever of its own: its forward runs as it is
+        retriever = self.retriever
+        if (type(retriever).forward is not SuccessRetriever.forward
+                or "forward" in vars(retriever)
+                or retriever._forward_hooks or retriever._forward_pre_hooks):
+            return False  # a retriever of its own (or hooked): its forward runs as it is
         if self.background_search:
             return True
         memory = self.memory
@@ -598,11 +603,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if steer is not None:
             steer = steer.reshape(batch).to(torch.bool)
         extra, found = {}, None
-        if self.agreement_gate is not None or self.agreement_filter is not None:
-            if self._search_in_background(steer):
-                # the search reads only the key and the memory: it runs during the evaluation
-                found = background_worker().submit(self.retriever.search, key)
-            try:
+        try:
+            if self.agreement_gate is not None or self.agreement_filter is not None:
+                if self._search_in_background(steer):
+                    # the search reads only the key and the memory: it runs during the
+                    # evaluation
+                    found = submit(self.retriever.search, key)
                 # the base path's first evaluation: the policy's mean action, reused by the
                 # sampler
                 if policy.kind == "flow":
@@ -613,20 +619,20 @@ class RetrieveThenSteerPolicy(KeyedModule):
                     first, mean = self.sampler.first_estimate(policy, cond, noise)
                     td.set(keys.mean_action, policy.unnormalize(mean))
                     extra["first_eps"] = first
-            except BaseException:
-                if found is not None:  # nothing of this decision runs on after it fails
-                    wait([found])
-                raise
-        if (self.sampler.uses_prior and len(self.memory) > 0
-                and (steer is None or bool(steer.any()))):
-            self._steer(td, shape, steer, found)
-            if steer is not None:
-                has = td.get(keys.has_prior) & steer
-                td.set(keys.has_prior, has)
-                td.set(keys.t0, torch.where(has, td.get(keys.t0), torch.ones_like(td.get(keys.t0))))
-        else:
-            # no retrieval: the same entries, with the values of an empty memory
-            self._fill_without_retrieval(td, shape)
+            if (self.sampler.uses_prior and len(self.memory) > 0
+                    and (steer is None or bool(steer.any()))):
+                self._steer(td, shape, steer, found)
+                if steer is not None:
+                    has = td.get(keys.has_prior) & steer
+                    td.set(keys.has_prior, has)
+                    td.set(keys.t0, torch.where(has, td.get(keys.t0),
+                                                torch.ones_like(td.get(keys.t0))))
+            else:
+                # no retrieval: the same entries, with the values of an empty memory
+                self._fill_without_retrieval(td, shape)
+        finally:
+            if found is not None and not found.done():
+                wait([found])  # nothing of this decision runs on after it ends (or fails)
         if self.agreement_gate is not None:
             self.agreement_gate(td)
         has_prior = td.get(keys.has_prior)

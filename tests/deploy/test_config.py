@@ -127,7 +127,7 @@ def test_agreement_scale_is_fixed_or_online_and_keeps_cached_run_ids():
     assert _run_id(fixed, "base") == _run_id(online, "base")
 
 
-def test_background_search_reaches_the_policy_and_keeps_cached_run_ids(tmp_path):
+def test_background_search_reaches_the_policy_and_keeps_cached_run_ids():
     from pathlib import Path
 
     from rts_torchrl.deploy.ablation import _run_id
@@ -137,10 +137,14 @@ def test_background_search_reaches_the_policy_and_keeps_cached_run_ids(tmp_path)
 
     with pytest.raises(ValueError, match="background_search must be true, false or null"):
         RtSConfig(background_search="yes")
+    with pytest.raises(ValueError, match="background_search must be true, false or null"):
+        RtSConfig(background_search=0)
     auto = DeployConfig(logger="", progress=False)
     never = DeployConfig(logger="", progress=False, rts={"background_search": False})
-    # where the search runs changes no result: one cached run serves both
-    assert _run_id(auto, "rts") == _run_id(never, "rts")
+    # the default keeps the ids of runs cached before the setting (tests/deploy/test_ablation.py
+    # pins them); another value changes the latency the run records, not its chunks
+    assert _run_id(auto, "rts") != _run_id(never, "rts")
+    assert _run_id(auto, "base") == _run_id(never, "base")
     frozen = ReferenceVLA.load(Path(__file__).resolve().parents[2] / never.checkpoint)
     memory = make_memory(never, frozen, 1)
     assert make_policy(never, frozen, memory, "rts").background_search is False

@@ -4,6 +4,7 @@ import dataclasses
 import multiprocessing
 import os
 import threading
+import time
 
 import pytest
 import torch
@@ -13,7 +14,7 @@ from torchrl.envs.custom import ToyVLAEnv
 from torchrl.modules import DiffusionActor, FlowMatchingPolicy, MultiStepActorWrapper
 
 from rts_torchrl.keys import rename_keys
-from rts_torchrl.memory import SuccessMemory
+from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory
 from rts_torchrl.modules import (
     AdaptiveGuidance,
     DDIMSampler,
@@ -767,15 +768,19 @@ def test_agreement_gate_online_scale_is_the_policys_own_spread():
 
 
 class ThreadRecordingRetriever(SuccessRetriever):
-    """The stock retriever (its own ``forward``), recording which thread ran each search."""
+    """The stock retriever (its own ``forward``), recording which thread ran each search once
+    it has finished (after ``delay`` seconds more) and the torch threads it ran on."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, delay=0.0, **kwargs):
         super().__init__(*args, **kwargs)
-        self.threads = []
+        self.threads, self.torch_threads, self.delay = [], [], delay
 
     def search(self, query):
+        found = super().search(query)
+        time.sleep(self.delay)
+        self.torch_threads.append(torch.get_num_threads())
         self.threads.append(threading.current_thread().name)
-        return super().search(query)
+        return found
 
 
 def _rts_with_gate(policy, memory, kind, background, retriever=None):
@@ -821,6 +826,54 @@ def test_background_search_decides_as_the_serial_search(kind):
         assert a["rts", "has_prior"].tolist() == [True, True, False, False, False, False]
 
 
+def test_background_search_through_the_index_and_a_task_decides_as_the_serial_search():
+    """The approximate index in use, a task mask (its exact fallback where the index finds too
+    few valid rows), and the caller's torch thread count on the worker."""
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(5)
+    memory = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=30, nprobe=2))
+    keys = torch.randn(60, OBS, generator=gen)
+    memory.extend(keys[:40], torch.randn(40, H, A, generator=gen), episode=torch.arange(40),
+                  task="lift")
+    memory.extend(keys[40:], torch.randn(20, H, A, generator=gen),
+                  episode=torch.arange(40, 60), task="insert")
+    assert memory.index.ready(memory)
+    obs = keys[[0, 3, 45, 50]] + 0.01 * torch.randn(4, OBS, generator=gen)
+    noise = torch.randn(4, H, A, generator=gen)
+    threads = torch.get_num_threads()
+    try:
+        for task in (None, "insert"):
+            serial = _rts_with_gate(policy, memory, "flow", False)
+            recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5, task=task)
+            background = _rts_with_gate(policy, memory, "flow", True, recorder)
+            serial.retriever.task = task
+            assert background._search_in_background(None)
+            for n in (1, 2):  # the worker follows the caller's thread count
+                torch.set_num_threads(n)
+                a, b = decide(serial, obs, noise), decide(background, obs, noise)
+                for key in a.keys(True, True):
+                    assert torch.equal(a[key], b[key]), (task, key)
+            assert recorder.threads == ["rts-search_0"] * 2 and recorder.torch_threads == [1, 2]
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_a_hooked_or_replaced_retriever_runs_on_the_calling_thread():
+    _, policy = flow_policy()
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(8, OBS), torch.randn(8, H, A), episode=torch.arange(8))
+    rts = _rts_with_gate(policy, memory, "flow", True)
+    assert rts._search_in_background(None)
+    calls = []
+    handle = rts.retriever.register_forward_hook(lambda module, args, out: calls.append(1))
+    assert not rts._search_in_background(None)
+    decide(rts, torch.randn(1, OBS), torch.randn(1, H, A))
+    assert calls == [1]  # the hook saw the retrieval
+    handle.remove()
+    rts.retriever.forward = lambda td: SuccessRetriever.forward(rts.retriever, td)
+    assert not rts._search_in_background(None)
+
+
 def test_background_search_runs_where_it_pays():
     _, policy = flow_policy()
     memory = SuccessMemory(OBS, H, A)
@@ -831,17 +884,27 @@ def test_background_search_runs_where_it_pays():
         torch.set_num_threads(1)
         assert not auto._search_in_background(None)  # 200 key values: a hand-off costs more
         auto.BACKGROUND_SEARCH_MIN_VALUES = 40 * OBS
+        cores = len(os.sched_getaffinity(0))
+        assert spare_core() == (cores >= 2)
         assert auto._search_in_background(None) == spare_core()
         assert not auto._search_in_background(torch.tensor([False]))  # no retrieval at all
-        torch.set_num_threads(len(os.sched_getaffinity(0)))
-        assert not auto._search_in_background(None)  # torch's threads take every core
+        torch.set_num_threads(max(1, cores // 2 + 1))
+        assert not auto._search_in_background(None)  # no room for a second set of threads
+        auto.BACKGROUND_SEARCH_MIN_VALUES = 1 << 20
+        indexed = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=30))
+        indexed.extend(torch.randn(40, OBS), torch.randn(40, H, A), episode=torch.arange(40))
+        torch.set_num_threads(1)
+        # 200 key values, but the index is in use
+        assert _rts_with_gate(policy, indexed, "flow", None)._search_in_background(None) == (
+            cores >= 2)
     finally:
         torch.set_num_threads(threads)
     assert not _rts_with_gate(policy, memory, "flow", False)._search_in_background(None)
     plain = RetrieveThenSteerPolicy(policy, memory, background_search=True)
     assert not plain._search_in_background(None)  # no evaluation comes before retrieval
-    with pytest.raises(ValueError, match="background_search must be None, True or False"):
-        RetrieveThenSteerPolicy(policy, memory, background_search="yes")
+    for bad in ("yes", 0, 1.0):
+        with pytest.raises(ValueError, match="background_search must be None, True or False"):
+            RetrieveThenSteerPolicy(policy, memory, background_search=bad)
 
 
 class FailingFlow(FlowMatchingPolicyAdapter):
@@ -854,13 +917,13 @@ def test_a_failing_first_evaluation_waits_for_the_background_search():
     policy = FailingFlow(actor, H, A)
     memory = SuccessMemory(OBS, H, A)
     memory.extend(torch.randn(8, OBS), torch.randn(8, H, A), episode=torch.arange(8))
-    recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5)
+    # a search slower than the failing evaluation: without the wait it would still run
+    recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5, delay=0.3)
     rts = _rts_with_gate(policy, memory, "flow", True, recorder)
     with pytest.raises(RuntimeError, match="the policy failed"):
         decide(rts, torch.randn(1, OBS), torch.randn(1, H, A))
     # the search had finished when the error came out: nothing of the decision runs on
     assert recorder.threads == ["rts-search_0"]
-    assert background_worker().submit(lambda: 1).result(timeout=5) == 1
 
 
 def test_a_forked_child_gets_its_own_background_thread():
