@@ -53,10 +53,10 @@ import torch
 from torch import Tensor
 
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
-           "cache_key", "dtw_pairs", "dtw_pairs_torch"]
+           "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter"]
 
 SOURCE = Path(__file__).with_name("csrc") / "dtw.cpp"
-ABI_VERSION = 2
+ABI_VERSION = 3
 FLAGS = ("-O3", "-march=native", "-pthread", "-shared", "-fPIC", "-std=c++17")
 DEFAULT_BUILD_TIMEOUT = 120.0
 # A private build directory older than this belongs to a killed build (a live one is
@@ -208,6 +208,31 @@ def _self_test(lib: ctypes.CDLL) -> None:
         got = _call(lib, a.to(dtype), b.to(dtype))
         if not torch.allclose(got.double(), ref, rtol=tol, atol=tol):
             raise RuntimeError(f"its self-test disagrees with the pure-torch recursion ({dtype})")
+    # the fused filter against its definition on the kernel's own distances: five chunks,
+    # one far away (dropped), one invalid
+    chunks = torch.randn(1, 6, 4, 2, generator=gen)
+    chunks[0, 4] += 5.0
+    mask = torch.tensor([[True, True, True, True, True, False]])
+    valid = [0, 1, 2, 3, 4]
+    dist = {(i, j): float(_call(lib, chunks[0, i:i + 1], chunks[0, j:j + 1])[0])
+            for i in valid for j in valid if i < j}
+
+    def median(values):
+        values = sorted(values)
+        return 0.5 * (values[(len(values) - 1) // 2] + values[len(values) // 2])
+
+    r = [median([dist[min(i, j), max(i, j)] for j in valid if j != i]) for i in valid]
+    med = median(r)
+    mad = median([abs(x - med) for x in r])
+    keep = [x <= med + 2.0 * mad for x in r] + [False]
+    got_r = torch.empty(1, 6)
+    got_keep = torch.empty(1, 6, dtype=torch.uint8)
+    mask = mask.to(torch.uint8)  # held: the kernel reads it through a raw pointer
+    lib.rts_dtw_consistency_filter_f32(chunks.data_ptr(), mask.data_ptr(), 1, 6, 4, 2, 2.0,
+                                       got_r.data_ptr(), got_keep.data_ptr())
+    if (not torch.allclose(got_r[0, :5], torch.tensor(r), rtol=1e-5, atol=1e-6)
+            or float(got_r[0, 5]) != 0.0 or got_keep[0].tolist() != keep or keep[4]):
+        raise RuntimeError("its consistency filter's self-test disagrees with its definition")
 
 
 def _open(path: Path) -> ctypes.CDLL:
@@ -222,6 +247,10 @@ def _open(path: Path) -> ctypes.CDLL:
         fn.argtypes, fn.restype = args, None
     lib.rts_dtw_workers.argtypes = [ctypes.c_int64] * 4
     lib.rts_dtw_workers.restype = ctypes.c_int64
+    fn = lib.rts_dtw_consistency_filter_f32
+    fn.argtypes = ([ctypes.c_void_p] * 2 + [ctypes.c_int64] * 4 + [ctypes.c_float]
+                   + [ctypes.c_void_p] * 2)
+    fn.restype = None
     _self_test(lib)
     return lib
 
@@ -430,3 +459,24 @@ def dtw_pairs(a: Tensor, b: Tensor) -> Tensor:
             return _call(lib, a, b)
     return dtw_pairs_torch(a, b)
 
+
+def fused_consistency_filter(chunks: Tensor, mask: Tensor,
+                             kappa: float) -> tuple[Tensor, Tensor] | None:
+    """``(r, keep)`` of :func:`rts_torchrl.functional.dtw.consistency_filter` in one kernel
+    call (its pairs, medians and outlier rule, the same float arithmetic), or ``None`` where
+    the kernel does not take the input (no compiled kernel, not float32 on the CPU): the
+    torch path then runs. ``chunks [..., K, H, D]`` with finite valid chunks (not checked
+    here), ``mask [..., K]`` boolean."""
+    if chunks.dtype != torch.float32 or chunks.device.type != "cpu" or chunks.shape[-2] == 0:
+        return None
+    lib = _load_kernel()
+    if lib is None:
+        return None
+    *batch, k, rows, dims = chunks.shape
+    flat = chunks.reshape(-1, k, rows, dims).contiguous()
+    valid = mask.reshape(-1, k).to(torch.uint8).contiguous()
+    r = torch.empty(valid.shape, dtype=torch.float32)
+    keep = torch.empty(valid.shape, dtype=torch.uint8)
+    lib.rts_dtw_consistency_filter_f32(flat.data_ptr(), valid.data_ptr(), flat.shape[0], k, rows,
+                                       dims, kappa, r.data_ptr(), keep.data_ptr())
+    return r.reshape(*batch, k), keep.to(torch.bool).reshape(*batch, k)

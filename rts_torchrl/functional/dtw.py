@@ -6,7 +6,11 @@ import torch
 from torch import Tensor
 
 from rts_torchrl.functional._checks import check_finite, check_number
-from rts_torchrl.functional._dtw_kernel import dtw_pairs, small_problem_threads
+from rts_torchrl.functional._dtw_kernel import (
+    dtw_pairs,
+    fused_consistency_filter,
+    small_problem_threads,
+)
 from rts_torchrl.functional._masked import masked_median
 
 __all__ = ["dtw", "pairwise_dtw", "inconsistency_scores", "dtw_keep_mask"]
@@ -207,10 +211,24 @@ def consistency_filter(chunks: Tensor, mask: Tensor, kappa: float) -> tuple[Tens
     later steps skip theirs (the :class:`~rts_torchrl.modules.DTWConsistencyFilter` path).
     ``kappa`` is not checked here.
 
+    With the compiled kernel (float32 on the CPU) the whole filter is one kernel call with
+    the same arithmetic (:func:`~rts_torchrl.functional._dtw_kernel.fused_consistency_filter`,
+    bit for bit the torch path below).
+
     Returns:
         ``(r, keep)``, both ``[..., K]``.
     """
     mask = mask.to(torch.bool)
+    if chunks.ndim >= 3 and mask.shape == chunks.shape[:-2]:
+        check_finite(chunks, "pairwise_dtw", "chunks", where=mask[..., None, None])
+        fused = fused_consistency_filter(chunks, mask, kappa)
+        if fused is not None:
+            return fused
+    return _consistency_filter_torch(chunks, mask, kappa)
+
+
+def _consistency_filter_torch(chunks: Tensor, mask: Tensor, kappa: float) -> tuple[Tensor, Tensor]:
+    """:func:`consistency_filter` with torch ops around the pairwise kernel."""
     dist = pairwise_dtw(chunks, mask)
     # The two steps with the masks folded in (bit for bit the same medians, in fewer ops):
     # ``dist`` is already inf at every pair with an invalid chunk, so an inf diagonal leaves

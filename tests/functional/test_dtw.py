@@ -213,6 +213,46 @@ class TestPairwiseDTW:
             pairwise_dtw(torch.zeros(5, 3))
 
 
+def test_the_fused_filter_is_the_torch_path_bit_for_bit():
+    """One kernel call (pairs, medians, outlier rule) against the torch ops around the
+    pairwise kernel: decision-sized problems, near-identical and tied candidates, random masks
+    and kappas, leading batch dims; float64 and a NaN take the torch path and its check."""
+    from rts_torchrl.functional._dtw_kernel import fused_consistency_filter
+    from rts_torchrl.functional.dtw import _consistency_filter_torch, consistency_filter
+
+    if not kernel_available():
+        pytest.skip("compiled DTW kernel not built here: the torch path is the only one")
+    gen = torch.Generator().manual_seed(11)
+    for case in range(300):
+        b, k = int(torch.randint(1, 4, (1,), generator=gen)), int(torch.randint(1, 21, (1,), generator=gen))
+        h, d = int(torch.randint(1, 51, (1,), generator=gen)), int(torch.randint(1, 15, (1,), generator=gen))
+        centre = torch.randn(1, 1, h, d, generator=gen)
+        chunks = centre + torch.rand(b, k, 1, 1, generator=gen) * torch.randn(b, k, h, d, generator=gen)
+        if case % 3 == 0:
+            chunks[:, : k // 2] = chunks[:, :1]  # exact ties: MAD 0, r equal to the bound
+        mask = torch.rand(b, k, generator=gen) < float(torch.rand(1, generator=gen))
+        kappa = float(torch.rand(1, generator=gen)) * 4
+        shape = (2, b) if case % 5 == 0 else (b,)
+        chunks, mask = chunks.expand(*shape[:-1], b, k, h, d), mask.expand(*shape[:-1], b, k)
+        got = fused_consistency_filter(chunks, mask, kappa)
+        ref = _consistency_filter_torch(chunks, mask, kappa)
+        assert got is not None
+        assert torch.equal(got[0], ref[0]) and torch.equal(got[1], ref[1]), case
+        assert got[0].shape == mask.shape and got[1].dtype == torch.bool
+    chunks = torch.randn(1, 5, 4, 2, dtype=torch.float64)
+    mask = torch.ones(1, 5, dtype=torch.bool)
+    assert fused_consistency_filter(chunks, mask, 2.0) is None  # float64: the torch path
+    r, keep = consistency_filter(chunks, mask, 2.0)
+    assert r.dtype == torch.float64 and keep.shape == (1, 5)
+    bad = torch.randn(1, 5, 4, 2)
+    bad[0, 2, 1, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"pairwise_dtw: .*chunks"):
+        consistency_filter(bad, mask, 2.0)
+    bad_mask = mask.clone()
+    bad_mask[0, 2] = False  # an invalid chunk is never read
+    assert not consistency_filter(bad, bad_mask, 2.0)[1][0, 2]
+
+
 class TestTorchFallbackEquivalence:
     """The pure-torch wavefront (used off-CPU and without a compiler) vs the compiled kernel."""
 

@@ -109,12 +109,81 @@ void dtw_pairs_impl(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t
   for (auto& t : pool) t.join();
 }
 
+// Numpy-convention median of the `count` values in `v` (reordered): the mean of the two
+// middle values for an even count, as 0.5 * (lo + hi) in float like torch's masked median.
+float median_of(float* v, int64_t count) {
+  std::sort(v, v + count);
+  const int64_t last = count - 1, lo = last / 2;
+  return 0.5f * (v[lo] + v[last - lo]);
+}
+
+// The DTW consistency filter of one decision batch, with the arithmetic of the torch path
+// (functional/dtw.py::consistency_filter): distances of the valid pairs, r_i the median
+// over i's valid peers, keep_i = r_i <= med(r) + kappa * MAD(r) where 3 or more are valid.
+// No contraction into fused multiply-adds: med + kappa * mad rounds twice, as in torch.
+__attribute__((optimize("fp-contract=off")))
+void consistency_filter_f32(const float* chunks, const uint8_t* mask, int64_t batch,
+                            int64_t k, int64_t rows, int64_t dims, float kappa, float* r_out,
+                            uint8_t* keep_out) {
+  const int64_t step = rows * dims;
+  std::vector<int64_t> valid, pi, pj;
+  std::vector<float> a, b, dist, peers, scores, dev, matrix;
+  for (int64_t e = 0; e < batch; ++e) {
+    const float* ce = chunks + e * k * step;
+    const uint8_t* me = mask + e * k;
+    float* re = r_out + e * k;
+    uint8_t* ke = keep_out + e * k;
+    valid.clear();
+    for (int64_t i = 0; i < k; ++i) {
+      re[i] = 0.0f;
+      ke[i] = me[i];
+      if (me[i]) valid.push_back(i);
+    }
+    const int64_t n = static_cast<int64_t>(valid.size());
+    if (n < 2) continue;
+    const int64_t pairs = n * (n - 1) / 2;
+    a.resize(pairs * step);
+    b.resize(pairs * step);
+    dist.resize(pairs);
+    int64_t p = 0;
+    for (int64_t x = 0; x < n; ++x) {
+      for (int64_t y = x + 1; y < n; ++y, ++p) {
+        std::copy(ce + valid[x] * step, ce + (valid[x] + 1) * step, a.begin() + p * step);
+        std::copy(ce + valid[y] * step, ce + (valid[y] + 1) * step, b.begin() + p * step);
+      }
+    }
+    dtw_range<float>(a.data(), b.data(), dist.data(), pairs, rows, rows, dims, 0,
+                     (pairs + LANES - 1) / LANES);
+    matrix.assign(n * n, 0.0f);
+    p = 0;
+    for (int64_t x = 0; x < n; ++x)
+      for (int64_t y = x + 1; y < n; ++y, ++p) matrix[x * n + y] = matrix[y * n + x] = dist[p];
+    scores.resize(n);
+    for (int64_t x = 0; x < n; ++x) {
+      peers.clear();
+      for (int64_t y = 0; y < n; ++y)
+        if (y != x) peers.push_back(matrix[x * n + y]);
+      scores[x] = median_of(peers.data(), n - 1);
+      re[valid[x]] = scores[x];
+    }
+    if (n < 3) continue;  // fewer than 3 valid candidates: every valid one is kept
+    peers.assign(scores.begin(), scores.end());
+    const float med = median_of(peers.data(), n);
+    dev.resize(n);
+    for (int64_t x = 0; x < n; ++x) dev[x] = std::fabs(scores[x] - med);
+    const float mad = median_of(dev.data(), n);
+    const float spread = kappa * mad;
+    const float bound = med + spread;
+    for (int64_t x = 0; x < n; ++x) ke[valid[x]] = scores[x] <= bound;
+  }
+}
+
 }  // namespace
 
 extern "C" {
 
 // Bumped whenever a signature below changes; the loader refuses a library of another version.
-int rts_dtw_abi_version() { return 2; }
+int rts_dtw_abi_version() { return 3; }
 
 // Threads the kernel uses for `pairs` pairs of rows x cols steps given at most `threads`.
 int64_t rts_dtw_workers(int64_t pairs, int64_t rows, int64_t cols, int64_t threads) {
@@ -131,6 +200,15 @@ void rts_dtw_pairs_f32(const float* a, const float* b, float* out, int64_t pairs
 void rts_dtw_pairs_f64(const double* a, const double* b, double* out, int64_t pairs,
                        int64_t rows, int64_t cols, int64_t dims, int threads) {
   dtw_pairs_impl<double>(a, b, out, pairs, rows, cols, dims, threads);
+}
+
+// The DTW consistency filter: chunks [batch, k, rows, dims] (C-contiguous, the valid ones
+// finite), mask [batch, k] (0/1) -> r [batch, k] (0 where invalid or without a valid peer),
+// keep [batch, k] (0/1). One thread (a decision's problem is small).
+void rts_dtw_consistency_filter_f32(const float* chunks, const uint8_t* mask, int64_t batch,
+                                    int64_t k, int64_t rows, int64_t dims, float kappa,
+                                    float* r_out, uint8_t* keep_out) {
+  consistency_filter_f32(chunks, mask, batch, k, rows, dims, kappa, r_out, keep_out);
 }
 
 }  // extern "C"
