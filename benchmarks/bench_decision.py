@@ -26,6 +26,9 @@ memory where most entries are irrelevant to this decision, which the approximate
 cells separate (the all-near memory puts most entries in a few cells, and every query scans
 its cap).
 
+With ``--torch-dtw-filter`` the forced-t0 path is also timed with the DTW consistency
+filter's torch path instead of its one-call kernel (the chunks are the same bit for bit).
+
 With ``--agreement-gate`` both RtS paths carry the deployment's
 :class:`rts_torchrl.modules.PolicyAgreementGate` (scale wide open, so every prior agrees: the
 random-weight policy's mean action says nothing about the synthetic memory; the forced-t0 path
@@ -137,6 +140,9 @@ def main() -> int:
                         help="other situations the far entries come from")
     parser.add_argument("--agreement-gate", action="store_true",
                         help="the deployment pipeline: RtS paths with the policy-agreement gate")
+    parser.add_argument("--torch-dtw-filter", action="store_true",
+                        help="also time the forced-t0 path with the DTW filter's torch path "
+                             "instead of its one-call kernel")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
     args = parser.parse_args()
 
@@ -229,6 +235,19 @@ def main() -> int:
     paths = {"base": run_base, "prior-guided sampler": run_guided, "full RtS": run_full,
              "full RtS, t0 forced to 1": run_full_t1}
     paths.update({name: runner(module) for name, module in serial.items()})
+    if args.torch_dtw_filter:
+        dtw_module = sys.modules["rts_torchrl.functional.dtw"]
+        fused = dtw_module.fused_consistency_filter
+
+        def run_t1_torch_filter():
+            # the filter's torch path (what the kernel replaced), for this call only
+            dtw_module.fused_consistency_filter = lambda *args: None
+            try:
+                return rts_t1(obs.clone().set(("rts", "noise"), noise))
+            finally:
+                dtw_module.fused_consistency_filter = fused
+
+        paths["full RtS, t0 forced to 1, torch DTW filter"] = run_t1_torch_filter
     timings = timeit_interleaved(
         paths,
         repeats=args.repeats,
@@ -296,6 +315,8 @@ def main() -> int:
             title += f", {near:,} near the query"
         if args.agreement_gate:
             title += ", deployment pipeline (agreement gate)"
+        if args.torch_dtw_filter:
+            title += ", DTW filter kernel vs torch path"
         write_section(title, md)
     return 0 if ok else 1
 

@@ -37,6 +37,7 @@ import contextlib
 import ctypes
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -465,14 +466,20 @@ def fused_consistency_filter(chunks: Tensor, mask: Tensor,
     """``(r, keep)`` of :func:`rts_torchrl.functional.dtw.consistency_filter` in one kernel
     call (its pairs, medians and outlier rule, the same float arithmetic), or ``None`` where
     the kernel does not take the input (no compiled kernel, not float32 on the CPU): the
-    torch path then runs. ``chunks [..., K, H, D]`` with finite valid chunks (not checked
+    torch path then runs, as it does for batches large enough that the pairwise kernel
+    would use threads (this call runs on the caller's). ``chunks [..., K, H, D]`` with finite valid chunks (not checked
     here), ``mask [..., K]`` boolean."""
-    if chunks.dtype != torch.float32 or chunks.device.type != "cpu" or chunks.shape[-2] == 0:
+    if (chunks.dtype != torch.float32 or chunks.device.type != "cpu" or chunks.shape[-2] == 0
+            or chunks.numel() == 0):
         return None
     lib = _load_kernel()
     if lib is None:
         return None
     *batch, k, rows, dims = chunks.shape
+    elements = math.prod(batch)
+    if int(lib.rts_dtw_workers(elements * k * (k - 1) // 2, rows, rows,
+                               torch.get_num_threads())) > 1:
+        return None  # a batch large enough for the pairwise kernel's threads
     flat = chunks.reshape(-1, k, rows, dims).contiguous()
     valid = mask.reshape(-1, k).to(torch.uint8).contiguous()
     r = torch.empty(valid.shape, dtype=torch.float32)

@@ -244,6 +244,16 @@ def test_the_fused_filter_is_the_torch_path_bit_for_bit():
     assert fused_consistency_filter(chunks, mask, 2.0) is None  # float64: the torch path
     r, keep = consistency_filter(chunks, mask, 2.0)
     assert r.dtype == torch.float64 and keep.shape == (1, 5)
+    big = torch.randn(40, 20, 50, 14)  # 19M DTW cells: the pairwise kernel's threads pay
+    big_mask = torch.ones(40, 20, dtype=torch.bool)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert fused_consistency_filter(big, big_mask, 2.0) is None
+        torch.set_num_threads(1)
+        assert fused_consistency_filter(big[:2], big_mask[:2], 2.0) is not None
+    finally:
+        torch.set_num_threads(threads)
     bad = torch.randn(1, 5, 4, 2)
     bad[0, 2, 1, 0] = float("nan")
     with pytest.raises(ValueError, match=r"pairwise_dtw: .*chunks"):
