@@ -33,8 +33,8 @@ With ``--agreement-gate`` both RtS paths carry the deployment's
 :class:`rts_torchrl.modules.PolicyAgreementGate` (scale wide open, so every prior agrees: the
 random-weight policy's mean action says nothing about the synthetic memory; the forced-t0 path
 without the gate's step rule, so every stage runs), whose first network evaluation comes before
-retrieval: the memory search then runs beside it on a background thread where torch's threads
-leave a core free (``background_search``), and each RtS path is also timed with the search
+retrieval: the memory search then runs beside it on a background thread where the cores hold
+twice torch's threads (``background_search``), and each RtS path is also timed with the search
 kept serial (``background_search=False``), interleaved in the same run. That run writes its
 own section.
 
@@ -173,40 +173,24 @@ def main() -> int:
     cal = calibrate_similarity(memory, k=10, seed=args.seed)
     layout = ActionLayout(cfg.action_dim, grippers=[6, 13])
 
-    def gated(num_steps, background=None):
-        if not args.agreement_gate:
-            return {}
-        return dict(agreement_gate=PolicyAgreementGate(low=1e6, high=2e6, num_steps=num_steps,
-                                                       action_transform=policy.normalize),
-                    background_search=background)
+    def make_rts(fixed_t0=None, background=None):
+        """The pipeline; ``fixed_t0=1.0`` runs every Euler step (with the gate, without its
+        step rule), so that row is the pure cost of retrieval, DTW and aggregation."""
+        gated = {}
+        if args.agreement_gate:
+            gated = dict(agreement_gate=PolicyAgreementGate(
+                low=1e6, high=2e6, num_steps=None if fixed_t0 is not None else cfg.num_steps,
+                action_transform=policy.normalize), background_search=background)
+        return RetrieveThenSteerPolicy(
+            policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
+            guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=fixed_t0),
+            key_encoder=encoder(), **gated)
 
-    rts = RetrieveThenSteerPolicy(
-        policy,
-        memory,
-        layout=layout,
-        k=10,
-        gamma_sim=cal.gamma_sim,
-        guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
-        key_encoder=encoder(),
-        **gated(cfg.num_steps),
-    )
-    # The same pipeline with t0 forced to 1: every Euler step runs, so this row is the pure
-    # cost of retrieval, DTW and aggregation on top of the base sampler.
-    rts_t1 = RetrieveThenSteerPolicy(
-        policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
-        guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=1.0),
-        key_encoder=encoder(), **gated(None),
-    )
+    rts, rts_t1 = make_rts(), make_rts(fixed_t0=1.0)
     serial = {}
     if args.agreement_gate:  # the same two paths with the search on the calling thread
-        serial["full RtS, serial search"] = RetrieveThenSteerPolicy(
-            policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
-            guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale),
-            key_encoder=encoder(), **gated(cfg.num_steps, False))
-        serial["full RtS, t0 forced to 1, serial search"] = RetrieveThenSteerPolicy(
-            policy, memory, layout=layout, k=10, gamma_sim=cal.gamma_sim,
-            guidance=AdaptiveGuidance(s_ref=cal.s_ref, s_scale=cal.s_scale, fixed_t0=1.0),
-            key_encoder=encoder(), **gated(None, False))
+        serial["full RtS, serial search"] = make_rts(background=False)
+        serial["full RtS, t0 forced to 1, serial search"] = make_rts(1.0, background=False)
     noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=gen)
     ready = rts(obs.clone().set(("rts", "noise"), noise))
     prior = policy.normalize(ready["rts", "prior"])

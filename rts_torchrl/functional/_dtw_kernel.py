@@ -53,6 +53,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional._checks import check_finite
+
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
            "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter"]
 
@@ -467,19 +469,17 @@ def fused_consistency_filter(chunks: Tensor, mask: Tensor,
     call (its pairs, medians and outlier rule, the same float arithmetic), or ``None`` where
     the kernel does not take the input (no compiled kernel, not float32 on the CPU): the
     torch path then runs, as it does for batches large enough that the pairwise kernel
-    would use threads (this call runs on the caller's). ``chunks [..., K, H, D]`` with finite valid chunks (not checked
-    here), ``mask [..., K]`` boolean."""
+    would use threads (this call runs on the caller's). ``chunks [..., K, H, D]``, ``mask
+    [..., K]`` boolean; a NaN/Inf in a valid chunk raises ``ValueError`` (as the torch
+    path's :func:`~rts_torchrl.functional.dtw.pairwise_dtw` does) before the kernel runs."""
     if (chunks.dtype != torch.float32 or chunks.device.type != "cpu" or chunks.shape[-2] == 0
             or chunks.numel() == 0):
         return None
     lib = _load_kernel()
-    if lib is None:
-        return None
     *batch, k, rows, dims = chunks.shape
-    elements = math.prod(batch)
-    if int(lib.rts_dtw_workers(elements * k * (k - 1) // 2, rows, rows,
-                               torch.get_num_threads())) > 1:
-        return None  # a batch large enough for the pairwise kernel's threads
+    if lib is None or kernel_threads(math.prod(batch) * k * (k - 1) // 2, rows, rows) > 1:
+        return None  # no kernel, or a batch large enough for the pairwise kernel's threads
+    check_finite(chunks, "pairwise_dtw", "chunks", where=mask[..., None, None])
     flat = chunks.reshape(-1, k, rows, dims).contiguous()
     valid = mask.reshape(-1, k).to(torch.uint8).contiguous()
     r = torch.empty(valid.shape, dtype=torch.float32)

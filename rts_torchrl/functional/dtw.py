@@ -220,7 +220,6 @@ def consistency_filter(chunks: Tensor, mask: Tensor, kappa: float) -> tuple[Tens
     """
     mask = mask.to(torch.bool)
     if chunks.ndim >= 3 and mask.shape == chunks.shape[:-2]:
-        check_finite(chunks, "pairwise_dtw", "chunks", where=mask[..., None, None])
         fused = fused_consistency_filter(chunks, mask, kappa)
         if fused is not None:
             return fused

@@ -126,7 +126,7 @@ void consistency_filter_f32(const float* chunks, const uint8_t* mask, int64_t ba
                             int64_t k, int64_t rows, int64_t dims, float kappa, float* r_out,
                             uint8_t* keep_out) {
   const int64_t step = rows * dims;
-  std::vector<int64_t> valid, pi, pj;
+  std::vector<int64_t> valid;
   std::vector<float> a, b, dist, peers, scores, dev, matrix;
   for (int64_t e = 0; e < batch; ++e) {
     const float* ce = chunks + e * k * step;
