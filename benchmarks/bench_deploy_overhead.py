@@ -18,6 +18,10 @@ replay ``rts deploy`` reports as ``results.json`` -> ``latency``) for
   (``num_steps=None``), so DTW, guidance, aggregation and the gate run on every decision
   with a candidate and the sampler starts from the prior at t0 = 1: the pipeline's own cost.
 
+With ``--torch-karcher`` the *every stage* path is also timed with the aggregation's Karcher
+mean on its torch iteration instead of the compiled kernel (``csrc/so3.cpp``), in the same
+interleaved run: what the kernel saves where every stage runs.
+
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_deploy_overhead.py`` (target: full <= 1.05x).
 """
 
@@ -38,6 +42,7 @@ from rts_torchrl.deploy.build import make_env, make_memory, make_policy  # noqa:
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
 from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
 from rts_torchrl.deploy.latency import time_decisions  # noqa: E402
+from rts_torchrl.functional import _dtw_kernel  # noqa: E402
 from rts_torchrl.modules import (
     AdaptiveGuidance,  # noqa: E402
     OnlineSimilarityCalibration,  # noqa: E402
@@ -54,6 +59,9 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per decision and path")
     parser.add_argument("--agreement-filter", action="store_true",
                         help="rts.agreement_filter=true (candidates checked before DTW)")
+    parser.add_argument("--torch-karcher", action="store_true",
+                        help="also time the every-stage path with the Karcher mean's torch "
+                             "iteration instead of the compiled kernel")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -95,9 +103,21 @@ def main() -> int:
     gen = torch.Generator().manual_seed(0)
     observations = [o.set(("rts", "noise"), torch.randn(frozen.chunk_size, frozen.action_dim,
                                                          generator=gen)) for o in observations]
-    timings = time_decisions({"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced,
-                              "full RtS, t0 forced to 1, every stage": every},
-                             observations, repeats=args.repeats, warmup=1)
+    paths = {"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced,
+             "full RtS, t0 forced to 1, every stage": every}
+    if args.torch_karcher:
+        fused = _dtw_kernel.fused_karcher_mean
+
+        def every_torch_karcher(td):
+            # the Karcher mean's torch iteration (what the kernel replaced), for this call only
+            _dtw_kernel.fused_karcher_mean = lambda *args: None
+            try:
+                return every(td)
+            finally:
+                _dtw_kernel.fused_karcher_mean = fused
+
+        paths["full RtS, t0 forced to 1, every stage, torch Karcher mean"] = every_torch_karcher
+    timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)
     t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)
 

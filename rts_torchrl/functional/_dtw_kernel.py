@@ -1,8 +1,9 @@
-"""Loader for the compiled DTW recursion, with a pure-torch wavefront fallback.
+"""Loader for the compiled kernels, with their pure-torch fallbacks.
 
-The kernel (``csrc/dtw.cpp``) is a plain C ABI, without torch or Python headers: the
-system C++ compiler builds it in about a second on first use and it is loaded with
-:mod:`ctypes`. The build can never leave a stale lock or a half-written library behind,
+One library holds the DTW recursion and the DTW consistency filter (``csrc/dtw.cpp``) and
+the weighted SO(3) Karcher mean of the elite aggregation (``csrc/so3.cpp``). It is a plain
+C ABI, without torch or Python headers: the system C++ compiler builds it in about a
+second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale lock or a half-written library behind,
 and never waits on another process:
 
 - the compiler writes into a private temporary directory inside the cache directory,
@@ -15,8 +16,8 @@ and never waits on another process:
   platform, the Python version/ABI and the torch version/build. Two checkouts or
   virtual environments sharing the cache therefore never overwrite each other's kernel.
 - a loaded library must report the expected ABI version and reproduce the pure-torch
-  recursion on a small self-test; otherwise it is rebuilt once, and if that fails too,
-  DTW runs on the pure-torch recursion with a :class:`RuntimeWarning`.
+  recursion, filter and Karcher mean on small self-tests; otherwise it is rebuilt once, and
+  if that fails too, everything runs on the pure-torch paths with a :class:`RuntimeWarning`.
 
 Environment variables:
 
@@ -25,7 +26,8 @@ Environment variables:
 - ``RTS_DTW_BUILD_TIMEOUT``: seconds the compiler may run before it is killed and the
   pure-torch recursion is used. Defaults to ``120``.
 - ``CXX``: the C++ compiler. Defaults to ``c++``.
-- ``RTS_TORCHRL_PURE_TORCH_DTW=1``: never build or load the kernel.
+- ``RTS_TORCHRL_PURE_TORCH_DTW=1``: never build or load the library (DTW and the Karcher
+  mean both run on their torch paths).
 
 Build ahead of time (an image, an install step) with
 ``python -c "from rts_torchrl.functional._dtw_kernel import kernel_info; print(kernel_info())"``.
@@ -56,10 +58,11 @@ from torch import Tensor
 from rts_torchrl.functional._checks import check_finite
 
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
-           "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter"]
+           "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter",
+           "fused_karcher_mean"]
 
-SOURCE = Path(__file__).with_name("csrc") / "dtw.cpp"
-ABI_VERSION = 3
+SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("dtw.cpp", "so3.cpp"))
+ABI_VERSION = 4
 FLAGS = ("-O3", "-march=native", "-pthread", "-shared", "-fPIC", "-std=c++17")
 DEFAULT_BUILD_TIMEOUT = 120.0
 # A private build directory older than this belongs to a killed build (a live one is
@@ -88,7 +91,8 @@ def _compiler() -> str | None:
 
 def _key_material() -> dict[str, str]:
     return {
-        "source_sha256": hashlib.sha256(SOURCE.read_bytes()).hexdigest(),
+        "source_sha256": hashlib.sha256(b"".join(
+            source.name.encode() + b"\0" + source.read_bytes() for source in SOURCES)).hexdigest(),
         "abi": str(ABI_VERSION),
         "compiler": str(_compiler()),
         "flags": " ".join(FLAGS),
@@ -100,7 +104,7 @@ def _key_material() -> dict[str, str]:
 
 
 def cache_key() -> str:
-    """The kernel's cache key: a hash of the source, compiler and flags, CPU features,
+    """The kernel's cache key: a hash of the sources, compiler and flags, CPU features,
     platform, Python version/ABI and torch version/build (see the module docstring).
 
     Examples:
@@ -164,7 +168,7 @@ def _compile(out: Path, timeout: float) -> None:
             f"no C++ compiler found ({os.environ.get('CXX', 'c++')!r} is not on PATH; install "
             "g++ or set CXX)"
         )
-    cmd = [compiler, *FLAGS, str(SOURCE), "-o", str(out)]
+    cmd = [compiler, *FLAGS, *map(str, SOURCES), "-o", str(out)]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -236,6 +240,17 @@ def _self_test(lib: ctypes.CDLL) -> None:
     if (not torch.allclose(got_r[0, :5], torch.tensor(r), rtol=1e-5, atol=1e-6)
             or float(got_r[0, 5]) != 0.0 or got_keep[0].tolist() != keep or keep[4]):
         raise RuntimeError("its consistency filter's self-test disagrees with its definition")
+    # the Karcher mean against the torch iteration: spread rotations, a zero-weight row
+    from rts_torchrl.functional.so3 import _karcher_mean_torch
+
+    rotvecs = torch.randn(6, 5, 3, generator=gen)
+    weights = torch.rand(6, 5, generator=gen)
+    weights[2] = 0.0
+    got = torch.empty(6, 3)
+    lib.rts_so3_karcher_mean_f32(rotvecs.data_ptr(), weights.data_ptr(), 6, 5, 1e-6, 100,
+                                 got.data_ptr())
+    if not torch.allclose(got, _karcher_mean_torch(rotvecs, weights, 1e-6, 100), atol=1e-5):
+        raise RuntimeError("its Karcher mean's self-test disagrees with the torch iteration")
 
 
 def _open(path: Path) -> ctypes.CDLL:
@@ -254,6 +269,10 @@ def _open(path: Path) -> ctypes.CDLL:
     fn.argtypes = ([ctypes.c_void_p] * 2 + [ctypes.c_int64] * 4 + [ctypes.c_float]
                    + [ctypes.c_void_p] * 2)
     fn.restype = None
+    fn = lib.rts_so3_karcher_mean_f32
+    fn.argtypes = ([ctypes.c_void_p] * 2 + [ctypes.c_int64] * 2 + [ctypes.c_float, ctypes.c_int64]
+                   + [ctypes.c_void_p])
+    fn.restype = ctypes.c_int64
     _self_test(lib)
     return lib
 
@@ -487,3 +506,26 @@ def fused_consistency_filter(chunks: Tensor, mask: Tensor,
     lib.rts_dtw_consistency_filter_f32(flat.data_ptr(), valid.data_ptr(), flat.shape[0], k, rows,
                                        dims, kappa, r.data_ptr(), keep.data_ptr())
     return r.reshape(*batch, k), keep.to(torch.bool).reshape(*batch, k)
+
+
+def fused_karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float,
+                       max_iter: int) -> Tensor | None:
+    """:func:`rts_torchrl.functional.so3.so3_weighted_mean` of checked input in one kernel
+    call (the torch iteration's steps and stopping rule, in float; values agree with the
+    torch path to float rounding, ~1e-7 rad, not bit for bit), or ``None`` where the kernel
+    does not take the input (no compiled kernel, not float32 on the CPU, nothing to
+    average): the torch path then runs. ``rotvecs [..., K, 3]``, ``weights [..., K]``
+    finite and ``>= 0`` (the caller checks)."""
+    if (rotvecs.dtype != torch.float32 or rotvecs.device.type != "cpu"
+            or weights.device.type != "cpu" or rotvecs.numel() == 0):
+        return None
+    lib = _load_kernel()
+    if lib is None:
+        return None
+    *batch, k, _ = rotvecs.shape
+    flat = rotvecs.reshape(-1, k, 3).contiguous()
+    w = weights.to(torch.float32).reshape(-1, k).contiguous()
+    out = torch.empty(flat.shape[0], 3)
+    lib.rts_so3_karcher_mean_f32(flat.data_ptr(), w.data_ptr(), flat.shape[0], k, tol,
+                                 int(max_iter), out.data_ptr())
+    return out.reshape(*batch, 3)

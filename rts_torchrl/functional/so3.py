@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rts_torchrl.functional import _dtw_kernel as _kernels
 from rts_torchrl.functional._checks import check_finite, check_number
 
 __all__ = [
@@ -341,7 +342,16 @@ def so3_weighted_mean(
 
 
 def _karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float, max_iter: int) -> Tensor:
-    """:func:`so3_weighted_mean` without the value checks (inputs checked by the caller)."""
+    """:func:`so3_weighted_mean` without the value checks (inputs checked by the caller):
+    float32 CPU input in one call of the compiled kernel (``csrc/so3.cpp``: the same
+    iteration without its ~45 small torch ops per step; float rounding differs, ~1e-7
+    rad), else :func:`_karcher_mean_torch`."""
+    out = _kernels.fused_karcher_mean(rotvecs, weights, tol, max_iter)
+    return _karcher_mean_torch(rotvecs, weights, tol, max_iter) if out is None else out
+
+
+def _karcher_mean_torch(rotvecs: Tensor, weights: Tensor, tol: float, max_iter: int) -> Tensor:
+    """The Karcher iteration in torch ops (any dtype and device)."""
     weights = weights.to(rotvecs.dtype)
     total = weights.sum(-1, keepdim=True)
     norm_w = weights / total.clamp_min(torch.finfo(rotvecs.dtype).tiny)

@@ -356,3 +356,60 @@ class TestQuaternions:
         near = quat_slerp(q0, quat_from_rotvec(0.2001 * axis), 0.5)
         torch.testing.assert_close(near.norm(), torch.tensor(1.0, dtype=torch.float64))
         torch.testing.assert_close(quat_to_rotvec(near), 0.20005 * axis)
+
+
+# ----------------------------------------------------------------- compiled Karcher mean
+class TestKarcherKernel:
+    """The float32 CPU path runs csrc/so3.cpp: the torch iteration's steps in one call, with
+    the C library's transcendentals (float rounding differs from torch's, not the method)."""
+
+    @staticmethod
+    def problems(seed, count=60):
+        gen = torch.Generator().manual_seed(seed)
+        for _ in range(count):
+            n = int(torch.randint(1, 40, (1,), generator=gen))
+            k = int(torch.randint(1, 12, (1,), generator=gen))
+            spread = float(torch.rand(1, generator=gen))
+            center = random_rotvecs(n, 2.5, seed=int(torch.randint(0, 10**6, (1,), generator=gen)))
+            rotvecs = so3_log(so3_exp(center).unsqueeze(-3)
+                              @ so3_exp(spread * torch.randn(n, k, 3, generator=gen, dtype=F64)))
+            weights = torch.rand(n, k, generator=gen, dtype=F64)
+            weights = weights * (torch.rand(n, k, generator=gen, dtype=F64) > 0.3)
+            yield rotvecs.float(), weights.float()
+
+    def test_float32_cpu_uses_the_kernel_and_float64_the_torch_path(self):
+        from rts_torchrl.functional._dtw_kernel import fused_karcher_mean, kernel_available
+
+        rotvecs, weights = next(self.problems(0, 1))
+        assert (fused_karcher_mean(rotvecs, weights, 1e-6, 100) is not None) == kernel_available()
+        assert fused_karcher_mean(rotvecs.double(), weights.double(), 1e-6, 100) is None
+
+    def test_agrees_with_the_torch_iteration(self):
+        from rts_torchrl.functional.so3 import _karcher_mean, _karcher_mean_torch
+
+        for rotvecs, weights in self.problems(1):
+            got = _karcher_mean(rotvecs, weights, 1e-6, 100)
+            ref = _karcher_mean_torch(rotvecs, weights, 1e-6, 100)
+            assert got.dtype == torch.float32 and got.shape == ref.shape
+            # as rotations (a mean near pi may come out as either of its two rotation vectors)
+            assert_same_rotation(got.double(), ref.double(), atol=1e-5)
+            empty = weights.sum(-1) == 0
+            assert torch.equal(got[empty], torch.zeros_like(got[empty]))
+
+    def test_first_order_condition_in_float32(self):
+        for rotvecs, weights in self.problems(2, count=20):
+            weights = weights + 0.05  # every row averages something
+            out = so3_weighted_mean(rotvecs, weights)
+            residual = karcher_residual(out.double(), rotvecs.double(), weights.double())
+            assert residual.norm(dim=-1).max().item() < 2e-5
+
+    def test_heaviest_first_start_and_ties(self):
+        # two rotations about z at +-(pi - 0.1) with equal weight: the mean is at pi, reached
+        # from the first of the tied heaviest (as torch.argmax picks it)
+        z = torch.tensor([[0.0, 0.0, math.pi - 0.1], [0.0, 0.0, -(math.pi - 0.1)]])
+        out = so3_weighted_mean(z, torch.ones(2))
+        assert_same_rotation(out.double(), torch.tensor([0.0, 0.0, math.pi], dtype=F64), atol=1e-5)
+        # a single kept candidate among zero weights is returned as it is
+        rotvecs = torch.tensor([[0.1, 0.2, 0.3], [1.0, -1.0, 0.5], [0.0, 2.0, 0.0]])
+        out = so3_weighted_mean(rotvecs, torch.tensor([0.0, 2.0, 0.0]))
+        torch.testing.assert_close(out, rotvecs[1], rtol=0, atol=1e-6)

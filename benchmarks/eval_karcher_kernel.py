@@ -1,0 +1,116 @@
+"""Deployment effect of the compiled Karcher mean: RtS with ``csrc/so3.cpp`` vs its torch path.
+
+The elite aggregation's SO(3) Karcher mean runs in one compiled call for float32 CPU input
+(:func:`rts_torchrl.functional._dtw_kernel.fused_karcher_mean`). It takes the torch
+iteration's steps but the C library's ``sin`` / ``cos`` / ``atan2`` instead of torch's
+vectorised ones, so priors differ from the torch path's in the last float bits (~1e-7 rad),
+and a deployment may fork from there. This runs the RtS arm twice per seed on the same
+seeded episodes and sampler noise (``paired_noise``), once with the kernel and once with
+the torch iteration (the kernel switched off for this process only), and pairs them by
+episode: success, the paired difference with TorchRL's bootstrap CI, and how many
+episodes changed. The base arm is not run: it never aggregates.
+
+Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py`` (default: layout 0.1
+region 0, the nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes).
+Target (issue 12, for a path that is not bit for bit): paired difference within +-0.05.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _report import command_line, format_table, machine_info, write_section  # noqa: E402
+
+from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
+from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
+from rts_torchrl.deploy.summary import paired_difference  # noqa: E402
+from rts_torchrl.functional import _dtw_kernel  # noqa: E402
+from rts_torchrl.policies import ReferenceVLA  # noqa: E402
+
+SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default"}
+
+
+def run(setting: str, seed: int, episodes: int, kernel: bool, frozen):
+    cfg = DeployConfig.from_dict({
+        "episodes": episodes, "seed": seed, "progress": False, "logger": "", "report": False,
+        "env": {"shift": SETTINGS[setting], "shift_seed": 0}, "latency": {"decisions": 0}})
+    fused = _dtw_kernel.fused_karcher_mean
+    if not kernel:  # the torch iteration for this run only
+        _dtw_kernel.fused_karcher_mean = lambda *args: None
+    try:
+        records, _ = run_arm(cfg, frozen, "rts")
+    finally:
+        _dtw_kernel.fused_karcher_mean = fused
+    return records
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 20_000, 30_000])
+    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--no-write", action="store_true")
+    args = parser.parse_args()
+    if not _dtw_kernel.kernel_available():
+        print(f"the compiled library is unavailable: {_dtw_kernel.kernel_info()['reason']}")
+        return 1
+    frozen = ReferenceVLA.load(str(resolve_checkpoint(DeployConfig().checkpoint)))
+    headers = ["setting", "RtS, compiled (per seed)", "RtS, torch iteration (per seed)",
+               "paired diff [95% CI] (n)", "episodes that changed", "within +-0.05"]
+    rows, ok, start = [], True, time.perf_counter()
+    for setting in args.settings:
+        fast, slow, per_seed = [], [], []  # records paired by (seed, env, episode)
+        for seed in args.seeds:
+            a = run(setting, seed, args.episodes, True, frozen)
+            b = run(setting, seed, args.episodes, False, frozen)
+            fast += [_tag(r, len(per_seed)) for r in a]
+            slow += [_tag(r, len(per_seed)) for r in b]
+            per_seed.append((sum(r.success for r in a) / len(a), sum(r.success for r in b) / len(b)))
+            print(f"{setting} seed {seed}: compiled {per_seed[-1][0]:.3f}, "
+                  f"torch {per_seed[-1][1]:.3f}", flush=True)
+        cmp = paired_difference(fast, slow, torch.Generator().manual_seed(0))
+        by = {(r.env, r.env_episode): r.success for r in slow}
+        changed = sum(by[(r.env, r.env_episode)] != r.success for r in fast)
+        within = abs(cmp["difference"]) <= 0.05
+        ok &= within
+        mean_a = sum(r.success for r in fast) / len(fast)
+        mean_b = sum(r.success for r in slow) / len(slow)
+        rows.append([
+            setting,
+            f"{mean_a:.3f} ({', '.join(f'{a:.3f}' for a, _ in per_seed)})",
+            f"{mean_b:.3f} ({', '.join(f'{b:.3f}' for _, b in per_seed)})",
+            f"{cmp['difference']:+.3f} [{cmp['ci'][0]:+.3f}, {cmp['ci'][1]:+.3f}] ({cmp['pairs']})",
+            f"{changed}", "yes" if within else "no"])
+    print(format_table(headers, rows))
+    wall = time.perf_counter() - start
+    if not args.no_write:
+        md = "\n".join([
+            f"Command: `{command_line()}` ({wall / 60:.0f} min); seeds "
+            f"{', '.join(map(str, args.seeds))}, {args.episodes} episodes each, region "
+            "(`env.shift_seed`) 0, shipped config otherwise; the RtS arm only, compiled Karcher "
+            "mean vs the torch iteration on the same seeded episodes and noise, paired by "
+            "(seed, episode) with TorchRL's bootstrap CI.", "",
+            f"Machine: {machine_info()}", "",
+            format_table(headers, rows, markdown=True),
+        ])
+        write_section("Compiled Karcher mean in deployment", md, path="docs/results.md")
+    return 0 if ok else 1
+
+
+def _tag(record, seed_index: int):
+    """The record with its seed folded into ``env`` (records of different seeds share
+    ``(env, env_episode)``)."""
+    from dataclasses import replace
+
+    return replace(record, env=seed_index * 1000 + record.env)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
