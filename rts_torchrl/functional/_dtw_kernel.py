@@ -217,7 +217,7 @@ def _self_test(lib: ctypes.CDLL) -> None:
             raise RuntimeError(f"its self-test disagrees with the pure-torch recursion ({dtype})")
     # the fused filter against its definition on the kernel's own distances: five chunks,
     # one far away (dropped), one invalid
-    chunks = torch.randn(1, 6, 4, 2, generator=gen)
+    chunks = torch.randn(1, 6, 4, 2, generator=gen, dtype=torch.float32)
     chunks[0, 4] += 5.0
     mask = torch.tensor([[True, True, True, True, True, False]])
     valid = [0, 1, 2, 3, 4]
@@ -232,23 +232,21 @@ def _self_test(lib: ctypes.CDLL) -> None:
     med = median(r)
     mad = median([abs(x - med) for x in r])
     keep = [x <= med + 2.0 * mad for x in r] + [False]
-    got_r = torch.empty(1, 6)
+    got_r = torch.empty(1, 6, dtype=torch.float32)
     got_keep = torch.empty(1, 6, dtype=torch.uint8)
     mask = mask.to(torch.uint8)  # held: the kernel reads it through a raw pointer
     lib.rts_dtw_consistency_filter_f32(chunks.data_ptr(), mask.data_ptr(), 1, 6, 4, 2, 2.0,
                                        got_r.data_ptr(), got_keep.data_ptr())
-    if (not torch.allclose(got_r[0, :5], torch.tensor(r), rtol=1e-5, atol=1e-6)
+    if (not torch.allclose(got_r[0, :5], torch.tensor(r, dtype=torch.float32), rtol=1e-5, atol=1e-6)
             or float(got_r[0, 5]) != 0.0 or got_keep[0].tolist() != keep or keep[4]):
         raise RuntimeError("its consistency filter's self-test disagrees with its definition")
     # the Karcher mean against the torch iteration: spread rotations, a zero-weight row
     from rts_torchrl.functional.so3 import _karcher_mean_torch
 
-    rotvecs = torch.randn(6, 5, 3, generator=gen)
-    weights = torch.rand(6, 5, generator=gen)
+    rotvecs = torch.randn(6, 5, 3, generator=gen, dtype=torch.float32)
+    weights = torch.rand(6, 5, generator=gen, dtype=torch.float32)
     weights[2] = 0.0
-    got = torch.empty(6, 3)
-    lib.rts_so3_karcher_mean_f32(rotvecs.data_ptr(), weights.data_ptr(), 6, 5, 1e-6, 100,
-                                 got.data_ptr())
+    got, _ = _karcher_call(lib, rotvecs, weights, 1e-6, 100)
     if not torch.allclose(got, _karcher_mean_torch(rotvecs, weights, 1e-6, 100), atol=1e-5):
         raise RuntimeError("its Karcher mean's self-test disagrees with the torch iteration")
 
@@ -326,9 +324,10 @@ def _load_kernel() -> ctypes.CDLL | None:
                 lib = None
                 info["reason"] = f"{type(err).__name__}: {err}"
                 warnings.warn(
-                    "rts_torchrl: the compiled DTW kernel is unavailable "
+                    "rts_torchrl: the compiled DTW / Karcher-mean kernels are unavailable "
                     f"({info['reason']}); DTW runs on the pure-torch recursion (same values, "
-                    "slower). Install a C++ compiler (g++) or set CXX; see "
+                    "slower) and the Karcher mean on its torch iteration (slower). Install a "
+                    "C++ compiler (g++) or set CXX; see "
                     "rts_torchrl.functional._dtw_kernel for RTS_DTW_CACHE_DIR and "
                     "RTS_DTW_BUILD_TIMEOUT.",
                     RuntimeWarning,
@@ -340,7 +339,8 @@ def _load_kernel() -> ctypes.CDLL | None:
 
 
 def kernel_available() -> bool:
-    """Whether the compiled DTW recursion is in use (builds or loads it on first call)."""
+    """Whether the compiled library (DTW recursion, DTW filter, Karcher mean) is in use
+    (builds or loads it on first call)."""
     return _load_kernel() is not None
 
 
@@ -508,24 +508,39 @@ def fused_consistency_filter(chunks: Tensor, mask: Tensor,
     return r.reshape(*batch, k), keep.to(torch.bool).reshape(*batch, k)
 
 
+def _karcher_call(lib: ctypes.CDLL, rotvecs: Tensor, weights: Tensor, tol: float,
+                  max_iter: int) -> tuple[Tensor, int]:
+    """``(mean [n, 3], steps taken)`` of float32 ``rotvecs [n, K, 3]`` and ``weights [n, K]``."""
+    flat = rotvecs.contiguous()
+    w = weights.to(torch.float32).contiguous()
+    out = torch.empty(flat.shape[0], 3, dtype=torch.float32)
+    steps = lib.rts_so3_karcher_mean_f32(flat.data_ptr(), w.data_ptr(), flat.shape[0],
+                                         flat.shape[1], tol, min(int(max_iter), 1 << 62),
+                                         out.data_ptr())
+    if steps < 0:
+        raise MemoryError("rts_torchrl Karcher mean kernel: could not allocate its work buffers")
+    return out, int(steps)
+
+
 def fused_karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float,
                        max_iter: int) -> Tensor | None:
     """:func:`rts_torchrl.functional.so3.so3_weighted_mean` of checked input in one kernel
-    call (the torch iteration's steps and stopping rule, in float; values agree with the
-    torch path to float rounding, ~1e-7 rad, not bit for bit), or ``None`` where the kernel
-    does not take the input (no compiled kernel, not float32 on the CPU, nothing to
-    average): the torch path then runs. ``rotvecs [..., K, 3]``, ``weights [..., K]``
-    finite and ``>= 0`` (the caller checks)."""
+    call (the torch iteration's start, steps and stopping rule, in float; the C library's
+    transcendentals instead of torch's, so values agree with the torch path to float
+    rounding, below 1e-6 rad, not bit for bit), or ``None`` where the kernel does not take
+    the input: no compiled kernel, not float32 on the CPU, shapes other than ``rotvecs
+    [..., K, 3]`` with ``weights [..., K]``, an empty batch or ``K = 0``, or autograd
+    recording a graph through either input (the kernel has no backward). The torch path
+    then runs. ``weights`` must be finite and ``>= 0`` (the caller checks)."""
     if (rotvecs.dtype != torch.float32 or rotvecs.device.type != "cpu"
-            or weights.device.type != "cpu" or rotvecs.numel() == 0):
+            or weights.device.type != "cpu" or rotvecs.ndim < 2 or rotvecs.shape[-1] != 3
+            or tuple(weights.shape) != tuple(rotvecs.shape[:-1]) or rotvecs.numel() == 0):
+        return None
+    if torch.is_grad_enabled() and (rotvecs.requires_grad or weights.requires_grad):
         return None
     lib = _load_kernel()
     if lib is None:
         return None
     *batch, k, _ = rotvecs.shape
-    flat = rotvecs.reshape(-1, k, 3).contiguous()
-    w = weights.to(torch.float32).reshape(-1, k).contiguous()
-    out = torch.empty(flat.shape[0], 3)
-    lib.rts_so3_karcher_mean_f32(flat.data_ptr(), w.data_ptr(), flat.shape[0], k, tol,
-                                 int(max_iter), out.data_ptr())
+    out, _ = _karcher_call(lib, rotvecs.reshape(-1, k, 3), weights.reshape(-1, k), tol, max_iter)
     return out.reshape(*batch, 3)

@@ -343,9 +343,9 @@ def so3_weighted_mean(
 
 def _karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float, max_iter: int) -> Tensor:
     """:func:`so3_weighted_mean` without the value checks (inputs checked by the caller):
-    float32 CPU input in one call of the compiled kernel (``csrc/so3.cpp``: the same
-    iteration without its ~45 small torch ops per step; float rounding differs, ~1e-7
-    rad), else :func:`_karcher_mean_torch`."""
+    float32 CPU input without autograd in one call of the compiled kernel (``csrc/so3.cpp``:
+    the same iteration without its ~45 small torch ops per step; float rounding differs,
+    below 1e-6 rad), else :func:`_karcher_mean_torch`."""
     out = _kernels.fused_karcher_mean(rotvecs, weights, tol, max_iter)
     return _karcher_mean_torch(rotvecs, weights, tol, max_iter) if out is None else out
 

@@ -392,7 +392,7 @@ class TestKarcherKernel:
             ref = _karcher_mean_torch(rotvecs, weights, 1e-6, 100)
             assert got.dtype == torch.float32 and got.shape == ref.shape
             # as rotations (a mean near pi may come out as either of its two rotation vectors)
-            assert_same_rotation(got.double(), ref.double(), atol=1e-5)
+            assert_same_rotation(got.double(), ref.double(), atol=1e-6)
             empty = weights.sum(-1) == 0
             assert torch.equal(got[empty], torch.zeros_like(got[empty]))
 
@@ -413,3 +413,79 @@ class TestKarcherKernel:
         rotvecs = torch.tensor([[0.1, 0.2, 0.3], [1.0, -1.0, 0.5], [0.0, 2.0, 0.0]])
         out = so3_weighted_mean(rotvecs, torch.tensor([0.0, 2.0, 0.0]))
         torch.testing.assert_close(out, rotvecs[1], rtol=0, atol=1e-6)
+
+    @staticmethod
+    def torch_steps(monkeypatch, rotvecs, weights, tol, max_iter):
+        """The torch iteration's result and step count (its log map runs once per step and
+        once at the end)."""
+        from rts_torchrl.functional import so3
+
+        calls = []
+        log = so3._quat_log
+        monkeypatch.setattr(so3, "_quat_log", lambda q: calls.append(1) or log(q))
+        out = so3._karcher_mean_torch(rotvecs, weights, tol, max_iter)
+        monkeypatch.setattr(so3, "_quat_log", log)
+        return out, len(calls) - 1
+
+    @pytest.mark.parametrize("max_iter", [1, 2, 3, 100])
+    def test_same_start_steps_and_stopping_rule(self, monkeypatch, max_iter):
+        from rts_torchrl.functional._dtw_kernel import _karcher_call, _load_kernel
+
+        lib = _load_kernel()
+        if lib is None:
+            pytest.skip("no compiled library on this machine (kernel_info() says why)")
+        # tied heaviest weights: the iteration starts at the first (after 1-2 steps the
+        # last-of-ties start is 0.03 rad away)
+        tied = (torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, 2.0], [1.0, 0.0, 0.0]]]),
+                torch.tensor([[1.0, 1.0, 0.5]]))
+        for rotvecs, weights in [tied, *self.problems(3, count=20)]:
+            ref, ref_steps = self.torch_steps(monkeypatch, rotvecs, weights, 1e-6, max_iter)
+            got, steps = _karcher_call(lib, rotvecs, weights, 1e-6, max_iter)
+            # an update within float rounding of tol may take one step more or less
+            assert abs(steps - ref_steps) <= (1 if ref_steps < max_iter else 0)
+            assert_same_rotation(got.double(), ref.double(), atol=1e-6)
+
+    def test_a_nan_update_runs_to_max_iter_as_torch_does(self, monkeypatch):
+        from rts_torchrl.functional._dtw_kernel import _karcher_call, _load_kernel
+
+        lib = _load_kernel()
+        if lib is None:
+            pytest.skip("no compiled library on this machine (kernel_info() says why)")
+        rotvecs = torch.tensor([[[0.1, 0.0, 0.0], [0.2, 0.0, 0.0]], [[1e20, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+        weights = torch.ones(2, 2)
+        ref, ref_steps = self.torch_steps(monkeypatch, rotvecs, weights, 1e-6, 7)
+        got, steps = _karcher_call(lib, rotvecs, weights, 1e-6, 7)
+        assert steps == ref_steps == 7
+        torch.testing.assert_close(got[0], ref[0], rtol=0, atol=1e-6)
+
+    def test_batch_views_weight_dtypes_and_default_dtype(self):
+        from rts_torchrl.functional.so3 import _karcher_mean, _karcher_mean_torch
+
+        rotvecs, weights = next(self.problems(4, 1))
+        big = rotvecs.unsqueeze(0).expand(3, *rotvecs.shape).transpose(0, 1)  # [n, 3, K, 3] view
+        w = weights.double().unsqueeze(1).expand(-1, 3, -1)  # float64 weights, expanded
+        ref = _karcher_mean_torch(rotvecs, weights, 1e-6, 100)
+        got = _karcher_mean(big, w, 1e-6, 100)
+        assert got.shape == (rotvecs.shape[0], 3, 3) and got.dtype == torch.float32
+        for j in range(3):
+            assert_same_rotation(got[:, j].double(), ref.double(), atol=1e-6)
+        default = torch.get_default_dtype()
+        torch.set_default_dtype(torch.float64)
+        try:
+            again = _karcher_mean(rotvecs, weights, 1e-6, 100)
+        finally:
+            torch.set_default_dtype(default)
+        assert again.dtype == torch.float32
+        assert_same_rotation(again.double(), ref.double(), atol=1e-6)
+
+    def test_autograd_and_bad_shapes_take_the_torch_path(self):
+        from rts_torchrl.functional._dtw_kernel import fused_karcher_mean
+
+        rotvecs = torch.tensor([[0.0, 0.0, 0.2], [0.0, 0.0, 0.6]], requires_grad=True)
+        out = so3_weighted_mean(rotvecs, torch.tensor([1.0, 1.0]))
+        out.sum().backward()  # differentiable, as on the torch path
+        torch.testing.assert_close(rotvecs.grad[:, 2], torch.tensor([0.5, 0.5]))
+        assert fused_karcher_mean(rotvecs, torch.ones(2), 1e-6, 100) is None
+        assert fused_karcher_mean(torch.zeros(8, 4, 3), torch.ones(4), 1e-6, 100) is None
+        assert fused_karcher_mean(torch.zeros(8, 4, 2), torch.ones(8, 4), 1e-6, 100) is None
+        assert fused_karcher_mean(torch.zeros(3), torch.ones(()), 1e-6, 100) is None

@@ -1,16 +1,19 @@
 // Weighted geodesic (Karcher) mean of rotations on unit quaternions, in one call.
 //
-// The same fixed-point iteration as rts_torchrl.functional.so3._karcher_mean, step for
+// The same fixed-point iteration as rts_torchrl.functional.so3._karcher_mean_torch, step for
 // step and in float like its float32 torch path: started at each mean's heaviest rotation
 // (the first of equal weights), every mean takes the same number of steps, and the loop
 // stops after the first step whose largest update angle over all means is below `tol`.
 // The torch path's elementwise ops become one pass over a mean's K rotations: what torch
 // spends there is the ~45 small ops of each step (5-10 us each), not arithmetic.
 // Transcendentals come from the C library (torch uses its own vectorised ones), so values
-// agree with the torch path to float rounding (~1e-7 rad), not bit for bit.
+// agree with the torch path to float rounding (below 1e-6 rad), not bit for bit. A NaN
+// update (a finite rotation vector too long to square in float) keeps the loop going to
+// max_iter, as torch's max() propagating NaN does.
 // Quaternions are (w, x, y, z); compiled into the same library as dtw.cpp.
 #include <cmath>
 #include <cstdint>
+#include <new>
 #include <vector>
 
 namespace {
@@ -53,14 +56,20 @@ inline void quat_mul(const float* a, const float* b, float* q) {
 
 extern "C" {
 
-// rotvecs [n, k, 3], weights [n, k] (finite, >= 0; checked by the caller), out [n, 3];
-// returns the number of steps taken.
+// rotvecs [n, k, 3], weights [n, k] (finite, >= 0; checked by the caller), out [n, 3],
+// n >= 1, k >= 1; returns the number of steps taken, or -1 if the buffers could not be
+// allocated (no C++ exception crosses the C ABI).
 int64_t rts_so3_karcher_mean_f32(const float* rotvecs, const float* weights, int64_t n,
                                  int64_t k, float tol, int64_t max_iter, float* out) {
-  std::vector<float> quats(static_cast<size_t>(n * k * 4));
-  std::vector<float> norm_w(static_cast<size_t>(n * k));
-  std::vector<float> mean(static_cast<size_t>(n * 4));
-  std::vector<float> total(static_cast<size_t>(n));
+  std::vector<float> quats, norm_w, mean, total;
+  try {
+    quats.resize(static_cast<size_t>(n * k * 4));
+    norm_w.resize(static_cast<size_t>(n * k));
+    mean.resize(static_cast<size_t>(n * 4));
+    total.resize(static_cast<size_t>(n));
+  } catch (const std::bad_alloc&) {
+    return -1;
+  }
   const float tiny = 1.17549435e-38f;  // torch.finfo(float32).tiny
   for (int64_t i = 0; i < n; ++i) {
     const float* w = weights + i * k;
@@ -76,13 +85,13 @@ int64_t rts_so3_karcher_mean_f32(const float* rotvecs, const float* weights, int
       norm_w[i * k + j] = w[j] / denom;
       quat_exp(rotvecs + (i * k + j) * 3, quats.data() + (i * k + j) * 4);
     }
-    for (int c = 0; c < 4; ++c) mean[i * 4 + c] = k > 0 ? quats[(i * k + best) * 4 + c] : 0.0f;
-    if (k == 0) mean[i * 4] = 1.0f;
+    for (int c = 0; c < 4; ++c) mean[i * 4 + c] = quats[(i * k + best) * 4 + c];
   }
   int64_t steps = 0;
   for (int64_t it = 0; it < max_iter; ++it) {
     ++steps;
     float largest = 0.0f;
+    bool nan = false;
     for (int64_t i = 0; i < n; ++i) {
       float* m = mean.data() + i * 4;
       const float conj[4] = {m[0], -m[1], -m[2], -m[3]};
@@ -104,9 +113,10 @@ int64_t rts_so3_karcher_mean_f32(const float* rotvecs, const float* weights, int
           1e-12f);
       for (int c = 0; c < 4; ++c) m[c] = next[c] / len;
       const float norm = std::sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2]);
+      if (norm != norm) nan = true;
       largest = std::fmax(largest, norm);
     }
-    if (largest < tol) break;
+    if (!nan && largest < tol) break;
   }
   for (int64_t i = 0; i < n; ++i) {
     float* o = out + i * 3;
