@@ -7,13 +7,14 @@ replaces that section in place (or appends it), leaving the others untouched.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import re
 import statistics
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
@@ -138,6 +139,19 @@ def timeit_interleaved(
             for _ in range(block):
                 times[key].append(_timed(fn) * 1e3)
     return {key: _summarize(t) for key, t in times.items()}
+
+
+@contextlib.contextmanager
+def torch_path(module: object, fused: str) -> Iterator[None]:
+    """Inside the block, ``module.<fused>`` (a kernel wrapper that returns ``None`` where it
+    does not take the input) declines every call, so its caller runs its torch path: for
+    timing or deploying the path a kernel replaced, in the same process."""
+    kernel = getattr(module, fused)
+    setattr(module, fused, lambda *args: None)
+    try:
+        yield
+    finally:
+        setattr(module, fused, kernel)
 
 
 def machine_info() -> str:

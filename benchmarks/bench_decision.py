@@ -52,7 +52,14 @@ from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _report import command_line, format_table, machine_info, timeit_interleaved, write_section  # noqa: E402
+from _report import (  # noqa: E402
+    command_line,
+    format_table,
+    machine_info,
+    timeit_interleaved,
+    torch_path,
+    write_section,
+)
 
 from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory, calibrate_similarity  # noqa: E402
 from rts_torchrl.modules import (  # noqa: E402
@@ -221,15 +228,11 @@ def main() -> int:
     paths.update({name: runner(module) for name, module in serial.items()})
     if args.torch_dtw_filter:
         dtw_module = sys.modules["rts_torchrl.functional.dtw"]
-        fused = dtw_module.fused_consistency_filter
 
         def run_t1_torch_filter():
             # the filter's torch path (what the kernel replaced), for this call only
-            dtw_module.fused_consistency_filter = lambda *args: None
-            try:
+            with torch_path(dtw_module, "fused_consistency_filter"):
                 return rts_t1(obs.clone().set(("rts", "noise"), noise))
-            finally:
-                dtw_module.fused_consistency_filter = fused
 
         paths["full RtS, t0 forced to 1, torch DTW filter"] = run_t1_torch_filter
     timings = timeit_interleaved(

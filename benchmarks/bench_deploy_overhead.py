@@ -36,7 +36,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _report import command_line, format_table, machine_info, write_section  # noqa: E402
+from _report import command_line, format_table, machine_info, torch_path, write_section  # noqa: E402
 
 from rts_torchrl.deploy.build import make_env, make_memory, make_policy  # noqa: E402
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
@@ -106,15 +106,10 @@ def main() -> int:
     paths = {"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced,
              "full RtS, t0 forced to 1, every stage": every}
     if args.torch_karcher:
-        fused = _dtw_kernel.fused_karcher_mean
-
         def every_torch_karcher(td):
             # the Karcher mean's torch iteration (what the kernel replaced), for this call only
-            _dtw_kernel.fused_karcher_mean = lambda *args: None
-            try:
+            with torch_path(_dtw_kernel, "fused_karcher_mean"):
                 return every(td)
-            finally:
-                _dtw_kernel.fused_karcher_mean = fused
 
         paths["full RtS, t0 forced to 1, every stage, torch Karcher mean"] = every_torch_karcher
     timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)

@@ -18,6 +18,7 @@ Target (issue 12, for a path that is not bit for bit): paired difference within 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -26,7 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _report import command_line, format_table, machine_info, write_section  # noqa: E402
+from _report import command_line, format_table, machine_info, torch_path, write_section  # noqa: E402
 
 from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: E402
 from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
@@ -41,13 +42,9 @@ def run(setting: str, seed: int, episodes: int, kernel: bool, frozen):
     cfg = DeployConfig.from_dict({
         "episodes": episodes, "seed": seed, "progress": False, "logger": "", "report": False,
         "env": {"shift": SETTINGS[setting], "shift_seed": 0}, "latency": {"decisions": 0}})
-    fused = _dtw_kernel.fused_karcher_mean
-    if not kernel:  # the torch iteration for this run only
-        _dtw_kernel.fused_karcher_mean = lambda *args: None
-    try:
+    # the torch iteration for the run without the kernel
+    with torch_path(_dtw_kernel, "fused_karcher_mean") if not kernel else contextlib.nullcontext():
         records, _ = run_arm(cfg, frozen, "rts")
-    finally:
-        _dtw_kernel.fused_karcher_mean = fused
     return records
 
 

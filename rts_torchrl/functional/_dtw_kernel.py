@@ -3,8 +3,8 @@
 One library holds the DTW recursion and the DTW consistency filter (``csrc/dtw.cpp``) and
 the weighted SO(3) Karcher mean of the elite aggregation (``csrc/so3.cpp``). It is a plain
 C ABI, without torch or Python headers: the system C++ compiler builds it in about a
-second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale lock or a half-written library behind,
-and never waits on another process:
+second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale
+lock or a half-written library behind, and never waits on another process:
 
 - the compiler writes into a private temporary directory inside the cache directory,
   under a time limit; the finished library is fsynced and moved into place with one

@@ -508,14 +508,21 @@ class RetrieveThenSteerPolicy(KeyedModule):
             rows, n = skipped
             td.set(keys.source_episodes, torch.where(rows, n, td.get(keys.source_episodes)))
 
-    def _search_in_background(self, steer: torch.Tensor | None) -> bool:
+    def _retrieves(self, steer: torch.Tensor | None) -> bool:
+        """Whether this decision runs retrieval: a prior-guided sampler, a non-empty memory
+        and (with the steering switch) at least one element steered."""
+        return (self.sampler.uses_prior and len(self.memory) > 0
+                and (steer is None or bool(steer.any())))
+
+    def _search_in_background(self, steer: torch.Tensor | None,
+                              retrieves: bool | None = None) -> bool:
         """Whether this decision's memory search runs on the background thread, during the
-        first network evaluation of the agreement stages (see ``background_search``)."""
+        first network evaluation of the agreement stages (see ``background_search``);
+        ``retrieves``: :meth:`_retrieves`, where the caller has it already."""
         if self.background_search is False or (self.agreement_gate is None
                                                 and self.agreement_filter is None):
             return False
-        if not (self.sampler.uses_prior and len(self.memory) > 0
-                and (steer is None or bool(steer.any()))):
+        if not (self._retrieves(steer) if retrieves is None else retrieves):
             return False  # no retrieval runs
         retriever = self.retriever
         if (type(retriever).forward is not SuccessRetriever.forward
@@ -603,9 +610,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if steer is not None:
             steer = steer.reshape(batch).to(torch.bool)
         extra, found = {}, None
+        retrieves = self._retrieves(steer)
         try:
             if self.agreement_gate is not None or self.agreement_filter is not None:
-                if self._search_in_background(steer):
+                if self._search_in_background(steer, retrieves):
                     # the search reads only the key and the memory: it runs during the
                     # evaluation
                     found = submit(self.retriever.search, key)
@@ -619,8 +627,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
                     first, mean = self.sampler.first_estimate(policy, cond, noise)
                     td.set(keys.mean_action, policy.unnormalize(mean))
                     extra["first_eps"] = first
-            if (self.sampler.uses_prior and len(self.memory) > 0
-                    and (steer is None or bool(steer.any()))):
+            if retrieves:
                 self._steer(td, shape, steer, found)
                 if steer is not None:
                     has = td.get(keys.has_prior) & steer
