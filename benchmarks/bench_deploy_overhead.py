@@ -18,9 +18,11 @@ replay ``rts deploy`` reports as ``results.json`` -> ``latency``) for
   (``num_steps=None``), so DTW, guidance, aggregation and the gate run on every decision
   with a candidate and the sampler starts from the prior at t0 = 1: the pipeline's own cost.
 
-With ``--torch-karcher`` the *every stage* path is also timed with the aggregation's Karcher
-mean on its torch iteration instead of the compiled kernel (``csrc/so3.cpp``), in the same
-interleaved run: what the kernel saves where every stage runs.
+With ``--torch-aggregation`` the *every stage* path is also timed with the aggregation on
+its torch path (the compiled Karcher mean inside it) instead of the one compiled call of
+``csrc/aggregate.cpp``, and with ``--torch-karcher`` with the torch aggregation and the
+Karcher mean's torch iteration (``csrc/so3.cpp`` off too: the path before session 12), in
+the same interleaved run: what the kernels save where every stage runs.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_deploy_overhead.py`` (target: full <= 1.05x).
 """
@@ -59,9 +61,12 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per decision and path")
     parser.add_argument("--agreement-filter", action="store_true",
                         help="rts.agreement_filter=true (candidates checked before DTW)")
+    parser.add_argument("--torch-aggregation", action="store_true",
+                        help="also time the every-stage path with the aggregation's torch "
+                             "path (compiled Karcher mean) instead of its compiled call")
     parser.add_argument("--torch-karcher", action="store_true",
-                        help="also time the every-stage path with the Karcher mean's torch "
-                             "iteration instead of the compiled kernel")
+                        help="also time the every-stage path with the torch aggregation and "
+                             "the Karcher mean's torch iteration")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -105,13 +110,22 @@ def main() -> int:
                                                          generator=gen)) for o in observations]
     paths = {"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced,
              "full RtS, t0 forced to 1, every stage": every}
-    if args.torch_karcher:
-        def every_torch_karcher(td):
-            # the Karcher mean's torch iteration (what the kernel replaced), for this call only
-            with torch_path(_dtw_kernel, "fused_karcher_mean"):
+    if args.torch_aggregation:
+        def every_torch_aggregation(td):
+            # the aggregation's torch path (what csrc/aggregate.cpp replaced), for this call only
+            with torch_path(_dtw_kernel, "fused_elite_aggregate"):
                 return every(td)
 
-        paths["full RtS, t0 forced to 1, every stage, torch Karcher mean"] = every_torch_karcher
+        paths["full RtS, t0 forced to 1, every stage, torch aggregation"] = every_torch_aggregation
+    if args.torch_karcher:
+        def every_torch_karcher(td):
+            # and the Karcher mean's torch iteration (what csrc/so3.cpp replaced)
+            with torch_path(_dtw_kernel, "fused_elite_aggregate"), \
+                    torch_path(_dtw_kernel, "fused_karcher_mean"):
+                return every(td)
+
+        paths["full RtS, t0 forced to 1, every stage, torch aggregation and Karcher mean"] = (
+            every_torch_karcher)
     timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)
     t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)

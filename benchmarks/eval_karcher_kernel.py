@@ -1,18 +1,23 @@
-"""Deployment effect of the compiled Karcher mean: RtS with ``csrc/so3.cpp`` vs its torch path.
+"""Deployment effect of a compiled aggregation path: RtS with the kernel vs its torch path.
 
-The elite aggregation's SO(3) Karcher mean runs in one compiled call for float32 CPU input
-(:func:`rts_torchrl.functional._dtw_kernel.fused_karcher_mean`). It takes the torch
-iteration's steps but the C library's ``sin`` / ``cos`` / ``atan2`` instead of torch's
-vectorised ones, so priors differ from the torch path's in the last float bits (~1e-7 rad),
-and a deployment may fork from there. This runs the RtS arm twice per seed on the same
-seeded episodes and sampler noise (``paired_noise``), once with the kernel and once with
-the torch iteration (the kernel switched off for this process only), and pairs them by
-episode: success, the paired difference with TorchRL's bootstrap CI, and how many
-episodes changed. The base arm is not run: it never aggregates.
+``--compare karcher`` (default; session 12): the elite aggregation's SO(3) Karcher mean in
+one compiled call (``csrc/so3.cpp``, :func:`~rts_torchrl.functional._dtw_kernel.fused_karcher_mean`)
+vs its torch iteration, the rest of the aggregation on its torch path in both arms.
+``--compare aggregation`` (session 13): the whole aggregation in one compiled call
+(``csrc/aggregate.cpp``, :func:`~rts_torchrl.functional._dtw_kernel.fused_elite_aggregate`)
+vs the torch aggregation with the compiled Karcher mean (what it replaced).
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py`` (default: layout 0.1
-region 0, the nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes).
-Target (issue 12, for a path that is not bit for bit): paired difference within +-0.05.
+Neither is bit for bit (the C library's transcendentals, sums in candidate order), so priors
+differ from the torch path's in the last float bits and a deployment may fork from there.
+This runs the RtS arm twice per seed on the same seeded episodes and sampler noise
+(``paired_noise``), with and without the kernel (switched off for this process only), and
+pairs them by episode: success, the paired difference with TorchRL's bootstrap CI, and how
+many episodes changed. The base arm is not run: it never aggregates.
+
+Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py [--compare aggregation]``
+(default: layout 0.1 region 0, the nominal setting and the default shift, seeds 10000 20000
+30000, 40 episodes). Target (issue 12, for a path that is not bit for bit): paired
+difference within +-0.05.
 """
 
 from __future__ import annotations
@@ -36,14 +41,26 @@ from rts_torchrl.functional import _dtw_kernel  # noqa: E402
 from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default"}
+#: --compare -> (kernel wrappers switched off in both arms, the one switched off in the
+#: torch arm, the arms' names, the section title)
+COMPARISONS = {
+    "karcher": (("fused_elite_aggregate",), "fused_karcher_mean",
+                ("compiled Karcher mean", "the torch iteration"),
+                "Compiled Karcher mean in deployment"),
+    "aggregation": ((), "fused_elite_aggregate",
+                    ("compiled aggregation", "torch aggregation with the compiled Karcher mean"),
+                    "Compiled aggregation in deployment"),
+}
 
 
-def run(setting: str, seed: int, episodes: int, kernel: bool, frozen):
+def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: str):
     cfg = DeployConfig.from_dict({
         "episodes": episodes, "seed": seed, "progress": False, "logger": "", "report": False,
         "env": {"shift": SETTINGS[setting], "shift_seed": 0}, "latency": {"decisions": 0}})
-    # the torch iteration for the run without the kernel
-    with torch_path(_dtw_kernel, "fused_karcher_mean") if not kernel else contextlib.nullcontext():
+    always, compared, _, _ = COMPARISONS[compare]
+    with contextlib.ExitStack() as stack:
+        for wrapper in always + (() if kernel else (compared,)):
+            stack.enter_context(torch_path(_dtw_kernel, wrapper))
         records, _ = run_arm(cfg, frozen, "rts")
     return records
 
@@ -53,20 +70,23 @@ def main() -> int:
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 20_000, 30_000])
     parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--compare", choices=list(COMPARISONS), default="karcher",
+                        help="which compiled path is compared with its torch path")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     if not _dtw_kernel.kernel_available():
         print(f"the compiled library is unavailable: {_dtw_kernel.kernel_info()['reason']}")
         return 1
     frozen = ReferenceVLA.load(str(resolve_checkpoint(DeployConfig().checkpoint)))
-    headers = ["setting", "RtS, compiled (per seed)", "RtS, torch iteration (per seed)",
+    _, _, (fast_name, slow_name), title = COMPARISONS[args.compare]
+    headers = ["setting", "RtS, compiled (per seed)", f"RtS, {slow_name} (per seed)",
                "paired diff [95% CI] (n)", "episodes that changed", "within +-0.05"]
     rows, ok, start = [], True, time.perf_counter()
     for setting in args.settings:
         fast, slow, per_seed = [], [], []  # records paired by (seed, env, episode)
         for seed in args.seeds:
-            a = run(setting, seed, args.episodes, True, frozen)
-            b = run(setting, seed, args.episodes, False, frozen)
+            a = run(setting, seed, args.episodes, True, frozen, args.compare)
+            b = run(setting, seed, args.episodes, False, frozen, args.compare)
             fast += [_tag(r, len(per_seed)) for r in a]
             slow += [_tag(r, len(per_seed)) for r in b]
             per_seed.append((sum(r.success for r in a) / len(a), sum(r.success for r in b) / len(b)))
@@ -91,13 +111,13 @@ def main() -> int:
         md = "\n".join([
             f"Command: `{command_line()}` ({wall / 60:.0f} min); seeds "
             f"{', '.join(map(str, args.seeds))}, {args.episodes} episodes each, region "
-            "(`env.shift_seed`) 0, shipped config otherwise; the RtS arm only, compiled Karcher "
-            "mean vs the torch iteration on the same seeded episodes and noise, paired by "
+            f"(`env.shift_seed`) 0, shipped config otherwise; the RtS arm only, {fast_name} "
+            f"vs {slow_name} on the same seeded episodes and noise, paired by "
             "(seed, episode) with TorchRL's bootstrap CI.", "",
             f"Machine: {machine_info()}", "",
             format_table(headers, rows, markdown=True),
         ])
-        write_section("Compiled Karcher mean in deployment", md, path="docs/results.md")
+        write_section(title, md, path="docs/results.md")
     return 0 if ok else 1
 
 

@@ -1,7 +1,8 @@
 """Loader for the compiled kernels, with their pure-torch fallbacks.
 
-One library holds the DTW recursion and the DTW consistency filter (``csrc/dtw.cpp``) and
-the weighted SO(3) Karcher mean of the elite aggregation (``csrc/so3.cpp``). It is a plain
+One library holds the DTW recursion and the DTW consistency filter (``csrc/dtw.cpp``), the
+weighted SO(3) Karcher mean (``csrc/so3.cpp``) and the whole elite aggregation around it
+(``csrc/aggregate.cpp``). It is a plain
 C ABI, without torch or Python headers: the system C++ compiler builds it in about a
 second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale
 lock or a half-written library behind, and never waits on another process:
@@ -16,7 +17,7 @@ lock or a half-written library behind, and never waits on another process:
   platform, the Python version/ABI and the torch version/build. Two checkouts or
   virtual environments sharing the cache therefore never overwrite each other's kernel.
 - a loaded library must report the expected ABI version and reproduce the pure-torch
-  recursion, filter and Karcher mean on small self-tests; otherwise it is rebuilt once, and
+  recursion, filter, Karcher mean and aggregation on small self-tests; otherwise it is rebuilt once, and
   if that fails too, everything runs on the pure-torch paths with a :class:`RuntimeWarning`.
 
 Environment variables:
@@ -26,8 +27,8 @@ Environment variables:
 - ``RTS_DTW_BUILD_TIMEOUT``: seconds the compiler may run before it is killed and the
   pure-torch recursion is used. Defaults to ``120``.
 - ``CXX``: the C++ compiler. Defaults to ``c++``.
-- ``RTS_TORCHRL_PURE_TORCH_DTW=1``: never build or load the library (DTW and the Karcher
-  mean both run on their torch paths).
+- ``RTS_TORCHRL_PURE_TORCH_DTW=1``: never build or load the library (DTW, the Karcher
+  mean and the aggregation all run on their torch paths).
 
 Build ahead of time (an image, an install step) with
 ``python -c "from rts_torchrl.functional._dtw_kernel import kernel_info; print(kernel_info())"``.
@@ -59,10 +60,11 @@ from rts_torchrl.functional._checks import check_finite
 
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
            "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter",
-           "fused_karcher_mean"]
+           "fused_karcher_mean", "fused_elite_aggregate"]
 
-SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("dtw.cpp", "so3.cpp"))
-ABI_VERSION = 4
+SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("dtw.cpp", "so3.cpp",
+                                                                       "aggregate.cpp"))
+ABI_VERSION = 5
 FLAGS = ("-O3", "-march=native", "-pthread", "-shared", "-fPIC", "-std=c++17")
 DEFAULT_BUILD_TIMEOUT = 120.0
 # A private build directory older than this belongs to a killed build (a live one is
@@ -249,6 +251,26 @@ def _self_test(lib: ctypes.CDLL) -> None:
     got, _ = _karcher_call(lib, rotvecs, weights, 1e-6, 100)
     if not torch.allclose(got, _karcher_mean_torch(rotvecs, weights, 1e-6, 100), atol=1e-5):
         raise RuntimeError("its Karcher mean's self-test disagrees with the torch iteration")
+    # the aggregation against its definition: two euclidean columns, a rotation block and a
+    # clipped continuous gripper; one row with no kept candidate
+    from rts_torchrl.functional.aggregation import softmax_weights
+
+    actions = torch.randn(2, 4, 3, 6, generator=gen, dtype=torch.float32)
+    sims = torch.rand(2, 4, generator=gen, dtype=torch.float32)
+    mask = torch.tensor([[True, True, False, True], [False] * 4])
+    got = _aggregate_call(lib, actions, sims, mask, 0.1, [0, 4], [1], [5], "continuous", 0.7,
+                          -0.5, 0.5, 1e-6, 100)
+    w = softmax_weights(sims, mask, 0.1)
+    want = torch.zeros(2, 3, 6)
+    want[..., [0, 4]] = torch.einsum("bk,bkhd->bhd", w, actions[..., [0, 4]])
+    rot = actions[..., 1:4].transpose(1, 2)  # [b, h, k, 3]
+    want[..., 1:4] = _karcher_mean_torch(rot, w.unsqueeze(1).expand(rot.shape[:-1]), 1e-6, 100)
+    want[..., 5] = (torch.einsum("bk,bkh->bh", w, actions[..., 5]) / w.sum(-1, keepdim=True)
+                    .clamp_min(1e-30)).clamp(-0.5, 0.5)
+    want[1] = 0.0
+    if (got is None or not torch.allclose(got[1], w, atol=1e-6)
+            or not torch.allclose(got[0], want, atol=1e-5)):
+        raise RuntimeError("its elite aggregation's self-test disagrees with its definition")
 
 
 def _open(path: Path) -> ctypes.CDLL:
@@ -270,6 +292,13 @@ def _open(path: Path) -> ctypes.CDLL:
     fn = lib.rts_so3_karcher_mean_f32
     fn.argtypes = ([ctypes.c_void_p] * 2 + [ctypes.c_int64] * 2 + [ctypes.c_float, ctypes.c_int64]
                    + [ctypes.c_void_p])
+    fn.restype = ctypes.c_int64
+    fn = lib.rts_elite_aggregate_f32
+    fn.argtypes = ([ctypes.c_void_p] * 3 + [ctypes.c_int64] * 4 + [ctypes.c_float]
+                   + [ctypes.c_void_p, ctypes.c_int64] * 3
+                   + [ctypes.c_int64, ctypes.c_float, ctypes.c_int64, ctypes.c_float,
+                      ctypes.c_int64, ctypes.c_float, ctypes.c_float, ctypes.c_int64]
+                   + [ctypes.c_void_p] * 2)
     fn.restype = ctypes.c_int64
     _self_test(lib)
     return lib
@@ -324,10 +353,10 @@ def _load_kernel() -> ctypes.CDLL | None:
                 lib = None
                 info["reason"] = f"{type(err).__name__}: {err}"
                 warnings.warn(
-                    "rts_torchrl: the compiled DTW / Karcher-mean kernels are unavailable "
-                    f"({info['reason']}); DTW runs on the pure-torch recursion (same values, "
-                    "slower) and the Karcher mean on its torch iteration (slower). Install a "
-                    "C++ compiler (g++) or set CXX; see "
+                    "rts_torchrl: the compiled DTW / Karcher-mean / aggregation kernels are "
+                    f"unavailable ({info['reason']}); DTW runs on the pure-torch recursion "
+                    "(same values, slower), the Karcher mean and the aggregation on their torch "
+                    "paths (slower). Install a C++ compiler (g++) or set CXX; see "
                     "rts_torchrl.functional._dtw_kernel for RTS_DTW_CACHE_DIR and "
                     "RTS_DTW_BUILD_TIMEOUT.",
                     RuntimeWarning,
@@ -544,3 +573,70 @@ def fused_karcher_mean(rotvecs: Tensor, weights: Tensor, tol: float,
     *batch, k, _ = rotvecs.shape
     out, _ = _karcher_call(lib, rotvecs.reshape(-1, k, 3), weights.reshape(-1, k), tol, max_iter)
     return out.reshape(*batch, 3)
+
+
+def _columns(columns) -> tuple[ctypes.Array, int]:
+    values = [int(c) for c in columns]
+    return (ctypes.c_int64 * max(len(values), 1))(*values), len(values)
+
+
+def _aggregate_call(lib: ctypes.CDLL, actions: Tensor, sims: Tensor, mask: Tensor, tau: float,
+                    euclidean, rotations, grippers, gripper_mode: str, contested: float,
+                    low: float | None, high: float | None, tol: float,
+                    max_iter: int) -> tuple[Tensor, Tensor] | None:
+    """``(prior [B, H, A], weights [B, K])`` of float32 ``actions [B, K, H, A]``, ``sims``
+    and boolean ``mask [B, K]``; ``None`` for a NaN/Inf action or kept similarity."""
+    flat = actions.contiguous()
+    s = sims.contiguous()
+    m = mask.to(torch.bool).contiguous().view(torch.uint8)
+    b, k, h, a = flat.shape
+    prior = torch.empty(b, h, a, dtype=torch.float32)
+    weights = torch.empty(b, k, dtype=torch.float32)
+    eu, rot, grip = _columns(euclidean), _columns(rotations), _columns(grippers)
+    code = lib.rts_elite_aggregate_f32(
+        flat.data_ptr(), s.data_ptr(), m.data_ptr(), b, k, h, a, tau, eu[0], eu[1], rot[0],
+        rot[1], grip[0], grip[1], int(gripper_mode == "discrete"), contested,
+        int(low is not None), 0.0 if low is None else low, int(high is not None),
+        0.0 if high is None else high, tol, min(int(max_iter), 1 << 62), prior.data_ptr(),
+        weights.data_ptr())
+    if code < 0:
+        raise MemoryError("rts_torchrl aggregation kernel: could not allocate its work buffers")
+    return None if code else (prior, weights)
+
+
+def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: float, euclidean,
+                          rotations, grippers, gripper_mode: str, contested: float,
+                          low: float | None, high: float | None, tol: float = 1e-6,
+                          max_iter: int = 100) -> tuple[Tensor, Tensor] | None:
+    """``(prior, weights)`` of :meth:`rts_torchrl.modules.EliteAggregator.aggregate` in one
+    kernel call: the softmax weights, the euclidean weighted sum, the Karcher mean of every
+    rotation block (the torch iteration's steps and stopping rule) and the gripper rule, in
+    float, summing over the candidates in order with the C library's ``exp``; values agree
+    with the torch path to float rounding, not bit for bit. ``None`` where the kernel does
+    not take the input, and the torch path then runs: no compiled kernel, not float32 on the
+    CPU, shapes other than ``actions [B, K, H, A]`` with ``sims`` and ``mask [B, K]``, an
+    empty input, autograd recording a graph through ``actions`` or ``sims``, a mask that is
+    not boolean, a ``tau`` that is not a finite number ``> 0``, a ``contested`` outside
+    ``[0, 1]``, a column outside the action, or a NaN/Inf action or kept similarity (the
+    torch path's checks raise for those). A discrete vote whose winning share lies within
+    float rounding of ``contested`` may pick the other rule than the torch path. The columns
+    (``euclidean``, the first column of each ``rotations`` block, ``grippers``) partition
+    the action (the caller's :class:`~rts_torchrl.modules.ActionLayout` checks it)."""
+    if (actions.dtype != torch.float32 or sims.dtype != torch.float32 or actions.ndim != 4
+            or actions.device.type != "cpu" or sims.device.type != "cpu"
+            or mask.device.type != "cpu" or tuple(sims.shape) != tuple(actions.shape[:2])
+            or tuple(mask.shape) != tuple(sims.shape) or actions.numel() == 0):
+        return None
+    if torch.is_grad_enabled() and (actions.requires_grad or sims.requires_grad):
+        return None
+    if mask.dtype != torch.bool or not (0.0 < tau < math.inf and 0.0 <= contested <= 1.0):
+        return None  # the torch path's checks say what is wrong
+    size = actions.shape[-1]
+    columns = [*euclidean, *grippers, *(c + i for c in rotations for i in range(3))]
+    if any(not 0 <= c < size for c in columns):
+        return None  # a layout edited after its checks: the kernel would read out of bounds
+    lib = _load_kernel()
+    if lib is None:
+        return None
+    return _aggregate_call(lib, actions, sims, mask, float(tau), euclidean, rotations, grippers,
+                           gripper_mode, float(contested), low, high, tol, max_iter)

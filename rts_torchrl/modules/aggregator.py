@@ -10,6 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
+from rts_torchrl.functional import _dtw_kernel as _kernels
 from rts_torchrl.functional import softmax_weights
 from rts_torchrl.functional._checks import check_finite, check_number
 from rts_torchrl.functional.aggregation import _vote
@@ -95,6 +96,12 @@ class EliteAggregator(KeyedModule):
     SO(3), grippers the rule of the :class:`ActionLayout`. Where no candidate is kept the
     prior is zero and ``has_prior`` is ``False``.
 
+    Float32 input on the CPU is aggregated in one call of the compiled kernel
+    (:func:`~rts_torchrl.functional._dtw_kernel.fused_elite_aggregate`, ``csrc/aggregate.cpp``):
+    the same weights, sums, Karcher iteration and gripper rule in float, agreeing with the
+    torch path to float rounding (sums in candidate order, the C library's ``exp``), not bit
+    for bit; other dtypes and devices, autograd, or no compiled kernel run the torch path.
+
     Args:
         layout (ActionLayout): the action layout.
 
@@ -161,6 +168,11 @@ class EliteAggregator(KeyedModule):
                 f"EliteAggregator: candidates have action size {actions.shape[-1]}, the layout "
                 f"declares {layout.action_dim}."
             )
+        fused = _kernels.fused_elite_aggregate(
+            actions, sims, mask, self.tau, layout.euclidean, layout.rotations, layout.grippers,
+            layout.gripper_mode, self.contested, layout.gripper_low, layout.gripper_high)
+        if fused is not None:  # float32 on the CPU: one compiled call
+            return fused
         check_finite(actions, "EliteAggregator", "cand_actions",
                      hint="Candidates come from the success memory: a damaged one can serve such rows.")
         w = softmax_weights(sims, mask, self.tau)  # [B, K]

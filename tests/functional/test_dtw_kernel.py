@@ -188,7 +188,8 @@ def test_fallback_warns_then_a_later_run_builds(tmp_path, extra, reason):
     info = out["info"]
     assert not info["available"] and reason in info["reason"]
     assert len(out["warnings"]) == 1
-    assert out["warnings"][0].startswith("rts_torchrl: the compiled DTW / Karcher-mean kernels are unavailable")
+    assert out["warnings"][0].startswith(
+        "rts_torchrl: the compiled DTW / Karcher-mean / aggregation kernels are unavailable")
     assert "pure-torch recursion" in out["warnings"][0]
     assert libraries(cache) == [] and not list(cache.glob(".build-*"))
     assert_kernel(run_child(cache), built=True)

@@ -244,3 +244,150 @@ def test_action_size_mismatch_and_tau():
         agg.aggregate(torch.zeros(1, 2, 1, 4), torch.zeros(1, 2), torch.ones(1, 2, dtype=torch.bool))
     with pytest.raises(ValueError, match="tau"):
         EliteAggregator(ActionLayout(3), tau=0.0)
+
+
+# ------------------------------------------------------------- compiled aggregation
+class TestAggregationKernel:
+    """Float32 CPU input runs csrc/aggregate.cpp: the softmax, the euclidean sum, the Karcher
+    mean of every rotation block and the gripper rule in one call (float rounding differs
+    from the torch path's: sums in candidate order, the C library's exp)."""
+
+    @staticmethod
+    def torch_path(monkeypatch):
+        from rts_torchrl.functional import _dtw_kernel
+
+        monkeypatch.setattr(_dtw_kernel, "fused_elite_aggregate", lambda *args: None)
+
+    @staticmethod
+    def problems(seed, count):
+        gen = torch.Generator().manual_seed(seed)
+        for i in range(count):
+            b, k, h = (int(torch.randint(1, hi, (1,), generator=gen)) for hi in (4, 13, 7))
+            mode = ("continuous", "discrete")[i % 2]
+            layout = ActionLayout(14, rotations=[3, 10], grippers=[6, 13], gripper_mode=mode,
+                                  gripper_low=0.0 if i % 3 else None,
+                                  gripper_high=1.0 if i % 4 else None)
+            if i % 5 == 0:
+                layout = ActionLayout(5, gripper_mode=mode)  # all euclidean
+            actions = torch.randn(b, k, h, layout.action_dim, generator=gen)
+            if mode == "discrete" and layout.grippers:
+                commands = torch.randint(0, 3, (b, k, h, 2), generator=gen).float()
+                actions[..., layout.grippers] = commands
+            sims = 0.8 + 0.2 * torch.rand(b, k, generator=gen)
+            mask = torch.rand(b, k, generator=gen) > 0.3
+            mask[0, :] = mask[0, :] if i % 7 else False  # some rows keep nothing
+            tau = 0.01 + 0.1 * float(torch.rand(1, generator=gen))
+            if i % 6 == 1:  # kept candidates whose weight underflows to 0 take no part
+                sims, tau = torch.rand(b, k, generator=gen), 1e-3
+            yield EliteAggregator(layout, tau=tau), actions, sims, mask
+
+    def test_float32_cpu_uses_the_kernel(self):
+        from rts_torchrl.functional._dtw_kernel import fused_elite_aggregate, kernel_available
+
+        agg, actions, sims, mask = next(self.problems(0, 1))
+        args = (agg.tau, agg.layout.euclidean, agg.layout.rotations, agg.layout.grippers,
+                agg.layout.gripper_mode, agg.contested, None, None)
+        assert (fused_elite_aggregate(actions, sims, mask, *args) is not None) == kernel_available()
+        assert fused_elite_aggregate(actions.double(), sims.double(), mask, *args) is None
+        assert fused_elite_aggregate(actions.requires_grad_(), sims, mask, *args) is None
+
+    def test_agrees_with_the_torch_path(self, monkeypatch):
+        from rts_torchrl.functional._dtw_kernel import fused_elite_aggregate
+        from rts_torchrl.functional.so3 import so3_exp
+
+        underflow = 0
+        for agg, actions, sims, mask in self.problems(1, 200):
+            layout = agg.layout
+            fused = fused_elite_aggregate(
+                actions, sims, mask, agg.tau, layout.euclidean, layout.rotations,
+                layout.grippers, layout.gripper_mode, agg.contested, layout.gripper_low,
+                layout.gripper_high)
+            assert fused is not None, "the compiled kernel did not run (see kernel_info())"
+            prior, w = agg.aggregate(actions, sims, mask)
+            torch.testing.assert_close(fused, (prior, w), rtol=0, atol=0)
+            underflow += int(((w == 0) & mask).any())
+            with monkeypatch.context() as m:
+                self.torch_path(m)
+                ref_prior, ref_w = agg.aggregate(actions, sims, mask)
+            assert prior.dtype == w.dtype == torch.float32
+            torch.testing.assert_close(w, ref_w, rtol=0, atol=1e-6)
+            eu = layout.euclidean
+            torch.testing.assert_close(prior[..., eu], ref_prior[..., eu], rtol=0, atol=1e-5)
+            for s in layout.rotations:
+                torch.testing.assert_close(so3_exp(prior[..., s:s + 3].double()),
+                                           so3_exp(ref_prior[..., s:s + 3].double()),
+                                           rtol=0, atol=1e-5)
+            grippers = prior[..., layout.grippers]
+            if layout.gripper_mode == "discrete":  # a vote picks one candidate's command
+                assert torch.equal(grippers, ref_prior[..., layout.grippers])
+            else:
+                torch.testing.assert_close(grippers, ref_prior[..., layout.grippers],
+                                           rtol=0, atol=1e-5)
+            empty = ~mask.any(-1)
+            assert torch.equal(prior[empty], torch.zeros_like(prior[empty]))
+            assert torch.equal(w[empty], torch.zeros_like(w[empty]))
+        assert underflow > 10  # the vote's "active" (w > 0) differs from the mask there
+
+    def test_the_paper_equations_by_hand(self):
+        # two kept candidates and a dropped one: w = softmax((s - max s) / tau) over the kept
+        layout = ActionLayout(4, rotations=[1], gripper_mode="continuous")
+        agg = EliteAggregator(layout, tau=0.1)
+        actions = torch.zeros(1, 3, 1, 4)
+        actions[0, :, 0, 0] = torch.tensor([1.0, 3.0, 100.0])
+        actions[0, :, 0, 1:4] = torch.tensor([[0.0, 0.0, 0.2], [0.0, 0.0, 0.6], [1.0, 1.0, 1.0]])
+        sims = torch.tensor([[0.9, 0.8, 0.99]])
+        mask = torch.tensor([[True, True, False]])
+        prior, w = agg.aggregate(actions, sims, mask)
+        e = math.exp(-0.1 / 0.1)
+        want_w = [1 / (1 + e), e / (1 + e), 0.0]
+        torch.testing.assert_close(w[0], torch.tensor(want_w), rtol=0, atol=1e-6)
+        # euclidean: sum w_i a_i; coaxial rotations about z: the weighted mean angle
+        torch.testing.assert_close(prior[0, 0, 0], torch.tensor(want_w[0] + 3 * want_w[1]),
+                                   rtol=0, atol=1e-6)
+        torch.testing.assert_close(prior[0, 0, 1:4],
+                                   torch.tensor([0.0, 0.0, 0.2 * want_w[0] + 0.6 * want_w[1]]),
+                                   rtol=0, atol=1e-6)
+
+    def test_discrete_vote_and_contested_fallback(self):
+        layout = ActionLayout(1, grippers=[0], gripper_mode="discrete")
+        agg = EliteAggregator(layout, tau=1.0, contested=0.7)
+        actions = torch.tensor([0.0, 1.0, 1.0, 2.0]).reshape(1, 4, 1, 1)
+        mask = torch.tensor([[True, True, True, False]])
+        # nearly equal weights: command 1 holds ~2/3 < 0.7 -> the most similar kept candidate
+        # (not the dropped one, more similar still)
+        sims = torch.tensor([[0.95, 0.9, 0.91, 0.99]])
+        assert agg.aggregate(actions, sims, mask)[0].item() == 0.0
+        # a confident majority wins the vote
+        agg = EliteAggregator(layout, tau=1.0, contested=0.6)
+        assert agg.aggregate(actions, sims, mask)[0].item() == 1.0
+
+    def test_declines_what_the_torch_path_must_reject(self):
+        from rts_torchrl.functional._dtw_kernel import fused_elite_aggregate
+
+        actions, sims = torch.zeros(1, 2, 1, 3), torch.zeros(1, 2)
+        mask = torch.tensor([[True, False]])
+        ok = (0.1, [0, 1, 2], [], [], "continuous", 0.7, None, None)
+        assert fused_elite_aggregate(actions, sims, mask, *ok) is not None
+        assert fused_elite_aggregate(actions, sims, mask.float(), *ok) is None  # not boolean
+        for tau in (0.0, float("nan"), float("inf")):
+            assert fused_elite_aggregate(actions, sims, mask, tau, *ok[1:]) is None
+        assert fused_elite_aggregate(actions, sims, mask, 0.1, [0], [1], [], "continuous", 0.7,
+                                     None, None) is None  # rotation block [1, 4) past A = 3
+        with pytest.raises(ValueError, match="tau"):
+            agg = EliteAggregator(ActionLayout(3))
+            agg.tau = 0.0  # edited after the constructor's check: the torch path raises
+            agg.aggregate(actions, sims, mask)
+
+    def test_bad_values_raise_the_torch_paths_errors(self):
+        agg = EliteAggregator(ActionLayout(2), tau=0.1)
+        actions = torch.zeros(1, 2, 1, 2)
+        mask = torch.tensor([[True, False]])
+        bad = actions.clone()
+        bad[0, 1, 0, 0] = float("nan")  # even a dropped candidate: NaN * 0 is NaN
+        with pytest.raises(ValueError, match="cand_actions"):
+            agg.aggregate(bad, torch.zeros(1, 2), mask)
+        with pytest.raises(ValueError, match="sims"):
+            agg.aggregate(actions, torch.tensor([[float("nan"), 0.0]]), mask)
+        # a NaN similarity outside the kept set is no candidate at all
+        prior, w = agg.aggregate(actions, torch.tensor([[0.5, float("nan")]]), mask)
+        assert w.tolist() == [[1.0, 0.0]] and torch.equal(prior, torch.zeros(1, 1, 2))
