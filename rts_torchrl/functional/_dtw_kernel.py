@@ -617,7 +617,7 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
     CPU, shapes other than ``actions [B, K, H, A]`` with ``sims`` and ``mask [B, K]``, an
     empty input, autograd recording a graph through ``actions`` or ``sims``, a mask that is
     not boolean, a ``tau`` that is not a finite number ``> 0``, a ``contested`` outside
-    ``[0, 1]``, a column outside the action, or a NaN/Inf action or kept similarity (the
+    ``[0, 1]``, an unknown ``gripper_mode``, a column outside the action, or a NaN/Inf action or kept similarity (the
     torch path's checks raise for those). A discrete vote whose winning share lies within
     float rounding of ``contested`` may pick the other rule than the torch path. The columns
     (``euclidean``, the first column of each ``rotations`` block, ``grippers``) partition
@@ -629,7 +629,8 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
         return None
     if torch.is_grad_enabled() and (actions.requires_grad or sims.requires_grad):
         return None
-    if mask.dtype != torch.bool or not (0.0 < tau < math.inf and 0.0 <= contested <= 1.0):
+    if (mask.dtype != torch.bool or not (0.0 < tau < math.inf and 0.0 <= contested <= 1.0)
+            or gripper_mode not in ("continuous", "discrete")):
         return None  # the torch path's checks say what is wrong
     size = actions.shape[-1]
     columns = [*euclidean, *grippers, *(c + i for c in rotations for i in range(3))]

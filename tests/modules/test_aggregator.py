@@ -373,6 +373,8 @@ class TestAggregationKernel:
             assert fused_elite_aggregate(actions, sims, mask, tau, *ok[1:]) is None
         assert fused_elite_aggregate(actions, sims, mask, 0.1, [0], [1], [], "continuous", 0.7,
                                      None, None) is None  # rotation block [1, 4) past A = 3
+        assert fused_elite_aggregate(actions, sims, mask, 0.1, [0, 1], [], [2], "vote", 0.7,
+                                     None, None) is None  # the torch path names the modes
         with pytest.raises(ValueError, match="tau"):
             agg = EliteAggregator(ActionLayout(3))
             agg.tau = 0.0  # edited after the constructor's check: the torch path raises
