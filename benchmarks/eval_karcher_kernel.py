@@ -14,9 +14,9 @@ This runs the RtS arm twice per seed on the same seeded episodes and sampler noi
 pairs them by episode: success, the paired difference with TorchRL's bootstrap CI, and how
 many episodes changed. The base arm is not run: it never aggregates.
 
-Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py [--compare aggregation]``
-(default: layout 0.1 region 0, the nominal setting and the default shift, seeds 10000 20000
-30000, 40 episodes). Target (issue 12, for a path that is not bit for bit): paired
+Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py [--compare aggregation]
+[--task insertion]`` (default: transfer cube with its shipped policy, layout 0.1 region 0, the
+nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes). Target (issue 12, for a path that is not bit for bit): paired
 difference within +-0.05.
 """
 
@@ -53,10 +53,12 @@ COMPARISONS = {
 }
 
 
-def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: str):
+def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: str,
+        task: str = "transfer_cube"):
     cfg = DeployConfig.from_dict({
         "episodes": episodes, "seed": seed, "progress": False, "logger": "", "report": False,
-        "env": {"shift": SETTINGS[setting], "shift_seed": 0}, "latency": {"decisions": 0}})
+        "env": {"task": task, "shift": SETTINGS[setting], "shift_seed": 0},
+        "latency": {"decisions": 0}})
     always, compared, _, _ = COMPARISONS[compare]
     with contextlib.ExitStack() as stack:
         for wrapper in always + (() if kernel else (compared,)):
@@ -72,12 +74,15 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--compare", choices=list(COMPARISONS), default="karcher",
                         help="which compiled path is compared with its torch path")
+    parser.add_argument("--task", default="transfer_cube",
+                        help="task of the registry, deployed with its shipped policy")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     if not _dtw_kernel.kernel_available():
         print(f"the compiled library is unavailable: {_dtw_kernel.kernel_info()['reason']}")
         return 1
-    frozen = ReferenceVLA.load(str(resolve_checkpoint(DeployConfig().checkpoint)))
+    checkpoint = DeployConfig.from_dict({"env": {"task": args.task}}).checkpoint
+    frozen = ReferenceVLA.load(str(resolve_checkpoint(checkpoint)))
     _, _, (fast_name, slow_name), title = COMPARISONS[args.compare]
     headers = ["setting", "RtS, compiled (per seed)", f"RtS, {slow_name} (per seed)",
                "paired diff [95% CI] (n)", "episodes that changed", "within +-0.05"]
@@ -85,8 +90,8 @@ def main() -> int:
     for setting in args.settings:
         fast, slow, per_seed = [], [], []  # records paired by (seed, env, episode)
         for seed in args.seeds:
-            a = run(setting, seed, args.episodes, True, frozen, args.compare)
-            b = run(setting, seed, args.episodes, False, frozen, args.compare)
+            a = run(setting, seed, args.episodes, True, frozen, args.compare, args.task)
+            b = run(setting, seed, args.episodes, False, frozen, args.compare, args.task)
             fast += [_tag(r, len(per_seed)) for r in a]
             slow += [_tag(r, len(per_seed)) for r in b]
             per_seed.append((sum(r.success for r in a) / len(a), sum(r.success for r in b) / len(b)))
@@ -110,13 +115,16 @@ def main() -> int:
     if not args.no_write:
         md = "\n".join([
             f"Command: `{command_line()}` ({wall / 60:.0f} min); seeds "
-            f"{', '.join(map(str, args.seeds))}, {args.episodes} episodes each, region "
+            f"{', '.join(map(str, args.seeds))}, {args.episodes} episodes each, task "
+            f"`{args.task}` with its shipped policy, region "
             f"(`env.shift_seed`) 0, shipped config otherwise; the RtS arm only, {fast_name} "
             f"vs {slow_name} on the same seeded episodes and noise, paired by "
             "(seed, episode) with TorchRL's bootstrap CI.", "",
             f"Machine: {machine_info()}", "",
             format_table(headers, rows, markdown=True),
         ])
+        if args.task != parser.get_default("task"):  # another task: its own section
+            title += f", {args.task}"
         write_section(title, md, path="docs/results.md")
     return 0 if ok else 1
 
