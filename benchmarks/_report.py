@@ -11,6 +11,7 @@ import contextlib
 import os
 import platform
 import re
+import shlex
 import statistics
 import sys
 import time
@@ -281,10 +282,11 @@ def write_section(title: str, markdown: str, path: str | Path = DEFAULT_REPORT) 
 
 
 def command_line() -> str:
-    """The command that launched this script, as ``python <script> <args>``."""
+    """The command that launched this script, as ``python <script> <args>`` (arguments
+    quoted for a shell where they need it)."""
     script = Path(sys.argv[0])
     try:
         script = script.resolve().relative_to(REPO_ROOT)
     except ValueError:
         pass
-    return " ".join(["python", str(script), *sys.argv[1:]])
+    return shlex.join(["python", str(script), *sys.argv[1:]])
