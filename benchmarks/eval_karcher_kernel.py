@@ -1,8 +1,8 @@
 """Deployment effect of a compiled aggregation path: RtS with the kernel vs its torch path.
 
 ``--compare karcher`` (default; session 12): the elite aggregation's SO(3) Karcher mean in
-one compiled call (``csrc/so3.cpp``, :func:`~rts_torchrl.functional._dtw_kernel.fused_karcher_mean`)
-vs its torch iteration, the rest of the aggregation on its torch path in both arms.
+one compiled call (``csrc/so3.cpp``,
+:func:`~rts_torchrl.functional._dtw_kernel.fused_karcher_mean`) vs its torch iteration, the rest of the aggregation on its torch path in both arms.
 ``--compare aggregation`` (session 13): the whole aggregation in one compiled call
 (``csrc/aggregate.cpp``, :func:`~rts_torchrl.functional._dtw_kernel.fused_elite_aggregate`)
 vs the torch aggregation with the compiled Karcher mean (what it replaced).
@@ -16,8 +16,8 @@ many episodes changed. The base arm is not run: it never aggregates.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py [--compare aggregation]
 [--task insertion]`` (default: transfer cube with its shipped policy, layout 0.1 region 0, the
-nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes). Target (issue 12, for a path that is not bit for bit): paired
-difference within +-0.05.
+nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes). Target (issue
+12, for a path that is not bit for bit): paired difference within +-0.05.
 """
 
 from __future__ import annotations

@@ -2,9 +2,8 @@
 
 One library holds the DTW recursion and the DTW consistency filter (``csrc/dtw.cpp``), the
 weighted SO(3) Karcher mean (``csrc/so3.cpp``) and the whole elite aggregation around it
-(``csrc/aggregate.cpp``). It is a plain
-C ABI, without torch or Python headers: the system C++ compiler builds it in about a
-second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale
+(``csrc/aggregate.cpp``). It is a plain C ABI, without torch or Python headers: the system
+C++ compiler builds it in about a second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale
 lock or a half-written library behind, and never waits on another process:
 
 - the compiler writes into a private temporary directory inside the cache directory,
@@ -17,8 +16,9 @@ lock or a half-written library behind, and never waits on another process:
   platform, the Python version/ABI and the torch version/build. Two checkouts or
   virtual environments sharing the cache therefore never overwrite each other's kernel.
 - a loaded library must report the expected ABI version and reproduce the pure-torch
-  recursion, filter, Karcher mean and aggregation on small self-tests; otherwise it is rebuilt once, and
-  if that fails too, everything runs on the pure-torch paths with a :class:`RuntimeWarning`.
+  recursion, filter, Karcher mean and aggregation on small self-tests; otherwise it is
+  rebuilt once, and if that fails too, everything runs on the pure-torch paths with a
+  :class:`RuntimeWarning`.
 
 Environment variables:
 
@@ -588,7 +588,7 @@ def _aggregate_call(lib: ctypes.CDLL, actions: Tensor, sims: Tensor, mask: Tenso
     and boolean ``mask [B, K]``; ``None`` for a NaN/Inf action or kept similarity."""
     flat = actions.contiguous()
     s = sims.contiguous()
-    m = mask.to(torch.bool).contiguous().view(torch.uint8)
+    m = mask.contiguous().view(torch.uint8)  # bool: one byte per entry
     b, k, h, a = flat.shape
     prior = torch.empty(b, h, a, dtype=torch.float32)
     weights = torch.empty(b, k, dtype=torch.float32)
@@ -617,8 +617,8 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
     CPU, shapes other than ``actions [B, K, H, A]`` with ``sims`` and ``mask [B, K]``, an
     empty input, autograd recording a graph through ``actions`` or ``sims``, a mask that is
     not boolean, a ``tau`` that is not a finite number ``> 0``, a ``contested`` outside
-    ``[0, 1]``, an unknown ``gripper_mode``, a column outside the action, or a NaN/Inf action or kept similarity (the
-    torch path's checks raise for those). A discrete vote whose winning share lies within
+    ``[0, 1]``, an unknown ``gripper_mode``, a column outside the action, or a NaN/Inf action
+    or kept similarity (the torch path's checks raise for those). A discrete vote whose winning share lies within
     float rounding of ``contested`` may pick the other rule than the torch path. The columns
     (``euclidean``, the first column of each ``rotations`` block, ``grippers``) partition
     the action (the caller's :class:`~rts_torchrl.modules.ActionLayout` checks it)."""

@@ -45,7 +45,9 @@ int64_t rts_elite_aggregate_f32(const float* actions, const float* sims, const u
   const float tiny = std::numeric_limits<float>::min();       // torch.finfo(float32).tiny
   const float neg_inf = -std::numeric_limits<float>::infinity();
   std::vector<float> rot_in, rot_w, rot_out;
+  std::vector<uint8_t> kept_rows;
   try {
+    kept_rows.resize(static_cast<size_t>(b));
     rot_in.resize(static_cast<size_t>(b * r * h * k * 3));
     rot_w.resize(static_cast<size_t>(b * r * h * k));
     rot_out.resize(static_cast<size_t>(b * r * h * 3));
@@ -66,6 +68,7 @@ int64_t rts_elite_aggregate_f32(const float* actions, const float* sims, const u
       if (v > top) top = v;
       kept = kept || m[j];
     }
+    kept_rows[bi] = kept;
     float sum = 0.0f;
     for (int64_t j = 0; j < k; ++j) {
       w[j] = m[j] ? std::exp((s[j] - top) / tau) : 0.0f;
@@ -123,7 +126,6 @@ int64_t rts_elite_aggregate_f32(const float* actions, const float* sims, const u
           float best_share = -1.0f;
           int64_t winner = 0, nearest = 0;
           float nearest_sim = neg_inf;
-          bool any_nearest = false;
           for (int64_t i = 0; i < k; ++i) {
             const float ci = act[(i * h + t) * a + col];
             float share = -1.0f;
@@ -133,11 +135,10 @@ int64_t rts_elite_aggregate_f32(const float* actions, const float* sims, const u
                 if (w[j] > 0.0f && act[(j * h + t) * a + col] == ci) acc += w[j];
               }
               share = acc / norm;
-              const float si = m[i] ? s[i] : neg_inf;
-              if (!any_nearest || si > nearest_sim) {
-                nearest_sim = si;
+              // w > 0 only for kept candidates, whose similarities are finite
+              if (s[i] > nearest_sim) {
+                nearest_sim = s[i];
                 nearest = i;
-                any_nearest = true;
               }
             }
             if (share > best_share) {
@@ -160,9 +161,7 @@ int64_t rts_elite_aggregate_f32(const float* actions, const float* sims, const u
       return -1;
     }
     for (int64_t bi = 0; bi < b; ++bi) {
-      bool kept = false;
-      for (int64_t j = 0; j < k; ++j) kept = kept || mask[bi * k + j];
-      if (!kept) continue;
+      if (!kept_rows[bi]) continue;
       for (int64_t ri = 0; ri < r; ++ri) {
         for (int64_t t = 0; t < h; ++t) {
           const float* v = rot_out.data() + ((bi * r + ri) * h + t) * 3;
