@@ -6,6 +6,10 @@ one compiled call (``csrc/so3.cpp``,
 ``--compare aggregation`` (session 13): the whole aggregation in one compiled call
 (``csrc/aggregate.cpp``, :func:`~rts_torchrl.functional._dtw_kernel.fused_elite_aggregate`)
 vs the torch aggregation with the compiled Karcher mean (what it replaced).
+``--compare kernels``: both compiled calls (the shipped path) vs the torch aggregation with the
+Karcher mean's torch iteration: the path every deployment table recorded before session 12
+(the shift grid, the cross table, the ablations) ran, so the pairs say whether those tables
+still describe the shipped code.
 
 Neither is bit for bit (the C library's transcendentals, sums in candidate order), so priors
 differ from the torch path's in the last float bits and a deployment may fork from there.
@@ -15,8 +19,9 @@ pairs them by episode: success, the paired difference with TorchRL's bootstrap C
 many episodes changed. The base arm is not run: it never aggregates.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py [--compare aggregation]
-[--task insertion]`` (default: transfer cube with its shipped policy, layout 0.1 region 0, the
-nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes). Target (issue
+[--task insertion] [--shift-seed 1]`` (default: transfer cube with its shipped policy, layout 0.1
+region 0, the nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes;
+``--shift-seed`` picks the layout region, ``env.shift_seed``). Target (issue
 12, for a path that is not bit for bit): paired difference within +-0.05.
 """
 
@@ -40,28 +45,36 @@ from rts_torchrl.deploy.summary import paired_difference  # noqa: E402
 from rts_torchrl.functional import _dtw_kernel  # noqa: E402
 from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
-SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default"}
-#: --compare -> (kernel wrappers switched off in both arms, the one switched off in the
+SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default",
+            "layout 0.2": {"layout": 0.2}, "layout 0.5": {"layout": 0.5},
+            "lighting 0.1": {"lighting": 0.1}}
+#: the settings a run without ``--settings`` deploys
+DEFAULT_SETTINGS = ("layout 0.1", "nominal", "default shift")
+#: --compare -> (kernel wrappers switched off in both arms, those switched off in the
 #: torch arm, the arms' names, the section title)
 COMPARISONS = {
-    "karcher": (("fused_elite_aggregate",), "fused_karcher_mean",
+    "karcher": (("fused_elite_aggregate",), ("fused_karcher_mean",),
                 ("compiled Karcher mean", "the torch iteration"),
                 "Compiled Karcher mean in deployment"),
-    "aggregation": ((), "fused_elite_aggregate",
+    "aggregation": ((), ("fused_elite_aggregate",),
                     ("compiled aggregation", "torch aggregation with the compiled Karcher mean"),
                     "Compiled aggregation in deployment"),
+    "kernels": ((), ("fused_elite_aggregate", "fused_karcher_mean"),
+                ("compiled aggregation and Karcher mean",
+                 "torch aggregation and Karcher iteration"),
+                "Compiled aggregation and Karcher mean in deployment"),
 }
 
 
 def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: str,
-        task: str = "transfer_cube"):
+        task: str = "transfer_cube", shift_seed: int = 0):
     cfg = DeployConfig.from_dict({
         "episodes": episodes, "seed": seed, "progress": False, "logger": "", "report": False,
-        "env": {"task": task, "shift": SETTINGS[setting], "shift_seed": 0},
+        "env": {"task": task, "shift": SETTINGS[setting], "shift_seed": shift_seed},
         "latency": {"decisions": 0}})
     always, compared, _, _ = COMPARISONS[compare]
     with contextlib.ExitStack() as stack:
-        for wrapper in always + (() if kernel else (compared,)):
+        for wrapper in always + (() if kernel else compared):
             stack.enter_context(torch_path(_dtw_kernel, wrapper))
         records, _ = run_arm(cfg, frozen, "rts")
     return records
@@ -69,7 +82,10 @@ def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: s
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS),
+                        choices=list(SETTINGS))
+    parser.add_argument("--shift-seed", type=int, default=0,
+                        help="layout region (env.shift_seed) of every setting")
     parser.add_argument("--seeds", type=int, nargs="+", default=[10_000, 20_000, 30_000])
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--compare", choices=list(COMPARISONS), default="karcher",
@@ -90,8 +106,10 @@ def main() -> int:
     for setting in args.settings:
         fast, slow, per_seed = [], [], []  # records paired by (seed, env, episode)
         for seed in args.seeds:
-            a = run(setting, seed, args.episodes, True, frozen, args.compare, args.task)
-            b = run(setting, seed, args.episodes, False, frozen, args.compare, args.task)
+            a = run(setting, seed, args.episodes, True, frozen, args.compare, args.task,
+                    args.shift_seed)
+            b = run(setting, seed, args.episodes, False, frozen, args.compare, args.task,
+                    args.shift_seed)
             fast += [_tag(r, len(per_seed)) for r in a]
             slow += [_tag(r, len(per_seed)) for r in b]
             per_seed.append((sum(r.success for r in a) / len(a), sum(r.success for r in b) / len(b)))
@@ -117,7 +135,7 @@ def main() -> int:
             f"Command: `{command_line()}` ({wall / 60:.0f} min); seeds "
             f"{', '.join(map(str, args.seeds))}, {args.episodes} episodes each, task "
             f"`{args.task}` with its shipped policy, region "
-            f"(`env.shift_seed`) 0, shipped config otherwise; the RtS arm only, {fast_name} "
+            f"(`env.shift_seed`) {args.shift_seed}, shipped config otherwise; the RtS arm only, {fast_name} "
             f"vs {slow_name} on the same seeded episodes and noise, paired by "
             "(seed, episode) with TorchRL's bootstrap CI.", "",
             f"Machine: {machine_info()}", "",
@@ -125,6 +143,8 @@ def main() -> int:
         ])
         if args.task != parser.get_default("task"):  # another task: its own section
             title += f", {args.task}"
+        if args.shift_seed != parser.get_default("shift_seed"):
+            title += f", region {args.shift_seed}"
         write_section(title, md, path="docs/results.md")
     return 0 if ok else 1
 
