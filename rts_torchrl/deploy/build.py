@@ -81,7 +81,8 @@ def memory_settings(cfg: DeployConfig, policy, num_envs: int) -> tuple[tuple[int
     dims = (key_dim_of(policy, m.key_dim), policy.chunk_size, policy.action_dim)
     return dims, dict(capacity=m.capacity, num_envs=num_envs,
                       estimator=make_estimator(m, cfg.env.task), interval=m.interval, eta=m.eta,
-                      verify=m.verify, truncate=m.truncate, index=index)
+                      verify=m.verify, truncate=m.truncate, index=index,
+                      float16_search=m.float16_search)
 
 
 def make_memory(cfg: DeployConfig, policy, num_envs: int):

@@ -293,6 +293,9 @@ class MemoryConfig:
             query.
         key_dim: size of a compact retrieval key (a fixed random projection of the pooled
             key, seeded by ``key_seed``); ``None`` keeps the full key.
+        float16_search: the exact search of a large memory first scans a float16 copy of the
+            keys and reranks in float32 (the same candidates, half the bytes read;
+            :class:`~rts_torchrl.memory.Float16KeyCodes`); ``false`` always scans float32.
     """
 
     capacity: int | None = None
@@ -308,9 +311,12 @@ class MemoryConfig:
     index_nprobe: int = 32
     key_dim: int | None = None
     key_seed: int = 0
+    float16_search: bool = True
 
     def __post_init__(self) -> None:
         owner = "memory"
+        if not isinstance(self.float16_search, bool):
+            _fail(owner, f"float16_search must be true or false, got {self.float16_search!r}.")
         if self.index not in ("auto", "exact"):
             _fail(owner, f"index must be 'auto' or 'exact', got {self.index!r}.")
         _check_range(owner, "index_min_size", self.index_min_size, 0)

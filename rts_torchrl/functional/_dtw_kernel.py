@@ -2,7 +2,8 @@
 
 One library holds the DTW recursion and the DTW consistency filter (``csrc/dtw.cpp``), the
 weighted SO(3) Karcher mean (``csrc/so3.cpp``) and the whole elite aggregation around it
-(``csrc/aggregate.cpp``). It is a plain C ABI, without torch or Python headers: the system
+(``csrc/aggregate.cpp``), and the float16 pre-scan of the memory's exact search
+(``csrc/scan.cpp``). It is a plain C ABI, without torch or Python headers: the system
 C++ compiler builds it in about a second on first use and it is loaded with :mod:`ctypes`. The build can never leave a stale
 lock or a half-written library behind, and never waits on another process:
 
@@ -60,11 +61,13 @@ from rts_torchrl.functional._checks import check_finite
 
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
            "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter",
-           "fused_karcher_mean", "fused_elite_aggregate"]
+           "fused_karcher_mean", "fused_elite_aggregate", "float16_scores",
+           "float16_topk"]
 
 SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("dtw.cpp", "so3.cpp",
-                                                                       "aggregate.cpp"))
-ABI_VERSION = 5
+                                                                       "aggregate.cpp",
+                                                                       "scan.cpp"))
+ABI_VERSION = 6
 FLAGS = ("-O3", "-march=native", "-pthread", "-shared", "-fPIC", "-std=c++17")
 DEFAULT_BUILD_TIMEOUT = 120.0
 # A private build directory older than this belongs to a killed build (a live one is
@@ -273,6 +276,28 @@ def _self_test(lib: ctypes.CDLL) -> None:
         raise RuntimeError("its elite aggregation's self-test disagrees with its definition")
 
 
+    # the float16 scores against their definition (a tail past the 16 lanes, a subnormal)
+    codes = torch.randn(5, 37, generator=gen).half()
+    codes[0, 3] = 1e-6
+    query = torch.randn(37, generator=gen)
+    want = codes.float() @ query
+    got = torch.empty(5)
+    lib.rts_f16_scores(codes.data_ptr(), query.data_ptr(), 5, 37, got.data_ptr())
+    if not torch.allclose(got, want, rtol=1e-5, atol=1e-5):
+        raise RuntimeError("its float16 scores' self-test disagrees with their definition")
+    # and its top-k search against the float32 ranking (row 2 copied to row 4: a tie)
+    keys = torch.nn.functional.normalize(torch.randn(6, 37, generator=gen), dim=-1)
+    keys[4] = keys[2]
+    codes = keys.half()
+    errors = (keys - codes.float()).norm(dim=-1) * 1.001
+    norms, query = keys.norm(dim=-1) * 1.001, keys[2].clone()  # held across the call
+    sims, rows = torch.empty(2), torch.empty(2, dtype=torch.long)
+    lib.rts_f16_topk(codes.data_ptr(), errors.data_ptr(), norms.data_ptr(), keys.data_ptr(), None,
+                     query.data_ptr(), 6, 37, 1.001, 2, 6, sims.data_ptr(), rows.data_ptr())
+    if rows.tolist() != [2, 4] or not torch.allclose(sims, torch.ones(2), atol=1e-5):
+        raise RuntimeError("its float16 search's self-test disagrees with the float32 ranking")
+
+
 def _open(path: Path) -> ctypes.CDLL:
     lib = ctypes.CDLL(str(path))
     lib.rts_dtw_abi_version.restype = ctypes.c_int
@@ -299,6 +324,13 @@ def _open(path: Path) -> ctypes.CDLL:
                    + [ctypes.c_int64, ctypes.c_float, ctypes.c_int64, ctypes.c_float,
                       ctypes.c_int64, ctypes.c_float, ctypes.c_float, ctypes.c_int64]
                    + [ctypes.c_void_p] * 2)
+    fn.restype = ctypes.c_int64
+    fn = lib.rts_f16_scores
+    fn.argtypes = [ctypes.c_void_p] * 2 + [ctypes.c_int64] * 2 + [ctypes.c_void_p]
+    fn.restype = None
+    fn = lib.rts_f16_topk
+    fn.argtypes = ([ctypes.c_void_p] * 6 + [ctypes.c_int64] * 2 + [ctypes.c_float]
+                   + [ctypes.c_int64] * 2 + [ctypes.c_void_p] * 2)
     fn.restype = ctypes.c_int64
     _self_test(lib)
     return lib
@@ -641,3 +673,67 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
         return None
     return _aggregate_call(lib, actions, sims, mask, float(tau), euclidean, rotations, grippers,
                            gripper_mode, float(contested), low, high, tol, max_iter)
+
+
+def float16_scores(codes: Tensor, query: Tensor) -> Tensor | None:
+    """``[N]`` float32 scores ``<float(codes[i]), query>`` of float16 key codes ``[N, D]``
+    (rows contiguous) against one float32 query ``[D]``, in one kernel call
+    (``csrc/scan.cpp``; summed in float, 16 lanes then the lanes: each score is within
+    ``D * 2**-24 * sum_j |codes[i, j] * query[j]|`` of the exact sum). ``None`` where the
+    kernel does not take the input: no compiled kernel, other dtypes or devices,
+    non-contiguous tensors or mismatched shapes."""
+    if (codes.dtype != torch.float16 or query.dtype != torch.float32 or codes.ndim != 2
+            or query.ndim != 1 or codes.shape[1] != query.shape[0]
+            or any(t.device.type != "cpu" or not t.is_contiguous() for t in (codes, query))):
+        return None
+    lib = _load_kernel()
+    if lib is None:
+        return None
+    n, d = codes.shape
+    out = torch.empty(n)
+    lib.rts_f16_scores(codes.data_ptr(), query.data_ptr(), n, d, out.data_ptr())
+    return out
+
+
+def float16_topk(codes: Tensor, errors: Tensor, norms: Tensor, keys: Tensor, query: Tensor,
+                 k: int, max_rerank: int, valid: Tensor | None = None,
+                 query_norm: float | None = None) -> tuple[Tensor, Tensor, int] | None:
+    """``(sims [k], rows [k], reranked)``: the top ``k`` of one float32 query ``[D]`` over
+    float32 ``keys [N, D]`` by their float32 similarities, found through their float16 copy
+    ``codes [N, D]`` in one kernel call (``csrc/scan.cpp``): each float16 score is bounded by
+    :func:`~rts_torchrl.functional.retrieval.float16_score_bound` from ``errors [N]`` and
+    ``norms [N]`` (upper bounds of ``|key - codes|`` and ``|key|``) and only the rows whose
+    upper bound reaches the ``k``-th best lower bound (``reranked`` of them) get their float32
+    similarity; equal similarities rank the lower row first. ``valid [N]`` (bool) restricts
+    the rows. ``None`` where the kernel does not take the input (no compiled kernel, other
+    dtypes, devices or shapes, non-contiguous tensors), where more than ``max_rerank`` rows
+    would be reranked, fewer than ``k`` rows are valid, or a score is not finite: the float32
+    scan then runs."""
+    n = keys.shape[0] if keys.ndim == 2 else -1
+    if (codes.dtype != torch.float16 or keys.dtype != torch.float32 or query.dtype != torch.float32
+            or errors.dtype != torch.float32 or norms.dtype != torch.float32
+            or codes.ndim != 2 or tuple(codes.shape) != tuple(keys.shape) or query.ndim != 1
+            or query.shape[0] != codes.shape[1] or tuple(errors.shape) != (n,)
+            or tuple(norms.shape) != (n,) or not 1 <= k <= n
+            or (valid is not None and (valid.dtype != torch.bool or tuple(valid.shape) != (n,)))
+            or any(t.device.type != "cpu" or not t.is_contiguous()
+                   for t in (codes, errors, norms, keys, query)
+                   + (() if valid is None else (valid,)))):
+        return None
+    lib = _load_kernel()
+    if lib is None:
+        return None
+    if query_norm is None:
+        query_norm = float(query.norm()) * (1.0 + 1e-5)
+    sims = torch.empty(k)
+    rows = torch.empty(k, dtype=torch.long)
+    mask = None if valid is None else valid.view(torch.uint8)
+    code = lib.rts_f16_topk(codes.data_ptr(), errors.data_ptr(), norms.data_ptr(),
+                            keys.data_ptr(), None if mask is None else mask.data_ptr(),
+                            query.data_ptr(), n, codes.shape[1], float(query_norm), int(k),
+                            int(max_rerank), sims.data_ptr(), rows.data_ptr())
+    if code == -4:
+        raise MemoryError("rts_torchrl float16 search kernel: could not allocate its work buffers")
+    if code < 0:
+        return None
+    return sims, rows, int(code)

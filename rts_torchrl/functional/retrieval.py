@@ -9,7 +9,8 @@ from torch import Tensor
 
 from rts_torchrl.functional._checks import check_finite
 
-__all__ = ["cosine_topk", "gate_topk", "projection_matrix", "project_keys"]
+__all__ = ["cosine_topk", "gate_topk", "projection_matrix", "project_keys", "float16_codes",
+           "float16_score_bound"]
 
 
 def cosine_topk(
@@ -184,3 +185,50 @@ def project_keys(keys: Tensor, matrix: Tensor) -> Tensor:
         )
     out = keys @ matrix.to(keys).T
     return torch.nn.functional.normalize(out, dim=-1)
+
+
+def float16_codes(rows: Tensor) -> tuple[Tensor, Tensor]:
+    r"""The float16 copy of ``rows [N, D]`` (float32) and what it loses per row.
+
+    .. math::
+
+        h_i = \mathrm{fp16}(x_i), \qquad e_i = \lVert x_i - h_i \rVert_2
+
+    Returns:
+        ``(codes [N, D] float16, errors [N] float32)``: ``errors`` is :math:`e_i`, rounded up
+        by a relative ``1e-5`` so float rounding cannot make it an underestimate (a row
+        outside float16's range gets an infinite error).
+
+    Examples:
+        >>> codes, errors = float16_codes(torch.tensor([[0.5, -1.0, 0.25], [0.1, 0.2, 0.3]]))
+        >>> codes.dtype, errors[0].item(), bool(0 < errors[1] < 1e-4)
+        (torch.float16, 0.0, True)
+    """
+    codes = rows.half()
+    errors = (rows - codes.float()).norm(dim=-1) * (1.0 + 1e-5)
+    return codes, torch.where(torch.isfinite(codes).all(-1), errors, float("inf"))
+
+
+def float16_score_bound(errors: Tensor, dim: int, query_norm: float = 1.0,
+                        key_norm: Tensor | float = 1.0) -> Tensor:
+    r"""``[N]`` bounds of how far a float16 score (:func:`float16_codes` keys, summed in
+    float) can lie from the float32 inner product of the float32 rows.
+
+    With :math:`x = h + e`, both sums in float (each within :math:`\gamma_D = D u (1 + 10^{-2})`,
+    :math:`u = 2^{-24}`, of its exact value times the norms) and Cauchy-Schwarz on
+    :math:`q \cdot e`:
+
+    .. math::
+
+        |\mathrm{fl}(q \cdot x) - \mathrm{fl}(q \cdot h)| \le \lVert q \rVert \big(\lVert e \rVert
+        + \gamma_D (2 \lVert x \rVert + \lVert e \rVert)\big) + 10^{-7}.
+
+    ``key_norm`` (``[N]`` or one number) and ``query_norm`` are :math:`\lVert x \rVert` and
+    :math:`\lVert q \rVert` (or upper bounds of them).
+
+    Examples:
+        >>> [round(b, 7) for b in float16_score_bound(torch.tensor([0.0, 1e-3]), dim=4).tolist()]
+        [6e-07, 0.0010006]
+    """
+    gamma = dim * 2.0**-24 * 1.01
+    return query_norm * (errors + gamma * (2.0 * key_norm + errors)) + 1e-7

@@ -1,6 +1,7 @@
 """Online success memory and progress calibration."""
 
 from rts_torchrl.memory.calibration import calibrate_similarity
+from rts_torchrl.memory.float16_keys import Float16KeyCodes
 from rts_torchrl.memory.index import ApproximateKeyIndex
 from rts_torchrl.memory.progress import (
     EnvStageProgress,
@@ -20,6 +21,7 @@ from rts_torchrl.memory.success_memory import (
 __all__ = [
     "SuccessMemory",
     "ApproximateKeyIndex",
+    "Float16KeyCodes",
     "EpisodeBuffer",
     "CommitResult",
     "AppendResult",

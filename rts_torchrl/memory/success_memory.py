@@ -20,6 +20,7 @@ from rts_torchrl._io import atomic_write_json
 from rts_torchrl.functional._checks import check_finite
 from rts_torchrl.functional.retrieval import _cosine_topk, cosine_topk, gate_topk
 from rts_torchrl.memory import persistence as files
+from rts_torchrl.memory.float16_keys import Float16KeyCodes
 from rts_torchrl.memory.index import ApproximateKeyIndex
 from rts_torchrl.memory.progress import (
     EnvStageProgress,
@@ -187,6 +188,13 @@ class SuccessMemory:
         index (ApproximateKeyIndex, optional): approximate retrieval above its ``min_size``
             entries (kept in sync with every write, saved beside a persisted memory's
             entries); ``None`` keeps :meth:`search` exact. Defaults to ``None``.
+        float16_search (bool, optional): the exact search of one query over a large memory
+            (at least :attr:`Float16KeyCodes.MIN_VALUES
+            <rts_torchrl.memory.Float16KeyCodes.MIN_VALUES>` key values) first scans a float16
+            copy of the keys, held in RAM, then reranks the rows that can still be in the top
+            ``k`` with the float32 keys: the same result from half the bytes
+            (:class:`~rts_torchrl.memory.Float16KeyCodes`). ``False`` always scans the float32
+            keys. Defaults to ``True``.
 
     Examples:
         >>> import torch
@@ -223,6 +231,7 @@ class SuccessMemory:
         initial_size: int = 1024,
         read_only: bool = False,
         index: ApproximateKeyIndex | None = None,
+        float16_search: bool = True,
     ) -> None:
         for name, value in (("key_dim", key_dim), ("horizon", horizon), ("action_dim", action_dim),
                             ("num_envs", num_envs), ("interval", interval)):
@@ -268,6 +277,8 @@ class SuccessMemory:
                 f"SuccessMemory: index must be an ApproximateKeyIndex or None, got "
                 f"{type(index).__name__}.")
         self.index = index
+        self.float16_search = bool(float16_search)
+        self._float16 = Float16KeyCodes()
         if self.directory is None:
             if self.read_only:
                 raise ValueError("SuccessMemory: read_only=True needs the directory to read.")
@@ -484,6 +495,8 @@ class SuccessMemory:
         """
         if getattr(self, "index", None) is not None:
             self.index._reset()  # rebuilt from the new content by the next sync
+        if getattr(self, "_float16", None) is not None:
+            self._float16.reset()  # encoded again by the next large search
         if self.directory is None or self.read_only:
             self._rb, self._arrays = self._ram_buffer(size), None
             self._fill(entries, order)
@@ -1141,6 +1154,11 @@ class SuccessMemory:
         if not normalized:
             query = torch.nn.functional.normalize(query, dim=-1)
         if self.index is None or not self.index.ready(self):
+            if (self.float16_search and query.shape[0] == 1
+                    and len(self) * self.key_dim >= Float16KeyCodes.MIN_VALUES):
+                found = self._float16.search(self, query, k, valid)
+                if found is not None:
+                    return gate_topk(*found, k, threshold)
             return _cosine_topk(query, self.keys(), k, threshold, valid, normalized=True)
         fetch = k if valid is None else min(len(self), 4 * k)
         sims, rows = self.index.search(query, fetch)

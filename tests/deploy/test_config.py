@@ -63,6 +63,7 @@ def test_groups_and_overrides_compose_onto_the_schema():
         (lambda: MemoryConfig(eta=2), r"eta must be in \[0.0, 1.0\]"),
         (lambda: MemoryConfig(estimator="magic"), "valid"),
         (lambda: MemoryConfig(estimator="critic"), "needs memory.critic"),
+        (lambda: MemoryConfig(float16_search="yes"), "float16_search must be true or false"),
         (lambda: EnvConfig(task="stack_blocks"), "stack_blocks"),
         (lambda: EnvConfig(shift={"fog": 0.5}), "fog"),
         (lambda: EnvConfig(num_envs=0), "num_envs must be >= 1"),
@@ -150,3 +151,23 @@ def test_background_search_reaches_the_policy_and_keeps_cached_run_ids():
     assert make_policy(never, frozen, memory, "rts").background_search is False
     assert make_policy(auto, frozen, memory, "rts").background_search is None
     memory.close()
+
+
+def test_float16_search_reaches_the_memory_and_keeps_cached_run_ids():
+    from pathlib import Path
+
+    from rts_torchrl.deploy.ablation import _run_id
+    from rts_torchrl.deploy.build import make_memory
+    from rts_torchrl.deploy.config import DeployConfig
+    from rts_torchrl.policies import ReferenceVLA
+
+    on = DeployConfig(logger="", progress=False)
+    off = DeployConfig.from_dict({"logger": "", "progress": False,
+                                  "memory": {"float16_search": False}})
+    # the default keeps the ids of runs cached before the setting (tests/deploy/test_ablation.py
+    # pins them); off changes the run's id
+    # (the candidates are the same, its latency is not)
+    assert _run_id(on, "rts") != _run_id(off, "rts")
+    frozen = ReferenceVLA.load(Path(__file__).resolve().parents[2] / on.checkpoint)
+    assert make_memory(on, frozen, 1).float16_search is True
+    assert make_memory(off, frozen, 1).float16_search is False
