@@ -294,8 +294,9 @@ class MemoryConfig:
         key_dim: size of a compact retrieval key (a fixed random projection of the pooled
             key, seeded by ``key_seed``); ``None`` keeps the full key.
         float16_search: the exact search of a large memory first scans a float16 copy of the
-            keys and reranks in float32 (the same candidates, half the bytes read;
-            :class:`~rts_torchrl.memory.Float16KeyCodes`); ``false`` always scans float32.
+            keys and reranks in float32 (the same candidates to float rounding, half the bytes
+            read; :class:`~rts_torchrl.memory.Float16KeyCodes`); ``false`` always scans
+            float32.
     """
 
     capacity: int | None = None

@@ -44,12 +44,15 @@ class Float16KeyCodes:
     The memory owns one and asks it first for single queries once it holds at least
     :attr:`MIN_VALUES` key values; ``None`` from :meth:`search` sends the query to the
     float32 scan. The copy follows the memory's written rows (``memory._rows``, as
-    :class:`~rts_torchrl.memory.ApproximateKeyIndex` does): a commit encodes its rows; a
-    memory rewritten since, or a new storage, is encoded again.
+    :class:`~rts_torchrl.memory.ApproximateKeyIndex` does): each search first encodes the rows
+    written since the last one; a memory rewritten since, or a new storage, is encoded again
+    (so the first search after crossing :attr:`MIN_VALUES`, a storage growth or a
+    ``load_state_dict`` encodes every row: ~17 us per 1152-value entry).
 
     Costs two bytes per key value plus 8 bytes per row (a 1152-value key: 2,312 bytes, half
-    its float32 copy), in RAM only: nothing is persisted; a reopened memory encodes its keys
-    on its first large search.
+    its float32 copy), for the stored entries (not the storage's capacity; doubled as it
+    fills), in RAM only: nothing is persisted; a reopened memory encodes its keys on its
+    first large search.
 
     Examples:
         >>> import torch
@@ -97,6 +100,7 @@ class Float16KeyCodes:
         self._norms: Tensor | None = None
         self._finite = True
         self._rows = 0
+        self._size = 0
 
     @property
     def nbytes(self) -> int:
@@ -114,22 +118,41 @@ class Float16KeyCodes:
 
     def sync(self, memory: SuccessMemory) -> None:
         """Brings the copy up to the memory's written rows (only new rows, unless the
-        memory was rewritten or its storage replaced since)."""
-        size, n, keys = memory.max_size, len(memory), memory.keys()
-        new = memory._rows - self._rows
-        if (self._codes is None or tuple(self._codes.shape) != (size, memory.key_dim)
+        memory was rewritten or its storage replaced since).
+
+        The memory's write counter is read once, before any key: rows written while this
+        runs are encoded by the next call (they count as new then), never skipped."""
+        written = memory._rows  # one snapshot: a later write is the next call's
+        size, dim = memory.max_size, memory.key_dim
+        n, keys = min(written, size), memory.keys()
+        new = written - self._rows
+        if (self._codes is None or self._size != size or self._codes.shape[1] != dim
                 or new < 0 or new >= size):
             self.reset()
-            self._codes = torch.zeros(size, memory.key_dim, dtype=torch.float16)
-            self._errors, self._norms = torch.zeros(size), torch.zeros(size)
+            self._size = size
+            self._reserve(n, dim)
             for start in range(0, n, _CHUNK_ROWS):
                 self._encode(keys, slice(start, min(n, start + _CHUNK_ROWS)))
         elif new:
+            self._reserve(n, dim)
             positions = torch.unique((self._rows + torch.arange(new)) % size)
             positions = positions[positions < n]
             for start in range(0, positions.numel(), _CHUNK_ROWS):
                 self._encode(keys, positions[start:start + _CHUNK_ROWS])
-        self._rows = memory._rows
+        self._rows = written
+
+    def _reserve(self, n: int, dim: int) -> None:
+        """Room for ``n`` rows: sized to the entries, not the storage (a disk memory's
+        storage may be far larger than its content), doubled as it fills."""
+        held = 0 if self._codes is None else self._codes.shape[0]
+        if n <= held and self._codes is not None:
+            return
+        rows = min(self._size, max(n, 2 * held, 1024))
+        codes = torch.zeros(rows, dim, dtype=torch.float16)
+        errors, norms = torch.zeros(rows), torch.zeros(rows)
+        if held:
+            codes[:held], errors[:held], norms[:held] = self._codes, self._errors, self._norms
+        self._codes, self._errors, self._norms = codes, errors, norms
 
     def search(self, memory: SuccessMemory, query: Tensor, k: int,
                valid: Tensor | None = None) -> tuple[Tensor, Tensor] | None:
@@ -149,8 +172,9 @@ class Float16KeyCodes:
             self.sync(memory)
             if not self._finite:
                 return None
+            n = min(self._rows, self._size)  # the rows encoded (a later write: next search)
             found = _dtw_kernel.float16_topk(
-                self._codes[:n], self._errors[:n], self._norms[:n], memory.keys(), q, k,
+                self._codes[:n], self._errors[:n], self._norms[:n], memory.keys()[:n], q, k,
                 max_rerank=max(k, int(self.MAX_RERANK * n)), valid=valid)
         if found is None:
             return None

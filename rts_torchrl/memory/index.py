@@ -183,8 +183,10 @@ class ApproximateKeyIndex:
         return index
 
     def build(self, memory: SuccessMemory, reason: str | None = None) -> None:
-        """(Re)trains the index on the memory's current keys and adds them all."""
-        n = len(memory)
+        """(Re)trains the index on the memory's current keys and adds them all (the rows
+        written up to its start: a write during the build is the next :meth:`sync`'s)."""
+        written = memory._rows
+        n = min(written, memory.max_size)
         if n == 0:
             self._reset()
             return
@@ -205,9 +207,9 @@ class ApproximateKeyIndex:
         finally:
             faiss.omp_set_num_threads(previous)
         self._index = index
-        self._rows = memory._rows
+        self._rows = written
         self._trained_size = n
-        self._trained_rows = memory._rows
+        self._trained_rows = written
         self.events["builds"] += 1
         if reason is not None:
             self.events["rebuilt_because"] = reason
@@ -226,11 +228,12 @@ class ApproximateKeyIndex:
             self.build(memory, reason=f"the memory grew {n / self._trained_size:.1f}x since "
                                       "the last training")
             return
-        if memory._rows - self._trained_rows >= self.rebuild_growth * self._trained_size:
+        written = memory._rows  # one snapshot: rows written during this sync are the next's
+        if written - self._trained_rows >= self.rebuild_growth * self._trained_size:
             # a FIFO memory at capacity: its cells were trained on entries long evicted
             self.build(memory, reason="the memory's entries turned over since the last training")
             return
-        new = memory._rows - self._rows
+        new = written - self._rows
         if new == 0:
             return
         if new < 0 or new >= memory.max_size:
@@ -250,7 +253,7 @@ class ApproximateKeyIndex:
             self._index.add_with_ids(np.ascontiguousarray(keys, dtype=np.float32), positions)
         finally:
             faiss.omp_set_num_threads(previous)
-        self._rows = memory._rows
+        self._rows = written
 
     # ---------------------------------------------------------------- queries
     def search(self, query: Tensor, k: int) -> tuple[Tensor, Tensor]:

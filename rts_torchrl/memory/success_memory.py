@@ -192,9 +192,11 @@ class SuccessMemory:
             (at least :attr:`Float16KeyCodes.MIN_VALUES
             <rts_torchrl.memory.Float16KeyCodes.MIN_VALUES>` key values) first scans a float16
             copy of the keys, held in RAM, then reranks the rows that can still be in the top
-            ``k`` with the float32 keys: the same result from half the bytes
-            (:class:`~rts_torchrl.memory.Float16KeyCodes`). ``False`` always scans the float32
-            keys. Defaults to ``True``.
+            ``k`` with the float32 keys: the exact top ``k`` from half the bytes, its
+            similarities summed in another order than the float32 scan's (so equal to float
+            rounding: near-tied rows may swap, a similarity at ``threshold`` may fall on the
+            other side; :class:`~rts_torchrl.memory.Float16KeyCodes`). ``False`` always scans
+            the float32 keys. Defaults to ``True``.
 
     Examples:
         >>> import torch

@@ -147,6 +147,44 @@ class TestFloat16TopkKernel:
                                         self.keys[7], 0, 300) is None
 
 
+    def test_aligned_rounding_needs_the_whole_bound(self):
+        # every component's float16 rounding residual lies along the query (Cauchy-Schwarz
+        # tight): row 0 rounds down, the rows 1-3 round up, so the float16 scores rank them
+        # the other way round from the float32 similarities; half the bound would miss row 0
+        d, ulp = 256, 2.0**-14
+        sign = torch.where(torch.arange(d) % 2 == 0, 1.0, -1.0).double()
+        base = torch.full((d,), 0.0625).double()  # exactly representable in float16
+        query = (base * sign).float()
+        up = torch.where(torch.arange(d) < d // 2, 0.51, 0.35).double()
+        keys = torch.stack([(base + 0.45 * ulp) * sign] + [(base + up * ulp) * sign] * 3).float()
+        codes, errors = float16_codes(keys)
+        norms = keys.norm(dim=-1) * (1 + 1e-5)
+        sims, scores = keys @ query, codes.float() @ query
+        assert sims[0] > sims[1] and scores[1] > scores[0]
+        bound = float16_score_bound(errors, d, float(query.norm()) * (1 + 1e-5), norms)
+        assert float(scores[1] - scores[0]) > 0.5 * float(bound[0] + bound[1])
+        found = _dtw_kernel.float16_topk(codes, errors, norms, keys, query, 1, 4)
+        assert found is not None and found[1].tolist() == [0]
+        torch.testing.assert_close(found[0], sims[:1], rtol=0, atol=1e-6)
+
+    @pytest.mark.parametrize("k", [1, 3, 10])
+    def test_kernel_reranks_the_rows_its_bound_leaves(self, k):
+        # the kernel's bound is float16_score_bound: it reranks exactly the rows whose upper
+        # bound reaches the k-th best lower bound
+        gen = torch.Generator().manual_seed(k)
+        keys, query = clustered(2000, 96, gen, spread=0.01)
+        codes, errors = float16_codes(keys)
+        norms = keys.norm(dim=-1) * (1 + 1e-5)
+        q = query[0]
+        qn = float(q.norm()) * (1 + 1e-5)
+        scores = _dtw_kernel.float16_scores(codes, q).double()
+        bound = float16_score_bound(errors.double(), 96, qn, norms.double())
+        floor = (scores - bound).topk(k).values[-1]
+        want = int(((scores + bound) >= floor).sum())
+        found = _dtw_kernel.float16_topk(codes, errors, norms, keys, q, k, 2000)
+        assert found is not None and found[2] == want and k < want < 2000
+
+
 @needs_kernel
 class TestFloat16Search:
     @pytest.mark.parametrize("kind", ["random", "clustered", "situations"])
@@ -221,6 +259,46 @@ class TestFloat16Search:
         memory.load_state_dict({k: (v.clone() if k == "entries" else v)
                                 for k, v in other.state_dict().items()})
         check()
+
+    def test_a_write_during_an_encode_is_encoded_by_the_next_search(self, monkeypatch):
+        gen = torch.Generator().manual_seed(8)
+        d = 48
+        memory = SuccessMemory(d, 2, 1)
+        memory.extend(torch.randn(500, d, generator=gen), torch.zeros(500, 2, 1))
+        query = unit(torch.randn(1, d, generator=gen))
+        codes = Float16KeyCodes()
+        encode, writes = Float16KeyCodes._encode, []
+
+        def encode_then_write(self, keys, positions):
+            encode(self, keys, positions)
+            if not writes:  # another thread commits an episode while the copy is encoded
+                writes.append(memory.extend(unit(query + 0.01 * torch.randn(5, d, generator=gen)),
+                                            torch.zeros(5, 2, 1)))
+
+        monkeypatch.setattr(Float16KeyCodes, "_encode", encode_then_write)
+        first = codes.search(memory, query, 8)
+        assert writes and first is not None and not set(first[1][0].tolist()) & set(range(500, 505))
+        found = codes.search(memory, query, 8)
+        assert found is not None and set(range(500, 505)) <= set(found[1][0].tolist())
+        assert_same_top(found, exact(memory, query, 8), memory, query)
+
+    def test_copy_holds_the_entries_not_the_storage(self, tmp_path):
+        gen = torch.Generator().manual_seed(9)
+        d = 64
+        memory = SuccessMemory(d, 2, 1, directory=tmp_path / "mem", capacity=50_000)
+        query = unit(torch.randn(1, d, generator=gen))
+        codes = Float16KeyCodes()
+        memory.extend(torch.randn(300, d, generator=gen), torch.zeros(300, 2, 1))
+        assert_same_top(codes.search(memory, query, 8), exact(memory, query, 8), memory, query)
+        assert codes._codes.shape[0] <= max(1024, memory.max_size)
+        assert codes._codes.shape[0] < 50_000
+        memory.extend(torch.randn(2000, d, generator=gen), torch.zeros(2000, 2, 1))
+        assert_same_top(codes.search(memory, query, 8), exact(memory, query, 8), memory, query)
+        assert 2300 <= codes._codes.shape[0] < 50_000
+        memory.close()
+        reopened = SuccessMemory.open(tmp_path / "mem")
+        assert_same_top(Float16KeyCodes().search(reopened, query, 8), exact(reopened, query, 8),
+                        reopened, query)
 
     def test_memory_search_uses_it_above_min_values(self, monkeypatch):
         gen = torch.Generator().manual_seed(5)

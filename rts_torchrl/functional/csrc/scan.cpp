@@ -109,10 +109,11 @@ int64_t rts_f16_topk(const uint16_t* codes, const float* errors, const float* no
                      int64_t* rows) {
   if (k < 1) return -3;
   try {
-    const float gamma = static_cast<float>(d) * 5.9604645e-08f * 1.01f;
-    std::vector<float> upper(static_cast<size_t>(n));
+    // the bound and s +- b in double: their own rounding cannot shrink the interval
+    const double gamma = static_cast<double>(d) * 5.9604644775390625e-08 * 1.01;
+    std::vector<double> upper(static_cast<size_t>(n));
     // the k largest lower bounds (a min-heap): its top is the floor once it holds k
-    std::priority_queue<float, std::vector<float>, std::greater<float>> best;
+    std::priority_queue<double, std::vector<double>, std::greater<double>> best;
     int64_t usable = 0;
     for (int64_t i = 0; i < n; ++i) {
       const float s = dot_f16(codes + i * d, query, d);
@@ -122,9 +123,10 @@ int64_t rts_f16_topk(const uint16_t* codes, const float* errors, const float* no
         continue;
       }
       ++usable;
-      const float b = query_norm * (errors[i] + gamma * (2.0f * norms[i] + errors[i])) + 1e-7f;
+      const double e = errors[i];
+      const double b = query_norm * (e + gamma * (2.0 * norms[i] + e)) + 1e-7;
       upper[i] = s + b;
-      const float low = s - b;
+      const double low = s - b;
       if (static_cast<int64_t>(best.size()) < k) {
         best.push(low);
       } else if (low > best.top()) {
@@ -133,7 +135,7 @@ int64_t rts_f16_topk(const uint16_t* codes, const float* errors, const float* no
       }
     }
     if (usable < k) return -3;
-    const float floor = best.top();
+    const double floor = best.top();
     std::vector<int64_t> found;
     for (int64_t i = 0; i < n; ++i) {
       if (upper[i] >= floor) {
