@@ -148,7 +148,7 @@ def torch_path(module: object, fused: str) -> Iterator[None]:
     does not take the input) declines every call, so its caller runs its torch path: for
     timing or deploying the path a kernel replaced, in the same process."""
     kernel = getattr(module, fused)
-    setattr(module, fused, lambda *args: None)
+    setattr(module, fused, lambda *args, **kwargs: None)
     try:
         yield
     finally:

@@ -29,6 +29,11 @@ its cap).
 With ``--torch-dtw-filter`` the forced-t0 path is also timed with the DTW consistency
 filter's torch path instead of its one-call kernel (the chunks are the same bit for bit).
 
+With ``--float32-search`` the forced-t0 path is also timed with the memory's float32 scan
+instead of its float16 pre-scan (``SuccessMemory(float16_search=False)``; the memory uses the
+pre-scan from :attr:`~rts_torchrl.memory.Float16KeyCodes.MIN_VALUES` key values, e.g.
+``--entries 20000``; the candidates are the same).
+
 With ``--agreement-gate`` both RtS paths carry the deployment's
 :class:`rts_torchrl.modules.PolicyAgreementGate` (scale wide open, so every prior agrees: the
 random-weight policy's mean action says nothing about the synthetic memory; the forced-t0 path
@@ -61,7 +66,12 @@ from _report import (  # noqa: E402
     write_section,
 )
 
-from rts_torchrl.memory import ApproximateKeyIndex, SuccessMemory, calibrate_similarity  # noqa: E402
+from rts_torchrl.memory import (  # noqa: E402
+    ApproximateKeyIndex,
+    Float16KeyCodes,
+    SuccessMemory,
+    calibrate_similarity,
+)
 from rts_torchrl.modules import (  # noqa: E402
     ActionLayout,
     AdaptiveGuidance,
@@ -150,6 +160,9 @@ def main() -> int:
     parser.add_argument("--torch-dtw-filter", action="store_true",
                         help="also time the forced-t0 path with the DTW filter's torch path "
                              "instead of its one-call kernel")
+    parser.add_argument("--float32-search", action="store_true",
+                        help="also time the forced-t0 path with the memory's float32 scan "
+                             "instead of its float16 pre-scan")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
     args = parser.parse_args()
 
@@ -235,6 +248,15 @@ def main() -> int:
                 return rts_t1(obs.clone().set(("rts", "noise"), noise))
 
         paths["full RtS, t0 forced to 1, torch DTW filter"] = run_t1_torch_filter
+    if args.float32_search:
+        def run_t1_float32_search():
+            memory.float16_search = False  # the float32 scan, for this call only
+            try:
+                return rts_t1(obs.clone().set(("rts", "noise"), noise))
+            finally:
+                memory.float16_search = True
+
+        paths["full RtS, t0 forced to 1, float32 scan"] = run_t1_float32_search
     timings = timeit_interleaved(
         paths,
         repeats=args.repeats,
@@ -258,6 +280,8 @@ def main() -> int:
         + f", key dim {key_dim}"
         + (f", approximate index (IVF, {index.nlist_trained} cells, nprobe {index.nprobe}, in "
            f"use: {index.ready(memory)})" if index is not None else ", exact retrieval")
+        + (" (float16 pre-scan)" if index is None and len(memory) * key_dim
+           >= Float16KeyCodes.MIN_VALUES else "")
         + "; kept candidates "
         f"{int(ready['rts', 'cand_mask'].sum())}/10; t0 = {float(t0):.3f} "
         f"({steps} of {cfg.num_steps} Euler steps); gamma_sim = {cal.gamma_sim:.5f}, "
@@ -304,6 +328,8 @@ def main() -> int:
             title += ", deployment pipeline (agreement gate)"
         if args.torch_dtw_filter:
             title += ", DTW filter kernel vs torch path"
+        if args.float32_search:
+            title += ", float16 pre-scan vs float32 scan"
         write_section(title, md)
     return 0 if ok else 1
 

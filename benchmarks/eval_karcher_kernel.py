@@ -6,6 +6,10 @@ one compiled call (``csrc/so3.cpp``,
 ``--compare aggregation`` (session 13): the whole aggregation in one compiled call
 (``csrc/aggregate.cpp``, :func:`~rts_torchrl.functional._dtw_kernel.fused_elite_aggregate`)
 vs the torch aggregation with the compiled Karcher mean (what it replaced).
+``--compare float16_search`` (session 14): the memory's exact search through the float16
+pre-scan (``csrc/scan.cpp``, :class:`~rts_torchrl.memory.Float16KeyCodes`, forced at every
+memory size) vs the float32 scan: the same rows by construction, their similarities summed in
+another order.
 ``--compare kernels``: both compiled calls (the shipped path) vs the torch aggregation with the
 Karcher mean's torch iteration: the path every deployment table recorded before session 12
 (the shift grid, the cross table, the ablations) ran, so the pairs say whether those tables
@@ -43,6 +47,7 @@ from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: 
 from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
 from rts_torchrl.deploy.summary import paired_difference  # noqa: E402
 from rts_torchrl.functional import _dtw_kernel  # noqa: E402
+from rts_torchrl.memory import Float16KeyCodes  # noqa: E402
 from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default",
@@ -63,7 +68,23 @@ COMPARISONS = {
                 ("compiled aggregation and Karcher mean",
                  "torch aggregation and Karcher iteration"),
                 "Compiled aggregation and Karcher mean in deployment"),
+    "float16_search": ((), ("float16_topk",),
+                       ("float16 pre-scan", "float32 scan"),
+                       "Float16 pre-scan of the exact search in deployment"),
 }
+
+
+@contextlib.contextmanager
+def _float16_from_the_first_search():
+    """The memory's exact search takes the float16 pre-scan at any size (the shipped
+    memories stay below :attr:`Float16KeyCodes.MIN_VALUES`); the float32 arm's kernel
+    declines, so that arm scans float32 as below the threshold."""
+    threshold = Float16KeyCodes.MIN_VALUES
+    Float16KeyCodes.MIN_VALUES = 0
+    try:
+        yield
+    finally:
+        Float16KeyCodes.MIN_VALUES = threshold
 
 
 def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: str,
@@ -74,6 +95,8 @@ def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: s
         "latency": {"decisions": 0}})
     always, compared, _, _ = COMPARISONS[compare]
     with contextlib.ExitStack() as stack:
+        if compare == "float16_search":
+            stack.enter_context(_float16_from_the_first_search())
         for wrapper in always + (() if kernel else compared):
             stack.enter_context(torch_path(_dtw_kernel, wrapper))
         records, _ = run_arm(cfg, frozen, "rts")
@@ -100,7 +123,7 @@ def main() -> int:
     checkpoint = DeployConfig.from_dict({"env": {"task": args.task}}).checkpoint
     frozen = ReferenceVLA.load(str(resolve_checkpoint(checkpoint)))
     _, _, (fast_name, slow_name), title = COMPARISONS[args.compare]
-    headers = ["setting", "RtS, compiled (per seed)", f"RtS, {slow_name} (per seed)",
+    headers = ["setting", f"RtS, {fast_name} (per seed)", f"RtS, {slow_name} (per seed)",
                "paired diff [95% CI] (n)", "episodes that changed", "within +-0.05"]
     rows, ok, start = [], True, time.perf_counter()
     for setting in args.settings:
@@ -113,8 +136,8 @@ def main() -> int:
             fast += [_tag(r, len(per_seed)) for r in a]
             slow += [_tag(r, len(per_seed)) for r in b]
             per_seed.append((sum(r.success for r in a) / len(a), sum(r.success for r in b) / len(b)))
-            print(f"{setting} seed {seed}: compiled {per_seed[-1][0]:.3f}, "
-                  f"torch {per_seed[-1][1]:.3f}", flush=True)
+            print(f"{setting} seed {seed}: {fast_name} {per_seed[-1][0]:.3f}, "
+                  f"{slow_name} {per_seed[-1][1]:.3f}", flush=True)
         cmp = paired_difference(fast, slow, torch.Generator().manual_seed(0))
         by = {(r.env, r.env_episode): r.success for r in slow}
         changed = sum(by[(r.env, r.env_episode)] != r.success for r in fast)
