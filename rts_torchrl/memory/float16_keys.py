@@ -44,10 +44,11 @@ class Float16KeyCodes:
     The memory owns one and asks it first for single queries once it holds at least
     :attr:`MIN_VALUES` key values; ``None`` from :meth:`search` sends the query to the
     float32 scan. The copy follows the memory's written rows (``memory._rows``, as
-    :class:`~rts_torchrl.memory.ApproximateKeyIndex` does): each search first encodes the rows
-    written since the last one; a memory rewritten since, or a new storage, is encoded again
-    (so the first search after crossing :attr:`MIN_VALUES`, a storage growth or a
-    ``load_state_dict`` encodes every row: ~17 us per 1152-value entry).
+    :class:`~rts_torchrl.memory.ApproximateKeyIndex` does): the memory calls :meth:`update`
+    after each commit (and each search first encodes anything written since, such as a
+    commit that landed during an encode); a memory rewritten since, or a new
+    storage, is encoded again (every row: ~17 us per 1152-value entry, at the commit that
+    crosses :attr:`MIN_VALUES`, grows the storage, or at a ``load_state_dict``).
 
     Costs two bytes per key value plus 8 bytes per row (a 1152-value key: 2,312 bytes, half
     its float32 copy), for the stored entries (not the storage's capacity; doubled as it
@@ -115,6 +116,11 @@ class Float16KeyCodes:
         codes, errors = float16_codes(rows)
         self._codes[positions], self._errors[positions] = codes, errors
         self._norms[positions] = rows.norm(dim=-1) * (1.0 + 1e-5)
+
+    def update(self, memory: SuccessMemory) -> None:
+        """:meth:`sync` under the copy's lock (the memory calls it after each commit)."""
+        with self._held():
+            self.sync(memory)
 
     def sync(self, memory: SuccessMemory) -> None:
         """Brings the copy up to the memory's written rows (only new rows, unless the

@@ -290,6 +290,7 @@ class SuccessMemory:
             self._open_directory()
             if self.index is not None:
                 self.index.load(self)
+            self._sync_float16()  # a large reopened memory's copy, before its first decision
         except BaseException:
             self.close()
             raise
@@ -1104,11 +1105,22 @@ class SuccessMemory:
         return entries
 
     def _sync_index(self) -> None:
-        """Brings the attached index up to the committed rows (and saves it now and then)."""
-        if self.index is None:
-            return
-        self.index.sync(self)
-        self.index.maybe_save(self)
+        """Brings the attached index up to the committed rows (and saves it now and then),
+        and the float16 copy of the keys where the exact search uses it: encoded at the
+        commit, between episodes, not by the next decision's search."""
+        if self.index is not None:
+            self.index.sync(self)
+            self.index.maybe_save(self)
+        self._sync_float16()
+
+    def _sync_float16(self) -> None:
+        """Encodes what was written since into the float16 copy of the keys, where the exact
+        search uses it (at least :attr:`Float16KeyCodes.MIN_VALUES` key values, no index in
+        use)."""
+        if (getattr(self, "float16_search", False)
+                and len(self) * self.key_dim >= Float16KeyCodes.MIN_VALUES
+                and (self.index is None or not self.index.ready(self))):
+            self._float16.update(self)
 
     def search(self, query: Tensor, k: int, threshold: float = float("-inf"),
                valid: Tensor | None = None, *,

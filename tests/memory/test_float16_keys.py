@@ -282,7 +282,7 @@ class TestFloat16Search:
         assert found is not None and set(range(500, 505)) <= set(found[1][0].tolist())
         assert_same_top(found, exact(memory, query, 8), memory, query)
 
-    def test_copy_holds_the_entries_not_the_storage(self, tmp_path):
+    def test_copy_holds_the_entries_not_the_storage(self, tmp_path, monkeypatch):
         gen = torch.Generator().manual_seed(9)
         d = 64
         memory = SuccessMemory(d, 2, 1, directory=tmp_path / "mem", capacity=50_000)
@@ -297,8 +297,29 @@ class TestFloat16Search:
         assert 2300 <= codes._codes.shape[0] < 50_000
         memory.close()
         reopened = SuccessMemory.open(tmp_path / "mem")
+        assert reopened._float16._rows == 0  # 2,300 x 64 values: below MIN_VALUES
+        reopened.close()
+        monkeypatch.setattr(Float16KeyCodes, "MIN_VALUES", 1000 * d)
+        reopened = SuccessMemory.open(tmp_path / "mem")
+        assert reopened._float16._rows == 2300  # encoded at the reopen, before any search
         assert_same_top(Float16KeyCodes().search(reopened, query, 8), exact(reopened, query, 8),
                         reopened, query)
+
+    def test_memory_encodes_at_the_commit(self, monkeypatch):
+        monkeypatch.setattr(Float16KeyCodes, "MIN_VALUES", 600 * 32)
+        gen = torch.Generator().manual_seed(10)
+        memory = SuccessMemory(32, 2, 1)
+        memory.extend(torch.randn(500, 32, generator=gen), torch.zeros(500, 2, 1))
+        assert memory._float16._rows == 0  # below the threshold: no copy
+        memory.extend(torch.randn(200, 32, generator=gen), torch.zeros(200, 2, 1))
+        assert memory._float16._rows == 700  # the commit that crossed it encoded every row
+        encoded = memory._float16._codes[:700].clone()
+        torch.testing.assert_close(encoded.float(), memory.keys().half().float(), rtol=0, atol=0)
+        memory.extend(torch.randn(20, 32, generator=gen), torch.zeros(20, 2, 1))
+        assert memory._float16._rows == 720 and torch.equal(memory._float16._codes[:700], encoded)
+        memory.float16_search = False
+        memory.extend(torch.randn(20, 32, generator=gen), torch.zeros(20, 2, 1))
+        assert memory._float16._rows == 720  # switched off: not kept up
 
     def test_memory_search_uses_it_above_min_values(self, monkeypatch):
         gen = torch.Generator().manual_seed(5)
