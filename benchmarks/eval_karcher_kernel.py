@@ -10,6 +10,9 @@ vs the torch aggregation with the compiled Karcher mean (what it replaced).
 pre-scan (``csrc/scan.cpp``, :class:`~rts_torchrl.memory.Float16KeyCodes`, forced at every
 memory size) vs the float32 scan: the same rows by construction, their similarities summed in
 another order.
+``--compare last_bit`` (session 14): a placebo, the float32 scan with every returned
+similarity moved by one ulp (a seeded coin for the direction) vs the float32 scan: how often,
+and which way, episodes fork from the last bits alone.
 ``--compare kernels``: both compiled calls (the shipped path) vs the torch aggregation with the
 Karcher mean's torch iteration: the path every deployment table recorded before session 12
 (the shift grid, the cross table, the ablations) ran, so the pairs say whether those tables
@@ -47,7 +50,7 @@ from rts_torchrl.deploy.config import DeployConfig, resolve_checkpoint  # noqa: 
 from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
 from rts_torchrl.deploy.summary import paired_difference  # noqa: E402
 from rts_torchrl.functional import _dtw_kernel  # noqa: E402
-from rts_torchrl.memory import Float16KeyCodes  # noqa: E402
+from rts_torchrl.memory import Float16KeyCodes, SuccessMemory  # noqa: E402
 from rts_torchrl.policies import ReferenceVLA  # noqa: E402
 
 SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default",
@@ -71,7 +74,31 @@ COMPARISONS = {
     "float16_search": ((), ("float16_topk",),
                        ("float16 pre-scan", "float32 scan"),
                        "Float16 pre-scan of the exact search in deployment"),
+    "last_bit": ((), (), ("similarities moved by one ulp", "float32 scan"),
+                 "A last-bit change of the retrieved similarities in deployment"),
 }
+
+
+@contextlib.contextmanager
+def _similarities_moved_by_one_ulp():
+    """A placebo for a path that is not bit for bit: every similarity the memory's search
+    returns moves by one float32 ulp, up or down by a seeded coin (the candidates, their order
+    and the gate's mask unchanged), so the pairs measure how a deployment's episodes fork from
+    the last bits alone."""
+    search, gen = SuccessMemory.search, torch.Generator().manual_seed(0)
+
+    def moved(self, *args, **kwargs):
+        sims, rows, mask = search(self, *args, **kwargs)
+        up = torch.rand(sims.shape, generator=gen) < 0.5
+        target = torch.where(up, torch.full_like(sims, float("inf")),
+                             torch.full_like(sims, float("-inf")))
+        return torch.where(torch.isfinite(sims), torch.nextafter(sims, target), sims), rows, mask
+
+    SuccessMemory.search = moved
+    try:
+        yield
+    finally:
+        SuccessMemory.search = search
 
 
 @contextlib.contextmanager
@@ -97,6 +124,8 @@ def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: s
     with contextlib.ExitStack() as stack:
         if compare == "float16_search":
             stack.enter_context(_float16_from_the_first_search())
+        if compare == "last_bit" and kernel:
+            stack.enter_context(_similarities_moved_by_one_ulp())
         for wrapper in always + (() if kernel else compared):
             stack.enter_context(torch_path(_dtw_kernel, wrapper))
         records, _ = run_arm(cfg, frozen, "rts")
