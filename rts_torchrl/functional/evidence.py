@@ -14,6 +14,10 @@ __all__ = ["distinct_count", "evidence_strength", "candidate_spread", "agreement
            "evidence_t0", "flow_mean_action", "prior_disagreement"]
 
 
+#: at most this many ids are counted with Python sets (CPU), more with tensor ops
+_SMALL_COUNT = 256
+
+
 def distinct_count(ids: Tensor, mask: Tensor) -> Tensor:
     """Number of distinct values of ``ids`` among the entries where ``mask`` holds, per row.
 
@@ -35,6 +39,13 @@ def distinct_count(ids: Tensor, mask: Tensor) -> Tensor:
     if ids.numel() == 0:
         return torch.zeros(ids.shape[:-1], dtype=torch.int64)
     mask = mask.to(torch.bool)
+    if ids.numel() <= _SMALL_COUNT and ids.device.type == "cpu" and ids.ndim >= 1:
+        # a decision's candidates (a few rows of K): a set per row, ~6x faster than the ~10
+        # small tensor ops below
+        k = ids.shape[-1]
+        counts = [len({i for i, m in zip(row, kept) if m})
+                  for row, kept in zip(ids.reshape(-1, k).tolist(), mask.reshape(-1, k).tolist())]
+        return torch.tensor(counts, dtype=torch.int64).reshape(ids.shape[:-1])
     # a kept id counts once, at its first kept position: no kept j < i holds the same id
     same = (ids.unsqueeze(-1) == ids.unsqueeze(-2)) & mask.unsqueeze(-2)  # [*B, i, j]
     k = ids.shape[-1]

@@ -127,7 +127,14 @@ class Float16KeyCodes:
         memory was rewritten or its storage replaced since).
 
         The memory's write counter is read once, before any key: rows written while this
-        runs are encoded by the next call (they count as new then), never skipped."""
+        runs are encoded by the next call (they count as new then), never skipped.
+
+        The copy is built outside inference mode whoever calls (a decision of the RtS policy
+        runs under it): later commits update it in place."""
+        with torch.inference_mode(False):
+            self._sync(memory)
+
+    def _sync(self, memory: SuccessMemory) -> None:
         written = memory._rows  # one snapshot: a later write is the next call's
         size, dim = memory.max_size, memory.key_dim
         n, keys = min(written, size), memory.keys()

@@ -88,6 +88,14 @@ class RetrieveThenSteerPolicy(KeyedModule):
     observation and noise are checked before anything is written, the chunk before it is
     written.
 
+    A decision runs under :func:`torch.inference_mode` (the frozen policy's evaluations and
+    the pipeline's small ops skip autograd's bookkeeping: ~7% off a decision of the shipped
+    policy) on a shallow copy of the input; the written entries go back as ordinary tensors,
+    so callers may update them in place, and a decision that raises writes nothing. State a
+    stage keeps across decisions is built outside inference mode (the memory's float16 copy,
+    the key projection); set :attr:`inference_mode` to ``False`` for a stage of your own
+    that keeps tensors and updates them in place later.
+
     Wrap it in :class:`~torchrl.modules.MultiStepActorWrapper` to execute chunks.
 
     Args:
@@ -222,6 +230,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: to the background thread: a thread hand-off costs ~0.2 ms, a cache-cold scan of 1M
     #: float32 values ~0.5 ms (4 MB)
     BACKGROUND_SEARCH_MIN_VALUES = 1 << 20
+    #: run each decision under :func:`torch.inference_mode` (its entries still leave as
+    #: ordinary tensors); ``False`` runs it under :func:`torch.no_grad` only, for a stage of
+    #: your own that keeps tensors it creates during a decision and later updates them in
+    #: place outside inference mode (or build those under ``torch.inference_mode(False)``)
+    inference_mode = True
     _in = ()
 
     def __init__(
@@ -584,9 +597,27 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{type(self).__name__}: expected an unbatched or 1-D batched tensordict, got "
                 f"batch_size={tuple(tensordict.batch_size)}. Flatten the batch first."
             )
+        # The decision runs under inference mode (no autograd bookkeeping: the frozen
+        # policy's evaluations and the pipeline's small ops cost less) on a copy of the
+        # input, whose written entries go back as ordinary tensors (clones): an inference
+        # tensor could not be updated in place outside inference mode by the caller (a
+        # collector's buffers, a wrapper). Nothing is written to the input before the
+        # decision has succeeded.
+        with torch.inference_mode(self.inference_mode):
+            td = tensordict.unsqueeze(0) if unbatched else tensordict.copy()
+            self._decide(td)
+            written = [td.get(key) for key in self.out_keys]
+            if unbatched:
+                written = [value.squeeze(0) for value in written]
+        for key, value in zip(self.out_keys, written):
+            tensordict.set(key, value.clone())
+        return tensordict
+
+    def _decide(self, td: TensorDictBase) -> None:
+        """One decision on the 1-D batched ``td`` (under inference mode): writes
+        :attr:`out_keys` there."""
         policy, keys = self.policy, self.tensor_keys
-        td = tensordict.unsqueeze(0) if unbatched else tensordict
-        # before anything is written (an unbatched input is only updated at the end)
+        # before anything is written
         self._check_observation(td)
         noise = td.get(keys.noise, None)
         if noise is not None:
@@ -665,7 +696,3 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 "weights and normalisation statistics."
             ) from None
         td.set(keys.action_chunk, chunk)
-        if unbatched:  # only the written entries go back (the inputs are unchanged)
-            for key in self.out_keys:
-                tensordict.set(key, td.get(key).squeeze(0))
-        return tensordict

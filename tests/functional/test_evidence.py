@@ -11,7 +11,14 @@ def test_distinct_count_matches_a_python_set_per_row():
     ids = torch.randint(0, 6, (200, 10), generator=gen)
     mask = torch.rand(200, 10, generator=gen) < 0.6
     expected = torch.tensor([len({int(i) for i, m in zip(r, k) if m}) for r, k in zip(ids, mask)])
-    assert torch.equal(distinct_count(ids, mask), expected)
+    assert torch.equal(distinct_count(ids, mask), expected)  # the tensor path (2,000 ids)
+    for rows in (1, 3, 25):  # the Python path of small inputs: the same counts, dtype, shape
+        small = distinct_count(ids[:rows], mask[:rows])
+        assert small.dtype == torch.int64 and torch.equal(small, expected[:rows])
+    one = distinct_count(ids[0], mask[0])  # unbatched [K]
+    assert one.shape == () and int(one) == int(expected[0])
+    assert torch.equal(distinct_count(ids[:4].reshape(2, 2, 10), mask[:4].reshape(2, 2, 10)),
+                       expected[:4].reshape(2, 2))
     assert distinct_count(torch.zeros(3, 0, dtype=torch.long), torch.zeros(3, 0, dtype=torch.bool)).tolist() == [0, 0, 0]
     with pytest.raises(ValueError, match="differ"):
         distinct_count(ids, mask[:, :3])

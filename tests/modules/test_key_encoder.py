@@ -145,6 +145,13 @@ def test_compact_key_is_the_fixed_projection_of_the_pooled_key():
     # any process with the same (D, dim, seed) computes the same keys
     assert torch.equal(compact, RetrievalKeyEncoder(dim=64, seed=5).encode(tokens))
     assert RetrievalKeyEncoder.key_dim(tokens.shape, dim=64) == 64
+    # a first decision runs under inference mode: the projection it builds is an ordinary
+    # tensor, kept for the decisions after it
+    encoder = RetrievalKeyEncoder(dim=64, seed=5)
+    with torch.inference_mode():
+        inside = encoder.encode(tokens)
+    assert not encoder._projection.is_inference()
+    assert torch.equal(inside, compact) and torch.equal(encoder.encode(tokens), compact)
     with pytest.raises(ValueError, match=r"dim must be in \[1, 512\] for these tokens"):
         RetrievalKeyEncoder.key_dim(tokens.shape, dim=513)
     with pytest.raises(ValueError, match="dim=600 is larger than the pooled key"):

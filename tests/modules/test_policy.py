@@ -193,6 +193,65 @@ def test_unbatched_input():
     torch.testing.assert_close(single["rts", "t0"], batched["rts", "t0"][0])
 
 
+@pytest.mark.parametrize("batched", [False, True])
+def test_decisions_run_under_inference_mode_and_return_ordinary_tensors(batched):
+    _, policy = flow_policy()
+    obs = torch.randn(OBS)
+    memory = SuccessMemory(OBS, H, A, float16_search=True)
+    memory.extend(obs.expand(4, OBS) + 0.01 * torch.randn(4, OBS), stored_chunk().expand(4, H, A),
+                  episode=torch.arange(4))
+    seen = []
+
+    class Recording(SuccessRetriever):
+        def search(self, query):
+            seen.append(torch.is_inference_mode_enabled())
+            return super().search(query)
+
+    rts = RetrieveThenSteerPolicy(policy, memory, k=2)
+    rts.retriever = Recording(memory, k=2)
+    noise = torch.randn(H, A)
+    obs_in, noise_in = (obs[None], noise[None]) if batched else (obs, noise)
+    codes, min_values = memory._float16, type(memory._float16).MIN_VALUES
+    type(memory._float16).MIN_VALUES = 0  # the float16 copy is built by this decision's search
+    try:
+        td = decide(rts, obs_in, noise_in)
+    finally:
+        type(memory._float16).MIN_VALUES = min_values
+    assert seen == [True]
+    assert td["rts", "has_prior"].all()
+    for key in rts.out_keys:  # what a collector's buffers and wrappers may update in place
+        value = td.get(key)
+        assert not value.is_inference(), key
+        value.add_(0) if value.dtype != torch.bool else value.logical_or_(value)
+    assert codes._codes is not None and not codes._codes.is_inference()
+    memory.extend(torch.randn(2, OBS), stored_chunk().expand(2, H, A))  # updates it in place
+    rts.inference_mode = False  # the escape hatch: torch.no_grad only, the same chunk
+    again = decide(rts, obs_in, noise_in)
+    assert seen == [True, False]
+    first = decide(RetrieveThenSteerPolicy(policy, memory, k=2), obs_in, noise_in)
+    assert torch.equal(again["vla_action", "chunk"], first["vla_action", "chunk"])
+
+
+def test_a_failing_decision_leaves_the_input_unchanged():
+    _, policy = flow_policy()
+    obs = torch.randn(2, OBS)
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs, stored_chunk().expand(2, H, A), episode=torch.arange(2))
+
+    class Failing(FlowEulerSampler):
+        uses_prior = True
+
+        def __call__(self, *args, **kwargs):
+            raise RuntimeError("sampler failed")
+
+    rts = RetrieveThenSteerPolicy(policy, memory, sampler=Failing())
+    td = TensorDict({"observation": obs, ("rts", "noise"): torch.randn(2, H, A)}, batch_size=[2])
+    before = set(td.keys(True, True))
+    with pytest.raises(RuntimeError, match="sampler failed"):
+        rts(td)
+    assert set(td.keys(True, True)) == before
+
+
 def test_generator_gives_repeatable_noise():
     _, policy = flow_policy()
     obs = torch.randn(2, OBS)
