@@ -24,6 +24,11 @@ its torch path (the compiled Karcher mean inside it) instead of the one compiled
 Karcher mean's torch iteration (``csrc/so3.cpp`` off too: the path before session 12), in
 the same interleaved run: what the kernels save where every stage runs.
 
+With ``--no-grad`` base, full RtS and the *every stage* path are also timed with their
+decisions under ``torch.no_grad`` instead of ``torch.inference_mode``
+(``RetrieveThenSteerPolicy.inference_mode = False``, the path before session 15), in the
+same interleaved run.
+
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_deploy_overhead.py`` (target: full <= 1.05x).
 """
 
@@ -67,6 +72,10 @@ def main() -> int:
     parser.add_argument("--torch-karcher", action="store_true",
                         help="also time the every-stage path with the torch aggregation and "
                              "the Karcher mean's torch iteration")
+    parser.add_argument("--no-grad", action="store_true",
+                        help="also time base, full RtS and the every-stage path with decisions "
+                             "under torch.no_grad instead of torch.inference_mode (the path "
+                             "before session 15)")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -126,6 +135,20 @@ def main() -> int:
 
         paths["full RtS, t0 forced to 1, every stage, torch aggregation and Karcher mean"] = (
             every_torch_karcher)
+    if args.no_grad:
+        def under_no_grad(policy):
+            def decide(td):
+                # the same policy with its decision under torch.no_grad only, for this call
+                policy.inference_mode = False
+                try:
+                    return policy(td)
+                finally:
+                    policy.inference_mode = True
+            return decide
+
+        paths["base, torch.no_grad"] = under_no_grad(base)
+        paths["full RtS, torch.no_grad"] = under_no_grad(rts)
+        paths["full RtS, t0 forced to 1, every stage, torch.no_grad"] = under_no_grad(every)
     timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)
     t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)
