@@ -26,7 +26,8 @@ pairs them by episode: success, the paired difference with TorchRL's bootstrap C
 many episodes changed. The base arm is not run: it never aggregates.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/eval_karcher_kernel.py [--compare aggregation]
-[--task insertion] [--shift-seed 1]`` (default: transfer cube with its shipped policy, layout 0.1
+[--task insertion] [--shift-seed 1] [--checkpoint checkpoints/transfer_cube_ee_diffusion.pt
+--sampler prior_guided_ddim]`` (default: transfer cube with its shipped policy, layout 0.1
 region 0, the nominal setting and the default shift, seeds 10000 20000 30000, 40 episodes;
 ``--shift-seed`` picks the layout region, ``env.shift_seed``). Target (issue
 12, for a path that is not bit for bit): paired difference within +-0.05.
@@ -51,7 +52,7 @@ from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
 from rts_torchrl.deploy.summary import paired_difference  # noqa: E402
 from rts_torchrl.functional import _dtw_kernel  # noqa: E402
 from rts_torchrl.memory import Float16KeyCodes, SuccessMemory  # noqa: E402
-from rts_torchrl.policies import ReferenceVLA  # noqa: E402
+from rts_torchrl.policies import load_policy  # noqa: E402
 
 SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default",
             "layout 0.2": {"layout": 0.2}, "layout 0.5": {"layout": 0.5},
@@ -115,11 +116,14 @@ def _float16_from_the_first_search():
 
 
 def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: str,
-        task: str = "transfer_cube", shift_seed: int = 0):
+        task: str = "transfer_cube", shift_seed: int = 0, checkpoint: str | None = None,
+        sampler: str | None = None):
     cfg = DeployConfig.from_dict({
         "episodes": episodes, "seed": seed, "progress": False, "logger": "", "report": False,
         "env": {"task": task, "shift": SETTINGS[setting], "shift_seed": shift_seed},
-        "latency": {"decisions": 0}})
+        "latency": {"decisions": 0},
+        **({"checkpoint": checkpoint} if checkpoint else {}),
+        **({"sampler": {"name": sampler}} if sampler else {})})
     always, compared, _, _ = COMPARISONS[compare]
     with contextlib.ExitStack() as stack:
         if compare == "float16_search":
@@ -144,13 +148,20 @@ def main() -> int:
                         help="which compiled path is compared with its torch path")
     parser.add_argument("--task", default="transfer_cube",
                         help="task of the registry, deployed with its shipped policy")
+    parser.add_argument("--checkpoint", default=None,
+                        help="another frozen policy (a checkpoint file or a LeRobot directory, "
+                             "e.g. checkpoints/transfer_cube_ee_diffusion.pt); default: the "
+                             "task's shipped one")
+    parser.add_argument("--sampler", default=None,
+                        help="the RtS arm's sampler (e.g. prior_guided_ddim for a diffusion "
+                             "policy); default: the deployment config's")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     if not _dtw_kernel.kernel_available():
         print(f"the compiled library is unavailable: {_dtw_kernel.kernel_info()['reason']}")
         return 1
-    checkpoint = DeployConfig.from_dict({"env": {"task": args.task}}).checkpoint
-    frozen = ReferenceVLA.load(str(resolve_checkpoint(checkpoint)))
+    checkpoint = args.checkpoint or DeployConfig.from_dict({"env": {"task": args.task}}).checkpoint
+    frozen = load_policy(resolve_checkpoint(checkpoint))
     _, _, (fast_name, slow_name), title = COMPARISONS[args.compare]
     headers = ["setting", f"RtS, {fast_name} (per seed)", f"RtS, {slow_name} (per seed)",
                "paired diff [95% CI] (n)", "episodes that changed", "within +-0.05"]
@@ -158,10 +169,8 @@ def main() -> int:
     for setting in args.settings:
         fast, slow, per_seed = [], [], []  # records paired by (seed, env, episode)
         for seed in args.seeds:
-            a = run(setting, seed, args.episodes, True, frozen, args.compare, args.task,
-                    args.shift_seed)
-            b = run(setting, seed, args.episodes, False, frozen, args.compare, args.task,
-                    args.shift_seed)
+            a, b = (run(setting, seed, args.episodes, kernel, frozen, args.compare, args.task,
+                        args.shift_seed, args.checkpoint, args.sampler) for kernel in (True, False))
             fast += [_tag(r, len(per_seed)) for r in a]
             slow += [_tag(r, len(per_seed)) for r in b]
             per_seed.append((sum(r.success for r in a) / len(a), sum(r.success for r in b) / len(b)))
@@ -186,7 +195,9 @@ def main() -> int:
         md = "\n".join([
             f"Command: `{command_line()}` ({wall / 60:.0f} min); seeds "
             f"{', '.join(map(str, args.seeds))}, {args.episodes} episodes each, task "
-            f"`{args.task}` with its shipped policy, region "
+            f"`{args.task}` with "
+            f"{f'the policy {args.checkpoint}' if args.checkpoint else 'its shipped policy'}"
+            f"{f' and the {args.sampler} sampler' if args.sampler else ''}, region "
             f"(`env.shift_seed`) {args.shift_seed}, shipped config otherwise; the RtS arm only, {fast_name} "
             f"vs {slow_name} on the same seeded episodes and noise, paired by "
             "(seed, episode) with TorchRL's bootstrap CI.", "",
@@ -195,6 +206,8 @@ def main() -> int:
         ])
         if args.task != parser.get_default("task"):  # another task: its own section
             title += f", {args.task}"
+        if args.checkpoint:  # another policy: its own section
+            title += f", {Path(args.checkpoint).stem}"
         if args.shift_seed != parser.get_default("shift_seed"):
             title += f", region {args.shift_seed}"
         write_section(title, md, path="docs/results.md")

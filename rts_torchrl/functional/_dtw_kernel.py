@@ -332,7 +332,10 @@ def _open(path: Path) -> ctypes.CDLL:
     fn.argtypes = ([ctypes.c_void_p] * 6 + [ctypes.c_int64] * 2 + [ctypes.c_float]
                    + [ctypes.c_int64] * 2 + [ctypes.c_void_p] * 2)
     fn.restype = ctypes.c_int64
-    _self_test(lib)
+    # the first use may come inside an RtS decision (inference mode): the self-test's torch
+    # references run as they would anywhere else, and leave nothing behind under that mode
+    with torch.inference_mode(False), torch.no_grad():
+        _self_test(lib)
     return lib
 
 

@@ -177,7 +177,11 @@ def _mul_table(dtype: torch.dtype, device: torch.device, conj_left: bool = False
     key = (dtype, device, conj_left)
     table = _TABLES.get(key)
     if table is None:
-        table = (_QUAT_CONJ_MUL_TABLE if conj_left else _QUAT_MUL_TABLE).to(dtype=dtype, device=device)
+        # kept for the process: an ordinary tensor even when first asked for under inference
+        # mode (an RtS decision), or differentiable products would fail for good after it
+        with torch.inference_mode(False), torch.no_grad():
+            table = (_QUAT_CONJ_MUL_TABLE if conj_left else _QUAT_MUL_TABLE).to(dtype=dtype,
+                                                                                 device=device)
         _TABLES[key] = table
     return table
 

@@ -131,7 +131,7 @@ class Float16KeyCodes:
 
         The copy is built outside inference mode whoever calls (a decision of the RtS policy
         runs under it): later commits update it in place."""
-        with torch.inference_mode(False):
+        with torch.inference_mode(False), torch.no_grad():
             self._sync(memory)
 
     def _sync(self, memory: SuccessMemory) -> None:

@@ -93,7 +93,8 @@ class RetrievalKeyEncoder(KeyedModule):
                 f"({full} values); use dim <= {full} or dim=None."
             )
         if self._projection is None or self._projection.shape[-1] != full:
-            with torch.inference_mode(False):  # kept across decisions (which run under it)
+            # kept across decisions, which run under inference mode
+            with torch.inference_mode(False), torch.no_grad():
                 self._projection = projection_matrix(full, self.dim, self.seed)
         return project_keys(keys, self._projection)
 

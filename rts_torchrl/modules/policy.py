@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 
 from rts_torchrl.functional._checks import check_finite
 from rts_torchrl.functional.evidence import flow_mean_action
@@ -233,7 +234,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: run each decision under :func:`torch.inference_mode` (its entries still leave as
     #: ordinary tensors); ``False`` runs it under :func:`torch.no_grad` only, for a stage of
     #: your own that keeps tensors it creates during a decision and later updates them in
-    #: place outside inference mode (or build those under ``torch.inference_mode(False)``)
+    #: place outside inference mode (or build those under
+    #: ``torch.inference_mode(False), torch.no_grad()``: ``inference_mode(False)`` alone
+    #: turns gradient tracking back on)
     inference_mode = True
     _in = ()
 
@@ -597,21 +600,40 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 f"{type(self).__name__}: expected an unbatched or 1-D batched tensordict, got "
                 f"batch_size={tuple(tensordict.batch_size)}. Flatten the batch first."
             )
+        if tensordict.is_locked:
+            raise RuntimeError(
+                f"{type(self).__name__}: the input tensordict is locked, so the decision's "
+                f"entries ({self.out_keys[0]!r}, ...) cannot be written to it. Unlock it "
+                "(tensordict.unlock_()) or pass a copy.")
         # The decision runs under inference mode (no autograd bookkeeping: the frozen
-        # policy's evaluations and the pipeline's small ops cost less) on a copy of the
-        # input, whose written entries go back as ordinary tensors (clones): an inference
+        # policy's evaluations and the pipeline's small ops cost less) on a shallow copy of
+        # the input, whose written entries go back as ordinary tensors (clones): an inference
         # tensor could not be updated in place outside inference mode by the caller (a
         # collector's buffers, a wrapper). Nothing is written to the input before the
         # decision has succeeded.
-        with torch.inference_mode(self.inference_mode):
+        mode = torch.inference_mode() if self.inference_mode else contextlib.nullcontext()
+        with mode:
             td = tensordict.unsqueeze(0) if unbatched else tensordict.copy()
             self._decide(td)
-            written = [td.get(key) for key in self.out_keys]
+            written = self._written_entries(tensordict, td)
             if unbatched:
-                written = [value.squeeze(0) for value in written]
-        for key, value in zip(self.out_keys, written):
+                written = [(key, value.squeeze(0)) for key, value in written]
+        for key, value in written:
             tensordict.set(key, value.clone())
         return tensordict
+
+    def _written_entries(self, tensordict: TensorDictBase,
+                         td: TensorDictBase) -> list[tuple[NestedKey, torch.Tensor]]:
+        """What the decision on ``td`` (a copy of ``tensordict``) wrote: the entries of
+        :attr:`out_keys` it holds, and any other entry new to the input (a stage of your own
+        that writes more)."""
+        out = [(key, value) for key in self.out_keys
+               if (value := td.get(key, None)) is not None]
+        listed = {unravel_key(key) for key, _ in out}
+        before = set(tensordict.keys(True, True))
+        out += [(key, td.get(key)) for key in td.keys(True, True)
+                if key not in before and unravel_key(key) not in listed]
+        return out
 
     def _decide(self, td: TensorDictBase) -> None:
         """One decision on the 1-D batched ``td`` (under inference mode): writes

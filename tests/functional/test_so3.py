@@ -333,6 +333,24 @@ class TestQuaternions:
         tiny = torch.tensor([1e-9, 0.0, 0.0], dtype=torch.float64)
         torch.testing.assert_close(quat_to_rotvec(quat_from_rotvec(tiny)), tiny)
 
+    def test_tables_first_built_under_inference_mode_stay_differentiable(self, monkeypatch):
+        # an RtS decision (inference mode) may be the first float32 product of the process
+        from rts_torchrl.functional import so3
+        from rts_torchrl.functional.so3 import quat_from_rotvec, quat_mul
+
+        monkeypatch.setattr(so3, "_TABLES", {})
+        w = self.rotvecs(8, seed=4, dtype=torch.float32)
+        with torch.inference_mode():
+            inside = quat_mul(quat_from_rotvec(w), quat_from_rotvec(w))
+        assert so3._TABLES and not any(t.is_inference() or t.requires_grad
+                                       for t in so3._TABLES.values())
+        leaf = w.clone().requires_grad_()
+        product = quat_mul(quat_from_rotvec(leaf), quat_from_rotvec(leaf))
+        product.sum().backward()  # no "inference tensors cannot be saved for backward"
+        assert torch.equal(product.detach(), inside) and leaf.grad is not None
+        weights = torch.rand(8)
+        so3_weighted_mean(leaf.detach().clone().requires_grad_(), weights).sum().backward()
+
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_conjugate_product_is_the_product_of_the_conjugate_bit_for_bit(self, dtype):
         # the Karcher iteration's conj(mean) * q_i with the conjugation folded into the table

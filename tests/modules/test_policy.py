@@ -204,7 +204,7 @@ def test_decisions_run_under_inference_mode_and_return_ordinary_tensors(batched)
 
     class Recording(SuccessRetriever):
         def search(self, query):
-            seen.append(torch.is_inference_mode_enabled())
+            seen.append((torch.is_inference_mode_enabled(), torch.is_grad_enabled()))
             return super().search(query)
 
     rts = RetrieveThenSteerPolicy(policy, memory, k=2)
@@ -217,7 +217,7 @@ def test_decisions_run_under_inference_mode_and_return_ordinary_tensors(batched)
         td = decide(rts, obs_in, noise_in)
     finally:
         type(memory._float16).MIN_VALUES = min_values
-    assert seen == [True]
+    assert seen == [(True, False)]
     assert td["rts", "has_prior"].all()
     for key in rts.out_keys:  # what a collector's buffers and wrappers may update in place
         value = td.get(key)
@@ -227,7 +227,7 @@ def test_decisions_run_under_inference_mode_and_return_ordinary_tensors(batched)
     memory.extend(torch.randn(2, OBS), stored_chunk().expand(2, H, A))  # updates it in place
     rts.inference_mode = False  # the escape hatch: torch.no_grad only, the same chunk
     again = decide(rts, obs_in, noise_in)
-    assert seen == [True, False]
+    assert seen == [(True, False), (False, False)]
     first = decide(RetrieveThenSteerPolicy(policy, memory, k=2), obs_in, noise_in)
     assert torch.equal(again["vla_action", "chunk"], first["vla_action", "chunk"])
 
@@ -250,6 +250,38 @@ def test_a_failing_decision_leaves_the_input_unchanged():
     with pytest.raises(RuntimeError, match="sampler failed"):
         rts(td)
     assert set(td.keys(True, True)) == before
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_entries_a_stage_of_your_own_adds_come_back_too(batched):
+    _, policy = flow_policy()
+    obs = torch.randn(OBS)
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(obs.expand(3, OBS) + 0.01 * torch.randn(3, OBS), stored_chunk().expand(3, H, A))
+
+    class LoggingGuidance(AdaptiveGuidance):
+        def forward(self, tensordict):
+            tensordict.set(("rts", "mean_sim"), tensordict.get(self.tensor_keys.sims).mean(-1))
+            return super().forward(tensordict)
+
+    rts = RetrieveThenSteerPolicy(policy, memory, guidance=LoggingGuidance(s_ref=0.5))
+    rts.consistency_filter = None  # replaced without set_keys(): its dtw_r is not written
+    obs_in, noise_in = (obs[None], torch.randn(1, H, A)) if batched else (obs, torch.randn(H, A))
+    td = decide(rts, obs_in, noise_in)
+    assert td["rts", "mean_sim"].shape == ((1,) if batched else ())
+    assert ("rts", "dtw_r") not in td.keys(True, True)
+    assert td["rts", "has_prior"].all()
+
+
+def test_a_locked_input_is_refused_before_the_decision_runs():
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(0)
+    rts = RetrieveThenSteerPolicy(policy, SuccessMemory(OBS, H, A), generator=gen)
+    td = TensorDict(observation=torch.randn(2, OBS), batch_size=[2]).lock_()
+    state = gen.get_state()
+    with pytest.raises(RuntimeError, match="the input tensordict is locked"):
+        rts(td)
+    assert torch.equal(gen.get_state(), state)  # no noise drawn, nothing decided
 
 
 def test_generator_gives_repeatable_noise():
