@@ -370,6 +370,16 @@ class RetrieveThenSteerPolicy(KeyedModule):
         policy = getattr(self, "policy", None)
         self.in_keys = list(getattr(policy, "observation_keys", ()))
         self.out_keys = [getattr(self.tensor_keys, n) for n in self._written_fields()]
+        # the input's top level and the sub-tensordicts the entries go to (e.g. "rts"): where
+        # the write-back looks for entries a stage of your own adds
+        prefixes, listed = {()}, set()
+        for key in self.out_keys:
+            key = unravel_key(key)
+            key = key if isinstance(key, tuple) else (key,)
+            listed.add(key)
+            prefixes.update(key[:i] for i in range(1, len(key)))
+        self._write_prefixes = sorted(prefixes, key=len)
+        self._skipped_by_scan = listed | prefixes  # out_keys and the scanned sub-tensordicts
 
     def set_keys(self, **kwargs) -> RetrieveThenSteerPolicy:
         """Renames tensordict keys here and in every stage (and in the frozen policy's
@@ -625,14 +635,28 @@ class RetrieveThenSteerPolicy(KeyedModule):
     def _written_entries(self, tensordict: TensorDictBase,
                          td: TensorDictBase) -> list[tuple[NestedKey, torch.Tensor]]:
         """What the decision on ``td`` (a copy of ``tensordict``) wrote: the entries of
-        :attr:`out_keys` it holds, and any other entry new to the input (a stage of your own
-        that writes more)."""
+        :attr:`out_keys` it holds, and any other entry new to the input at its top level or
+        in a sub-tensordict the entries go to (e.g. ``("rts", "mine")`` from a stage of your
+        own); the rest of the input is not searched (a key listing costs ~0.1 ms)."""
         out = [(key, value) for key in self.out_keys
                if (value := td.get(key, None)) is not None]
-        listed = {unravel_key(key) for key, _ in out}
-        before = set(tensordict.keys(True, True))
-        out += [(key, td.get(key)) for key in td.keys(True, True)
-                if key not in before and unravel_key(key) not in listed]
+        skipped = self._skipped_by_scan
+        for prefix in self._write_prefixes:
+            sub = td.get(prefix, None) if prefix else td
+            if not isinstance(sub, TensorDictBase):
+                continue
+            original = tensordict.get(prefix, None) if prefix else tensordict
+            known = set(original.keys()) if isinstance(original, TensorDictBase) else set()
+            for name in sub.keys():
+                key = (*prefix, name)
+                if name in known or key in skipped:
+                    continue  # the input's, an out_key, or a sub-tensordict scanned on its own
+                value = sub.get(name)
+                if isinstance(value, TensorDictBase):
+                    out += [((*key, *(k if isinstance(k, tuple) else (k,))), v)
+                            for k, v in value.items(True, True) if isinstance(v, torch.Tensor)]
+                elif isinstance(value, torch.Tensor):
+                    out.append((key, value))
         return out
 
     def _decide(self, td: TensorDictBase) -> None:

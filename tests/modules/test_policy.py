@@ -261,14 +261,19 @@ def test_entries_a_stage_of_your_own_adds_come_back_too(batched):
 
     class LoggingGuidance(AdaptiveGuidance):
         def forward(self, tensordict):
-            tensordict.set(("rts", "mean_sim"), tensordict.get(self.tensor_keys.sims).mean(-1))
+            sims = tensordict.get(self.tensor_keys.sims)
+            tensordict.set(("rts", "mean_sim"), sims.mean(-1))
+            tensordict.set(("rts", "log", "top"), sims[..., 0])
+            tensordict.set("guidance_calls", torch.ones(sims.shape[:-1]))
             return super().forward(tensordict)
 
     rts = RetrieveThenSteerPolicy(policy, memory, guidance=LoggingGuidance(s_ref=0.5))
     rts.consistency_filter = None  # replaced without set_keys(): its dtw_r is not written
     obs_in, noise_in = (obs[None], torch.randn(1, H, A)) if batched else (obs, torch.randn(H, A))
     td = decide(rts, obs_in, noise_in)
-    assert td["rts", "mean_sim"].shape == ((1,) if batched else ())
+    shape = (1,) if batched else ()
+    assert td["rts", "mean_sim"].shape == shape and td["rts", "log", "top"].shape == shape
+    assert td["guidance_calls"].shape == shape and not td["guidance_calls"].is_inference()
     assert ("rts", "dtw_r") not in td.keys(True, True)
     assert td["rts", "has_prior"].all()
 
