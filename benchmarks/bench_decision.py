@@ -5,7 +5,8 @@ Measured per decision (batch 1), interleaved in one run on the reference policy
 steps, random weights: timing does not depend on the weights):
 
 - ``base``: ``policy.encode`` + the base Euler sampler from pure noise (what the frozen
-  policy does alone);
+  policy does alone), under ``torch.inference_mode`` as RtS decisions run (before session
+  15 both ran under ``torch.no_grad``);
 - ``prior-guided sampler``: ``policy.encode`` + the prior-guided sampler started from a
   ready prior at the t0 the full pipeline chose ("Ours w/o retrieval" in the paper);
 - ``full RtS``: :class:`RetrieveThenSteerPolicy` (key, retrieval over ``--entries``
@@ -217,12 +218,15 @@ def main() -> int:
     t0, has = ready["rts", "t0"], ready["rts", "has_prior"]
     base_sampler, guided = FlowEulerSampler(), PriorGuidedFlowSampler()
 
-    @torch.no_grad()
+    # the samplers alone under the mode RtS decisions run under (session 15): a caller
+    # running the frozen policy by itself can use inference mode as well, so the ratios are
+    # the pipeline's cost, not the gap between torch.no_grad and inference mode (~7 %)
+    @torch.inference_mode()
     def run_base():
         cond = policy.encode(obs)
         return base_sampler(policy, cond, noise)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def run_guided():
         cond = policy.encode(obs)
         return guided(policy, cond, noise, prior=prior, t0=t0, has_prior=has)
