@@ -58,6 +58,7 @@ import torch
 from torch import Tensor
 
 from rts_torchrl.functional._checks import check_finite
+from rts_torchrl.functional._modes import kept_state
 
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
            "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter",
@@ -334,7 +335,7 @@ def _open(path: Path) -> ctypes.CDLL:
     fn.restype = ctypes.c_int64
     # the first use may come inside an RtS decision (inference mode): the self-test's torch
     # references run as they would anywhere else, and leave nothing behind under that mode
-    with torch.inference_mode(False), torch.no_grad():
+    with kept_state():
         _self_test(lib)
     return lib
 

@@ -12,6 +12,7 @@ from torch import Tensor
 
 from rts_torchrl.functional import _dtw_kernel as _kernels
 from rts_torchrl.functional._checks import check_finite, check_number
+from rts_torchrl.functional._modes import kept_state
 
 __all__ = [
     "so3_exp",
@@ -179,7 +180,7 @@ def _mul_table(dtype: torch.dtype, device: torch.device, conj_left: bool = False
     if table is None:
         # kept for the process: an ordinary tensor even when first asked for under inference
         # mode (an RtS decision), or differentiable products would fail for good after it
-        with torch.inference_mode(False), torch.no_grad():
+        with kept_state():
             table = (_QUAT_CONJ_MUL_TABLE if conj_left else _QUAT_MUL_TABLE).to(dtype=dtype,
                                                                                  device=device)
         _TABLES[key] = table

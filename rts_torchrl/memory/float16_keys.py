@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from rts_torchrl.functional import _dtw_kernel
+from rts_torchrl.functional._modes import kept_state
 from rts_torchrl.functional.retrieval import float16_codes
 
 if TYPE_CHECKING:
@@ -131,7 +132,7 @@ class Float16KeyCodes:
 
         The copy is built outside inference mode whoever calls (a decision of the RtS policy
         runs under it): later commits update it in place."""
-        with torch.inference_mode(False), torch.no_grad():
+        with kept_state():
             self._sync(memory)
 
     def _sync(self, memory: SuccessMemory) -> None:

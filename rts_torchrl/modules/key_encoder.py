@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from rts_torchrl.functional._modes import kept_state
 from rts_torchrl.functional.retrieval import project_keys, projection_matrix
 from rts_torchrl.keys import KEY_KEY, TOKENS_KEY
 from rts_torchrl.modules._keys import KeyedModule
@@ -94,7 +95,7 @@ class RetrievalKeyEncoder(KeyedModule):
             )
         if self._projection is None or self._projection.shape[-1] != full:
             # kept across decisions, which run under inference mode
-            with torch.inference_mode(False), torch.no_grad():
+            with kept_state():
                 self._projection = projection_matrix(full, self.dim, self.seed)
         return project_keys(keys, self._projection)
 
