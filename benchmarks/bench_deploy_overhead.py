@@ -76,6 +76,10 @@ def main() -> int:
                         help="also time base, full RtS and the every-stage path with decisions "
                              "under torch.no_grad instead of torch.inference_mode (the path "
                              "before session 15)")
+    parser.add_argument("--serial", action="store_true",
+                        help="also time full RtS and the every-stage path with "
+                             "background_search=false (the prior built after the gate's "
+                             "first evaluation, on the calling thread)")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -149,6 +153,19 @@ def main() -> int:
         paths["base, torch.no_grad"] = under_no_grad(base)
         paths["full RtS, torch.no_grad"] = under_no_grad(rts)
         paths["full RtS, t0 forced to 1, every stage, torch.no_grad"] = under_no_grad(every)
+    if args.serial:
+        def on_the_calling_thread(policy):
+            def decide(td):
+                # the same policy with its prior built serially, for this call only
+                before, policy.background_search = policy.background_search, False
+                try:
+                    return policy(td)
+                finally:
+                    policy.background_search = before
+            return decide
+
+        paths["full RtS, serial"] = on_the_calling_thread(rts)
+        paths["full RtS, t0 forced to 1, every stage, serial"] = on_the_calling_thread(every)
     timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)
     t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)
@@ -168,7 +185,10 @@ def main() -> int:
               f"{per} replayed decisions, {with_prior} with a prior, mean t0 "
               f"{statistics.mean(t0s):.3f}; gate {rts.retriever.gamma_sim:.4f} (calibrated); "
               f"policy-agreement gate {'on' if rts.agreement_gate is not None else 'off'}, "
-              f"candidate filter {'on' if rts.agreement_filter is not None else 'off'}")
+              f"candidate filter {'on' if rts.agreement_filter is not None else 'off'}; "
+              f"prior built beside the gate's first evaluation: "
+              f"{rts._prior_in_background(None)} (torch threads "
+              f"{torch.get_num_threads()})")
     print(detail)
     ok = ratio <= 1.05
     # DESIGN.md: the pipeline's own cost <= 1.03x the base sampler, full RtS <= 1.0x

@@ -403,10 +403,11 @@ class RtSConfig:
             entry.
         background_search: run the memory search on a background thread during the frozen
             policy's first network evaluation (with ``policy_agreement`` or
-            ``agreement_filter``): ``null`` where it pays (the cores hold twice torch's
-            threads, e.g. ``OMP_NUM_THREADS=1`` on two, and the memory is large), ``true``
-            always, ``false`` never. Where the search runs changes no candidate and no chunk,
-            only the latency.
+            ``agreement_filter``; without ``agreement_filter`` the whole prior goes with it:
+            retrieval, DTW, guidance, aggregation): ``null`` where it pays (the cores hold
+            twice torch's threads, e.g. ``OMP_NUM_THREADS=1`` on two, and the memory is
+            large), ``true`` always, ``false`` never. Where the search runs changes no
+            candidate and no chunk, only the latency.
     """
 
     k: int = 10

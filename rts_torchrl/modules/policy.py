@@ -133,13 +133,18 @@ class RetrieveThenSteerPolicy(KeyedModule):
             memory's ``key_dim``. Defaults to ``RetrievalKeyEncoder()``.
         background_search (bool, optional): with an ``agreement_gate`` or ``agreement_filter``
             (whose first network evaluation comes before retrieval), run the memory search on
-            a background thread during that evaluation. ``None`` (default) does so where it
-            pays: the process's cores hold twice torch's intra-op threads (e.g.
-            ``torch.set_num_threads(1)`` on two cores; the search runs on as many threads as
-            the caller) and the search is large (an approximate index in use, or at least
-            :attr:`BACKGROUND_SEARCH_MIN_VALUES` key values to scan); ``False`` never. A
-            retriever with its own ``forward`` or with hooks always runs on the calling
-            thread. The candidates, and so the chunks, are the same either way.
+            a background thread during that evaluation; without an ``agreement_filter``
+            (which reads the evaluation's mean action before DTW) the whole prior goes there
+            with it: retrieval, DTW filter, guidance and aggregation, on a copy of the
+            decision's tensordict whose entries come back before the gate runs. ``None``
+            (default) does so where it pays: the process's cores hold twice torch's
+            intra-op threads (e.g. ``torch.set_num_threads(1)`` on two cores; the work runs
+            on as many threads as the caller) and the search is large (an approximate index
+            in use, or at least :attr:`BACKGROUND_SEARCH_MIN_VALUES` key values to scan: the
+            stages' small torch ops take the interpreter lock in turn with the evaluation's,
+            so with a small memory nothing is gained); ``False`` never. A retriever with its
+            own ``forward`` or with hooks always runs on the calling thread. The candidates,
+            and so the chunks, are the same either way.
 
     Examples:
         >>> import torch
@@ -540,6 +545,24 @@ class RetrieveThenSteerPolicy(KeyedModule):
         return (self.sampler.uses_prior and len(self.memory) > 0
                 and (steer is None or bool(steer.any())))
 
+    def _prior_in_background(self, steer: torch.Tensor | None,
+                             retrieves: bool | None = None) -> bool:
+        """Whether this decision builds its whole prior (:meth:`_steer`: retrieval, DTW
+        filter, guidance, aggregation) on the background thread during the agreement gate's
+        first network evaluation: where the search would run there
+        (:meth:`_search_in_background`) and no agreement filter reads that evaluation's mean
+        action before DTW."""
+        return self.agreement_filter is None and self._search_in_background(steer, retrieves)
+
+    def _steer_aside(self, td: TensorDictBase, shape: tuple[int, int, int],
+                     steer: torch.Tensor | None) -> TensorDictBase:
+        """:meth:`_steer` on ``td`` (a copy of the decision's) on the background thread,
+        under the decision's grad and inference modes (both are per thread)."""
+        mode = torch.inference_mode() if self.inference_mode else contextlib.nullcontext()
+        with torch.no_grad(), mode:
+            self._steer(td, shape, steer)
+        return td
+
     def _search_in_background(self, steer: torch.Tensor | None,
                               retrieves: bool | None = None) -> bool:
         """Whether this decision's memory search runs on the background thread, during the
@@ -686,11 +709,15 @@ class RetrieveThenSteerPolicy(KeyedModule):
         steer = td.get(keys.steer, None)  # the env's SteeringGuard: False runs unsteered
         if steer is not None:
             steer = steer.reshape(batch).to(torch.bool)
-        extra, found = {}, None
+        extra, found, aside = {}, None, None
         retrieves = self._retrieves(steer)
         try:
             if self.agreement_gate is not None or self.agreement_filter is not None:
-                if self._search_in_background(steer, retrieves):
+                if self._prior_in_background(steer, retrieves):
+                    # without the agreement filter nothing before the gate reads the mean
+                    # action: the whole prior is built during the evaluation, on a copy
+                    aside = submit(self._steer_aside, td.copy(), shape, steer)
+                elif self._search_in_background(steer, retrieves):
                     # the search reads only the key and the memory: it runs during the
                     # evaluation
                     found = submit(self.retriever.search, key)
@@ -705,7 +732,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
                     td.set(keys.mean_action, policy.unnormalize(mean))
                     extra["first_eps"] = first
             if retrieves:
-                self._steer(td, shape, steer, found)
+                if aside is not None:
+                    for name, value in self._written_entries(td, aside.result()):
+                        td.set(name, value)
+                else:
+                    self._steer(td, shape, steer, found)
                 if steer is not None:
                     has = td.get(keys.has_prior) & steer
                     td.set(keys.has_prior, has)
@@ -715,8 +746,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 # no retrieval: the same entries, with the values of an empty memory
                 self._fill_without_retrieval(td, shape)
         finally:
-            if found is not None and not found.done():
-                wait([found])  # nothing of this decision runs on after it ends (or fails)
+            for job in (found, aside):
+                if job is not None and not job.done():
+                    wait([job])  # nothing of this decision runs on after it ends (or fails)
         if self.agreement_gate is not None:
             self.agreement_gate(td)
         has_prior = td.get(keys.has_prior)

@@ -21,6 +21,7 @@ from rts_torchrl.modules import (
     DDPMSampler,
     DirectReplay,
     DTWConsistencyFilter,
+    EliteAggregator,
     EvidenceGuidance,
     FlowEulerSampler,
     PolicyAgreementFilter,
@@ -968,6 +969,69 @@ def test_a_hooked_or_replaced_retriever_runs_on_the_calling_thread():
     handle.remove()
     rts.retriever.forward = lambda td: SuccessRetriever.forward(rts.retriever, td)
     assert not rts._search_in_background(None)
+
+
+def _stage_threads(rts):
+    """Records the thread each stage after retrieval ran on."""
+    seen = []
+    for name in ("consistency_filter", "guidance", "aggregator", "agreement_gate"):
+        stage = getattr(rts, name)
+        stage.register_forward_hook(
+            lambda module, args, out, name=name: seen.append((name, threading.current_thread().name)))
+    return seen
+
+
+def test_without_an_agreement_filter_the_whole_prior_is_built_in_the_background():
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(3)
+    obs, noise = torch.randn(2, OBS, generator=gen), torch.randn(2, H, A, generator=gen)
+    memory = SuccessMemory(OBS, H, A)
+    cond = policy.encode(TensorDict(observation=obs, batch_size=[2]))
+    near = policy.unnormalize(noise - policy.velocity(noise, torch.ones(2), cond))  # mean action
+    memory.extend(obs.repeat(3, 1), near.repeat(3, 1, 1) + 0.01 * torch.randn(6, H, A, generator=gen),
+                  episode=torch.arange(6))
+    serial, background = (_rts_with_gate(policy, memory, "flow", flag) for flag in (False, True))
+    assert background._prior_in_background(None) and not serial._prior_in_background(None)
+    seen = _stage_threads(background)
+    td = TensorDict({"observation": obs, ("rts", "noise"): noise, ("rts", "mine"): obs},
+                    batch_size=[2])
+    a, b = serial(td.clone()), background(td.clone())
+    # DTW, guidance and aggregation on the worker; the gate after the first evaluation, here
+    assert seen == [("consistency_filter", "rts-search_0"), ("guidance", "rts-search_0"),
+                    ("aggregator", "rts-search_0"), ("agreement_gate", "MainThread")]
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
+        assert not b[key].is_inference(), key  # the worker's entries leave as ordinary tensors
+    assert b["rts", "has_prior"].all()  # the prior came back and the gate passed it
+    # with the agreement filter (it reads the mean action before DTW) only the search moves
+    filtered = _rts_with_gate(policy, memory, "flow", True)
+    filtered.agreement_filter = PolicyAgreementFilter(high=1e6, action_transform=policy.normalize)
+    filtered.set_keys()
+    assert filtered._search_in_background(None) and not filtered._prior_in_background(None)
+    seen = _stage_threads(filtered)
+    filtered(td.clone())
+    assert {thread for _, thread in seen} == {"MainThread"}
+
+
+class FailingAggregator(EliteAggregator):
+    def forward(self, tensordict):
+        raise RuntimeError("the aggregation failed")
+
+
+def test_a_stage_failing_in_the_background_fails_the_decision_and_writes_nothing():
+    _, policy = flow_policy()
+    memory = SuccessMemory(OBS, H, A)
+    obs = torch.randn(1, OBS)
+    memory.extend(obs.repeat(3, 1), torch.zeros(3, H, A), episode=torch.arange(3))
+    rts = _rts_with_gate(policy, memory, "flow", True)
+    rts.aggregator = FailingAggregator(rts.aggregator.layout)
+    rts.set_keys()
+    td = TensorDict({"observation": obs, ("rts", "noise"): torch.randn(1, H, A)}, [1])
+    before = set(td.keys(True, True))
+    with pytest.raises(RuntimeError, match="the aggregation failed"):
+        rts(td)
+    assert set(td.keys(True, True)) == before
 
 
 def test_background_search_runs_where_it_pays():
