@@ -132,6 +132,9 @@ class Float16KeyCodes:
 
         The copy is built outside inference mode whoever calls (a decision of the RtS policy
         runs under it): later commits update it in place."""
+        if (self._codes is not None and memory._rows == self._rows
+                and self._size == memory.max_size and self._codes.shape[1] == memory.key_dim):
+            return  # nothing written since the last call (each search of a decision asks)
         with kept_state():
             self._sync(memory)
 

@@ -66,6 +66,49 @@ inline float dot_f16(const uint16_t* row, const float* query, int64_t d) {
   return acc;
 }
 
+// dot_f16 of four consecutive rows at once (each with its own two accumulators, so eight
+// independent chains keep the FMA units busy instead of waiting on one sum's latency); each
+// row's score is summed in dot_f16's order, so out[r] == dot_f16(rows + r * d, query, d).
+inline void dot_f16_x4(const uint16_t* rows, const float* query, int64_t d, float* out) {
+#ifdef RTS_F16_SIMD
+  const uint16_t* r0 = rows;
+  const uint16_t* r1 = rows + d;
+  const uint16_t* r2 = rows + 2 * d;
+  const uint16_t* r3 = rows + 3 * d;
+  __m256 a00 = _mm256_setzero_ps(), a01 = _mm256_setzero_ps();
+  __m256 a10 = _mm256_setzero_ps(), a11 = _mm256_setzero_ps();
+  __m256 a20 = _mm256_setzero_ps(), a21 = _mm256_setzero_ps();
+  __m256 a30 = _mm256_setzero_ps(), a31 = _mm256_setzero_ps();
+  int64_t j = 0;
+  for (; j + 16 <= d; j += 16) {
+    const __m256 q0 = _mm256_loadu_ps(query + j), q1 = _mm256_loadu_ps(query + j + 8);
+#define RTS_F16_LANES(r, a0, a1)                                                             \
+  a0 = _mm256_fmadd_ps(                                                                      \
+      _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(r + j))), q0, a0);    \
+  a1 = _mm256_fmadd_ps(                                                                      \
+      _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(r + j + 8))), q1, a1);
+    RTS_F16_LANES(r0, a00, a01)
+    RTS_F16_LANES(r1, a10, a11)
+    RTS_F16_LANES(r2, a20, a21)
+    RTS_F16_LANES(r3, a30, a31)
+#undef RTS_F16_LANES
+  }
+  const __m256 sums[4] = {_mm256_add_ps(a00, a01), _mm256_add_ps(a10, a11),
+                          _mm256_add_ps(a20, a21), _mm256_add_ps(a30, a31)};
+  const uint16_t* starts[4] = {r0, r1, r2, r3};
+  for (int r = 0; r < 4; ++r) {
+    alignas(32) float lanes[8];
+    _mm256_store_ps(lanes, sums[r]);
+    float acc = 0.0f;
+    for (float v : lanes) acc += v;
+    for (int64_t t = j; t < d; ++t) acc += half_to_float(starts[r][t]) * query[t];
+    out[r] = acc;
+  }
+#else
+  for (int r = 0; r < 4; ++r) out[r] = dot_f16(rows + r * d, query, d);
+#endif
+}
+
 // The same for a float32 row.
 inline float dot_f32(const float* row, const float* query, int64_t d) {
   int64_t j = 0;
@@ -84,6 +127,33 @@ inline float dot_f32(const float* row, const float* query, int64_t d) {
   return acc;
 }
 
+// dot_f32 of four rows (any four: their starts are given) at once, each summed in dot_f32's
+// order: out[r] == dot_f32(rows[r], query, d).
+inline void dot_f32_x4(const float* const rows[4], const float* query, int64_t d, float* out) {
+#ifdef RTS_F16_SIMD
+  __m256 acc[4][2];
+  for (int r = 0; r < 4; ++r) acc[r][0] = acc[r][1] = _mm256_setzero_ps();
+  int64_t j = 0;
+  for (; j + 16 <= d; j += 16) {
+    const __m256 q0 = _mm256_loadu_ps(query + j), q1 = _mm256_loadu_ps(query + j + 8);
+    for (int r = 0; r < 4; ++r) {
+      acc[r][0] = _mm256_fmadd_ps(_mm256_loadu_ps(rows[r] + j), q0, acc[r][0]);
+      acc[r][1] = _mm256_fmadd_ps(_mm256_loadu_ps(rows[r] + j + 8), q1, acc[r][1]);
+    }
+  }
+  for (int r = 0; r < 4; ++r) {
+    alignas(32) float lanes[8];
+    _mm256_store_ps(lanes, _mm256_add_ps(acc[r][0], acc[r][1]));
+    float sum = 0.0f;
+    for (float v : lanes) sum += v;
+    for (int64_t t = j; t < d; ++t) sum += rows[r][t] * query[t];
+    out[r] = sum;
+  }
+#else
+  for (int r = 0; r < 4; ++r) out[r] = dot_f32(rows[r], query, d);
+#endif
+}
+
 }  // namespace
 
 extern "C" {
@@ -92,7 +162,9 @@ extern "C" {
 // score of row i (dot_f16).
 void rts_f16_scores(const uint16_t* codes, const float* query, int64_t n, int64_t d,
                     float* out) {
-  for (int64_t i = 0; i < n; ++i) out[i] = dot_f16(codes + i * d, query, d);
+  int64_t i = 0;
+  for (; i + 4 <= n; i += 4) dot_f16_x4(codes + i * d, query, d, out + i);
+  for (; i < n; ++i) out[i] = dot_f16(codes + i * d, query, d);
 }
 
 // The exact top k of one query over n float32 keys [n, d] (rows contiguous), found through
@@ -114,9 +186,11 @@ int64_t rts_f16_topk(const uint16_t* codes, const float* errors, const float* no
     std::vector<double> upper(static_cast<size_t>(n));
     // the k largest lower bounds (a min-heap): its top is the floor once it holds k
     std::priority_queue<double, std::vector<double>, std::greater<double>> best;
+    std::vector<float> scores(static_cast<size_t>(n));
+    rts_f16_scores(codes, query, n, d, scores.data());
     int64_t usable = 0;
     for (int64_t i = 0; i < n; ++i) {
-      const float s = dot_f16(codes + i * d, query, d);
+      const float s = scores[i];
       if (!std::isfinite(s)) return -2;
       if (valid != nullptr && !valid[i]) {
         upper[i] = -INFINITY;
@@ -143,9 +217,17 @@ int64_t rts_f16_topk(const uint16_t* codes, const float* errors, const float* no
         found.push_back(i);
       }
     }
-    std::vector<std::pair<float, int64_t>> ranked;
-    ranked.reserve(found.size());
-    for (int64_t i : found) ranked.emplace_back(dot_f32(keys + i * d, query, d), i);
+    std::vector<std::pair<float, int64_t>> ranked(found.size());
+    const size_t whole = found.size() - found.size() % 4;
+    for (size_t f = 0; f < whole; f += 4) {
+      const float* starts[4];
+      float got[4];
+      for (int r = 0; r < 4; ++r) starts[r] = keys + found[f + r] * d;
+      dot_f32_x4(starts, query, d, got);
+      for (int r = 0; r < 4; ++r) ranked[f + r] = {got[r], found[f + r]};
+    }
+    for (size_t f = whole; f < found.size(); ++f)
+      ranked[f] = {dot_f32(keys + found[f] * d, query, d), found[f]};
     std::partial_sort(ranked.begin(), ranked.begin() + k, ranked.end(),
                       [](const std::pair<float, int64_t>& a, const std::pair<float, int64_t>& b) {
                         return a.first > b.first || (a.first == b.first && a.second < b.second);
