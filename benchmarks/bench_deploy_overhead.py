@@ -139,33 +139,26 @@ def main() -> int:
 
         paths["full RtS, t0 forced to 1, every stage, torch aggregation and Karcher mean"] = (
             every_torch_karcher)
-    if args.no_grad:
-        def under_no_grad(policy):
-            def decide(td):
-                # the same policy with its decision under torch.no_grad only, for this call
-                policy.inference_mode = False
-                try:
-                    return policy(td)
-                finally:
-                    policy.inference_mode = True
-            return decide
+    def with_setting(policy, name, value):
+        """The same policy with one attribute changed for each of its calls only."""
+        def decide(td):
+            before = getattr(policy, name)
+            setattr(policy, name, value)
+            try:
+                return policy(td)
+            finally:
+                setattr(policy, name, before)
+        return decide
 
-        paths["base, torch.no_grad"] = under_no_grad(base)
-        paths["full RtS, torch.no_grad"] = under_no_grad(rts)
-        paths["full RtS, t0 forced to 1, every stage, torch.no_grad"] = under_no_grad(every)
-    if args.serial:
-        def on_the_calling_thread(policy):
-            def decide(td):
-                # the same policy with its prior built serially, for this call only
-                before, policy.background_search = policy.background_search, False
-                try:
-                    return policy(td)
-                finally:
-                    policy.background_search = before
-            return decide
-
-        paths["full RtS, serial"] = on_the_calling_thread(rts)
-        paths["full RtS, t0 forced to 1, every stage, serial"] = on_the_calling_thread(every)
+    if args.no_grad:  # decisions under torch.no_grad only
+        paths["base, torch.no_grad"] = with_setting(base, "inference_mode", False)
+        paths["full RtS, torch.no_grad"] = with_setting(rts, "inference_mode", False)
+        paths["full RtS, t0 forced to 1, every stage, torch.no_grad"] = with_setting(
+            every, "inference_mode", False)
+    if args.serial:  # the prior built on the calling thread
+        paths["full RtS, serial"] = with_setting(rts, "background_search", False)
+        paths["full RtS, t0 forced to 1, every stage, serial"] = with_setting(
+            every, "background_search", False)
     timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)
     t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)
