@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -109,6 +111,16 @@ def guidance_t0(
 
 def _t0(confidence: Tensor, gamma: float, t_min: float) -> Tensor:
     return t_min + (1.0 - t_min) * torch.sigmoid(-gamma * confidence)
+
+
+def _t0_of_number(mean_sim: float, s_ref: float, s_scale: float, c_max: float, alpha: float,
+                  gamma: float, t_min: float) -> float:
+    """:func:`guidance_t0` of one number without DTW spread, in double precision (for a
+    bound: a few tensor ops cost ~100x more than this on a one-row decision)."""
+    z = gamma * alpha * min(max((mean_sim - s_ref) / s_scale, -c_max), c_max)
+    # sigmoid(-z) without overflow
+    sig = 1.0 / (1.0 + math.exp(z)) if z <= 0 else math.exp(-z) / (1.0 + math.exp(-z))
+    return t_min + (1.0 - t_min) * sig
 
 
 def prior_init(prior: Tensor, noise: Tensor, t0: Tensor | float) -> Tensor:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -198,11 +199,20 @@ class EvidenceGuidance(AdaptiveGuidance):
         if type(self).forward is not EvidenceGuidance.forward:
             return tensordict.get(self.tensor_keys.sims).new_zeros(tensordict.shape[:1])
         floor = self._schedule_floor(tensordict)
-        strength = evidence_strength(self.source_episode_count(tensordict),
-                                     min_episodes=self.min_episodes,
+        count = self.source_episode_count(tensordict)
+        steer = tensordict.get(self.tensor_keys.steer, None)
+        if floor.shape == (1,) and floor.device.type == "cpu":
+            # one decision: Python numbers (a bound, 3 roundings of forward's float lower)
+            n, value = count.tolist()[0], floor.tolist()[0]
+            strength = min(max((n - self.min_episodes + 1)
+                               / (self.full_episodes - self.min_episodes + 1), 0.0), 1.0)
+            value = 1.0 - strength * (1.0 - value) - 3 * self.ROUNDING_MARGIN
+            if steer is not None and not bool(steer.reshape(-1)[0]):
+                value = 1.0
+            return floor.new_tensor([value])
+        strength = evidence_strength(count, min_episodes=self.min_episodes,
                                      full_episodes=self.full_episodes)
         floor = evidence_t0(floor, strength.to(floor.dtype))
-        steer = tensordict.get(self.tensor_keys.steer, None)
         if steer is not None:
             floor = torch.where(steer.reshape(floor.shape).to(torch.bool), floor,
                                 torch.ones_like(floor))
@@ -385,6 +395,22 @@ class PolicyAgreementGate(KeyedModule):
         if self.step_count is not None:
             return self.step_count(t0) < self.step_count(torch.ones_like(t0))
         return torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps
+
+    def saves_a_step_of(self, t0: float) -> bool:
+        """:meth:`saves_a_step` of one float32 start time given as a Python number, with the
+        same float32 arithmetic (numpy float32 scalars: ~1 us against ~15 us of tensor ops).
+
+        Examples:
+            >>> gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
+            >>> [gate.saves_a_step_of(t) for t in (0.3, 0.9, 0.95, 1.0)]
+            [True, True, False, False]
+        """
+        if self.num_steps is None:
+            return True
+        if self.step_count is not None:
+            return bool(self.saves_a_step(torch.tensor([t0]))[0])
+        start = np.float32(t0) * np.float32(self.num_steps) - np.float32(1e-6)
+        return bool(np.ceil(start) < self.num_steps)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -10,7 +11,7 @@ from tensordict.utils import NestedKey
 
 from rts_torchrl.functional._checks import check_finite, check_number
 from rts_torchrl.functional._masked import masked_mean, masked_std
-from rts_torchrl.functional.guidance import _confidence, _t0
+from rts_torchrl.functional.guidance import _confidence, _t0, _t0_of_number
 from rts_torchrl.keys import (
     CAND_MASK_KEY,
     CONFIDENCE_KEY,
@@ -126,10 +127,19 @@ class AdaptiveGuidance(KeyedModule):
             return tensordict.get(self.tensor_keys.sims).new_zeros(tensordict.shape[:1])
         return self._schedule_floor(tensordict)
 
+    #: how far below its value a one-row floor computed in double precision is placed, on
+    #: top of the 1e-6 margin: covers rounding the value to the similarities' float type
+    ROUNDING_MARGIN = 1e-7
+
     def _schedule_floor(self, tensordict: TensorDictBase) -> torch.Tensor:
         """:meth:`t0_floor` of this class's schedule, for subclasses that build on it."""
         sims = tensordict.get(self.tensor_keys.sims)
         mask = tensordict.get(self.tensor_keys.cand_mask)
+        if sims.ndim == 2 and sims.shape[0] == 1 and sims.device.type == "cpu":
+            floor = self._one_row_floor(sims.tolist()[0], mask.tolist()[0],
+                                        torch.finfo(sims.dtype).eps)
+            if floor is not None:
+                return sims.new_tensor([floor])
         kept = mask.any(-1)  # rows without a kept candidate get no prior: t0 = 1
         p = self.params
         if self.fixed_t0 is not None:
@@ -145,6 +155,28 @@ class AdaptiveGuidance(KeyedModule):
                                      p["c_max"], p["alpha"], 0.0)
             floor = (_t0(confidence, p["gamma"], p["t_min"]) - 1e-6).clamp_min(p["t_min"])
         return torch.where(kept, floor, torch.ones_like(floor))
+
+    def _one_row_floor(self, sims: list[float], kept: list[bool], eps: float) -> float | None:
+        """The schedule's floor of one decision in Python numbers (one RtS decision's
+        candidates: the ~10 tensor ops of the batched path cost ~50 us, this ~2 us), or
+        ``None`` for a non-finite kept similarity (the batched path then runs). The same
+        values where they are constants (``fixed_t0``, ``t_min``, 1 without a kept candidate);
+        on the schedule, the same bound computed in double precision,
+        :attr:`ROUNDING_MARGIN` lower."""
+        top = max((s for s, keep in zip(sims, kept) if keep), default=None)
+        if top is None:
+            return 1.0
+        if not math.isfinite(top):
+            return None
+        p = self.params
+        if self.fixed_t0 is not None:
+            return float(self.fixed_t0)
+        if min(p["alpha"], p["beta"], p["gamma"]) < 0:
+            return p["t_min"]
+        slack = 4 * (len(sims) + 1) * eps * (1 + abs(top))
+        t0 = _t0_of_number(top + slack, p["s_ref"], p["s_scale"], p["c_max"], p["alpha"],
+                           p["gamma"], p["t_min"])
+        return max(t0 - 1e-6 - self.ROUNDING_MARGIN, p["t_min"])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         sims = tensordict.get(self.tensor_keys.sims)

@@ -458,7 +458,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
         drops candidates cannot raise the count), or (with an agreement gate) the guidance's
         :meth:`~AdaptiveGuidance.t0_floor` already saves no Euler step (the gate never starts
         earlier than the guidance)."""
-        hopeless = ~td.get(self.tensor_keys.cand_mask).any(-1)
+        mask = td.get(self.tensor_keys.cand_mask)
+        if mask.shape[0] == 1 and mask.device.type == "cpu":
+            return torch.tensor([self._one_hopeless(td, mask, steer)])
+        hopeless = ~mask.any(-1)
         if steer is not None:
             hopeless = hopeless | ~steer
         if isinstance(self.guidance, EvidenceGuidance):
@@ -467,6 +470,20 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if gate is not None and not bool(hopeless.all()):
             hopeless = hopeless | ~gate.saves_a_step(self.guidance.t0_floor(td))
         return hopeless
+
+    def _one_hopeless(self, td: TensorDictBase, mask: torch.Tensor,
+                      steer: torch.Tensor | None) -> bool:
+        """:meth:`_hopeless` of a one-decision batch in Python numbers (~30 tensor ops
+        fewer: ~0.15 ms of a decision), in the same order, each test only where the ones
+        before leave the decision open."""
+        if not any(mask.tolist()[0]) or (steer is not None and not bool(steer[0])):
+            return True
+        guidance = self.guidance
+        if (isinstance(guidance, EvidenceGuidance)
+                and guidance.source_episode_count(td).tolist()[0] < guidance.min_episodes):
+            return True
+        gate = self._step_rule()
+        return gate is not None and not gate.saves_a_step_of(guidance.t0_floor(td).tolist()[0])
 
     def _step_rule(self) -> PolicyAgreementGate | None:
         """The agreement gate where its step rule holds before its own scaling of ``t0``

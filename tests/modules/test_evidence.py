@@ -83,6 +83,24 @@ def test_agreement_gate_steers_only_where_an_euler_step_is_saved():
     torch.testing.assert_close(td["rts", "t0"], torch.tensor([0.85, 1.0]))
 
 
+def test_agreement_gate_step_rule_of_one_number_is_the_tensor_rule():
+    from rts_torchrl.modules import PolicyAgreementGate
+
+    gen = torch.Generator().manual_seed(0)
+    # random start times and dense grids around the step boundaries, where rounding decides
+    t0 = torch.cat([torch.rand(20_000, generator=gen), torch.linspace(0.89, 0.91, 20_001),
+                    torch.linspace(0.49999, 0.50001, 2_001), torch.tensor([0.0, 0.9, 1.0])])
+    for steps in (2, 10, 20):
+        gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=steps)
+        want = gate.saves_a_step(t0).tolist()
+        assert [gate.saves_a_step_of(t) for t in t0.tolist()] == want, steps
+        assert True in want and False in want
+    assert PolicyAgreementGate(low=0.1, high=0.3).saves_a_step_of(1.0)  # no step rule
+    counted = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10,
+                                  step_count=lambda t: torch.ceil(t * 4))
+    assert [counted.saves_a_step_of(t) for t in (0.7, 0.8)] == [True, False]
+
+
 def test_agreement_gate_refuses_bad_bands():
     import pytest
 

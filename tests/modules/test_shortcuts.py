@@ -254,3 +254,66 @@ def test_t0_floor_of_a_changed_schedule_is_no_bound():
                      ("rts", "cand_mask"): torch.ones(1, 2, dtype=torch.bool)}, [1])
     assert torch.equal(Other(s_ref=0.9, fixed_t0=1.0).t0_floor(td), torch.zeros(1))
     assert torch.equal(AdaptiveGuidance(s_ref=0.9, fixed_t0=1.0).t0_floor(td), torch.ones(1))
+
+
+def test_one_decision_floor_is_the_same_bound_in_python_numbers():
+    """A one-row batch takes the Python-number path of ``t0_floor``: a bound of every subset's
+    ``t0`` as well, within 1e-6 of the batched path (which a two-row batch takes)."""
+    gen = torch.Generator().manual_seed(1)
+    memory = SuccessMemory(key_dim=2, horizon=2, action_dim=1)
+    memory.extend(torch.randn(12, 2, generator=gen), torch.randn(12, 2, 1, generator=gen),
+                  episode=torch.arange(12) % 5)
+    guidances = [AdaptiveGuidance(s_ref=0.9, s_scale=s, beta=b) for s in (5e-4, 0.05)
+                 for b in (0.0, 0.05)]
+    guidances += [AdaptiveGuidance(s_ref=0.9, fixed_t0=0.5), AdaptiveGuidance(s_ref=0.9, alpha=-1.0)]
+    guidances += [EvidenceGuidance(memory, s_ref=0.9, s_scale=0.05, fixed_t0=f, min_episodes=2,
+                                   full_episodes=4, spread_low=0.0, spread_high=10.0)
+                  for f in (None, 0.4)]
+    for _ in range(100):
+        k = 6
+        sims = 0.9 + 0.01 * torch.randn(2, k, generator=gen)
+        mask = torch.rand(2, k, generator=gen) < 0.8
+        td = TensorDict({("rts", "sims"): sims, ("rts", "cand_mask"): mask,
+                         ("rts", "cand_index"): torch.randint(0, 12, (2, k), generator=gen),
+                         ("rts", "cand_actions"): torch.randn(2, k, 2, 1, generator=gen)}, [2])
+        one = td[:1]
+        sub = mask[:1] & (torch.rand(1, k, generator=gen) < 0.7)
+        run = one.clone().set(("rts", "cand_mask"), sub)
+        run.set(("rts", "dtw_r"), torch.rand(1, k, generator=gen))
+        run.set(("rts", "has_prior"), sub.any(-1))
+        for g in guidances:
+            batched, single = g.t0_floor(td)[:1], g.t0_floor(one)
+            assert (single - batched).abs().max() <= 1e-6, (type(g).__name__, single, batched)
+            assert (single <= g(run.clone())["rts", "t0"]).all()
+            if g.fixed_t0 is not None and not isinstance(g, EvidenceGuidance) and mask[0].any():
+                assert torch.equal(single, batched)  # constants: the same values
+
+
+@pytest.mark.parametrize("evidence", [False, True])
+def test_one_decision_hopeless_test_agrees_with_the_batched_one(evidence):
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(2)
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(12, OBS, generator=gen), torch.randn(12, H, A, generator=gen),
+                  episode=torch.arange(12) % 4)
+    guidance = (EvidenceGuidance(memory, s_ref=0.9, s_scale=0.02, min_episodes=2,
+                                 full_episodes=3) if evidence
+                else AdaptiveGuidance(s_ref=0.9, s_scale=0.02))
+    rts = RetrieveThenSteerPolicy(policy, memory, k=6, guidance=guidance,
+                                  agreement_gate=PolicyAgreementGate(low=0.1, high=0.3,
+                                                                     num_steps=10))
+    seen = set()
+    for _ in range(300):
+        sims = 0.9 + 0.05 * torch.randn(2, 6, generator=gen)
+        td = TensorDict({("rts", "sims"): sims,
+                         ("rts", "cand_mask"): torch.rand(2, 6, generator=gen) < 0.6,
+                         ("rts", "cand_index"): torch.randint(0, 12, (2, 6), generator=gen)}, [2])
+        steer = torch.rand(2, generator=gen) < 0.8
+        for s in (None, steer):
+            batched = rts._hopeless(td, s)[:1]
+            single = rts._hopeless(td[:1], None if s is None else s[:1])
+            floor = float(guidance.t0_floor(td)[0])
+            if abs(floor * 10 - round(floor * 10)) > 1e-4:  # off the margins' band
+                assert torch.equal(single, batched)
+            seen.add(bool(single))
+    assert seen == {True, False}
