@@ -93,6 +93,10 @@ def _cosine_topk(query: Tensor, keys: Tensor, k: int, threshold: float, valid: T
     else:
         sims = sims_all.new_empty(batch, 0)
         indices = torch.empty(batch, 0, dtype=torch.long, device=query.device)
+    if batch == 1 and k_eff == k and all(map(math.isfinite, sims.tolist()[0])):
+        # one query, k finite candidates (a decision's retrieval): gate_topk's result
+        # without its finiteness ops
+        return sims, indices, sims >= threshold
     if k_eff > 0 and not math.isfinite(sims[:, 0].sum().item()):
         bad = torch.isnan(sims) | torch.isposinf(sims)
         if bool(bad.any()):
