@@ -16,6 +16,10 @@
 #include <thread>
 #include <vector>
 
+#ifdef __AVX__
+#include <immintrin.h>
+#endif
+
 namespace {
 
 constexpr int64_t LANES = 8;
@@ -31,6 +35,115 @@ int64_t dtw_workers(int64_t pairs, int64_t rows, int64_t cols, int64_t threads) 
   const int64_t by_work = (cells + CELLS_PER_THREAD - 1) / CELLS_PER_THREAD;
   return std::max<int64_t>(1, std::min<int64_t>({threads, by_work, groups}));
 }
+
+// The local costs ||a_i - b_j||^2 of one row i against every column j, LANES pairs at a
+// time (cost[j * LANES + l]), summed over the dims in order.
+template <typename scalar_t>
+void cost_row(const scalar_t* ai, const scalar_t* bt, scalar_t* cost, int64_t cols,
+              int64_t dims) {
+  for (int64_t j = 0; j < cols; ++j) {
+    const scalar_t* bj = bt + j * dims * LANES;
+    scalar_t acc[LANES] = {};
+    for (int64_t d = 0; d < dims; ++d) {
+      for (int64_t l = 0; l < LANES; ++l) {
+        const scalar_t diff = ai[d * LANES + l] - bj[d * LANES + l];
+        acc[l] += diff * diff;
+      }
+    }
+    for (int64_t l = 0; l < LANES; ++l) cost[j * LANES + l] = acc[l];
+  }
+}
+
+#ifdef __AVX__
+// The float costs with the eight lanes in one register and four columns at a time: each
+// cell's sum is a chain of dependent adds, so four independent chains fill the pipeline
+// where one waited on its own latency. The same arithmetic as the generic loop (the
+// square rounds before it is added, in the order of the dims: no fused multiply-add).
+template <>
+__attribute__((optimize("fp-contract=off")))
+void cost_row<float>(const float* ai, const float* bt, float* cost, int64_t cols,
+                     int64_t dims) {
+  static_assert(LANES == 8, "one __m256 per lane group");
+  const int64_t stride = dims * LANES;
+  int64_t j = 0;
+  for (; j + 4 <= cols; j += 4) {
+    const float* b = bt + j * stride;
+    __m256 c0 = _mm256_setzero_ps(), c1 = _mm256_setzero_ps();
+    __m256 c2 = _mm256_setzero_ps(), c3 = _mm256_setzero_ps();
+    for (int64_t d = 0; d < dims; ++d) {
+      const __m256 x = _mm256_loadu_ps(ai + d * LANES);
+      const __m256 e0 = _mm256_sub_ps(x, _mm256_loadu_ps(b + d * LANES));
+      const __m256 e1 = _mm256_sub_ps(x, _mm256_loadu_ps(b + stride + d * LANES));
+      const __m256 e2 = _mm256_sub_ps(x, _mm256_loadu_ps(b + 2 * stride + d * LANES));
+      const __m256 e3 = _mm256_sub_ps(x, _mm256_loadu_ps(b + 3 * stride + d * LANES));
+      c0 = _mm256_add_ps(c0, _mm256_mul_ps(e0, e0));
+      c1 = _mm256_add_ps(c1, _mm256_mul_ps(e1, e1));
+      c2 = _mm256_add_ps(c2, _mm256_mul_ps(e2, e2));
+      c3 = _mm256_add_ps(c3, _mm256_mul_ps(e3, e3));
+    }
+    _mm256_storeu_ps(cost + j * LANES, c0);
+    _mm256_storeu_ps(cost + (j + 1) * LANES, c1);
+    _mm256_storeu_ps(cost + (j + 2) * LANES, c2);
+    _mm256_storeu_ps(cost + (j + 3) * LANES, c3);
+  }
+  for (; j < cols; ++j) {
+    const float* bj = bt + j * stride;
+    __m256 c = _mm256_setzero_ps();
+    for (int64_t d = 0; d < dims; ++d) {
+      const __m256 e = _mm256_sub_ps(_mm256_loadu_ps(ai + d * LANES), _mm256_loadu_ps(bj + d * LANES));
+      c = _mm256_add_ps(c, _mm256_mul_ps(e, e));
+    }
+    _mm256_storeu_ps(cost + j * LANES, c);
+  }
+}
+#endif
+
+// One row of the min-plus recursion, LANES pairs at a time: cur[j] = cost[j] + min(prev[j],
+// prev[j - 1], cur[j - 1]) (the first row, prev == nullptr: the running sum of the costs).
+template <typename scalar_t>
+void min_plus_row(const scalar_t* prev, const scalar_t* cost, scalar_t* cur, int64_t cols) {
+  if (prev == nullptr) {
+    for (int64_t l = 0; l < LANES; ++l) cur[l] = cost[l];
+    for (int64_t j = 1; j < cols; ++j)
+      for (int64_t l = 0; l < LANES; ++l)
+        cur[j * LANES + l] = cur[(j - 1) * LANES + l] + cost[j * LANES + l];
+    return;
+  }
+  for (int64_t l = 0; l < LANES; ++l) cur[l] = prev[l] + cost[l];
+  for (int64_t j = 1; j < cols; ++j) {
+    for (int64_t l = 0; l < LANES; ++l) {
+      const scalar_t diag = std::min(prev[j * LANES + l], prev[(j - 1) * LANES + l]);
+      cur[j * LANES + l] = cost[j * LANES + l] + std::min(diag, cur[(j - 1) * LANES + l]);
+    }
+  }
+}
+
+#ifdef __AVX__
+// The float recursion with the eight lanes in one register (the costs are sums of squares
+// of finite values: no NaN, no -0, so the vector min gives std::min's values).
+template <>
+void min_plus_row<float>(const float* prev, const float* cost, float* cur, int64_t cols) {
+  __m256 left = _mm256_loadu_ps(cost);
+  if (prev == nullptr) {
+    _mm256_storeu_ps(cur, left);
+    for (int64_t j = 1; j < cols; ++j) {
+      left = _mm256_add_ps(left, _mm256_loadu_ps(cost + j * LANES));
+      _mm256_storeu_ps(cur + j * LANES, left);
+    }
+    return;
+  }
+  __m256 up_left = _mm256_loadu_ps(prev);
+  left = _mm256_add_ps(up_left, left);
+  _mm256_storeu_ps(cur, left);
+  for (int64_t j = 1; j < cols; ++j) {
+    const __m256 up = _mm256_loadu_ps(prev + j * LANES);
+    const __m256 diag = _mm256_min_ps(up, up_left);
+    left = _mm256_add_ps(_mm256_loadu_ps(cost + j * LANES), _mm256_min_ps(diag, left));
+    _mm256_storeu_ps(cur + j * LANES, left);
+    up_left = up;
+  }
+}
+#endif
 
 template <typename scalar_t>
 void dtw_group(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t first,
@@ -48,31 +161,8 @@ void dtw_group(const scalar_t* a, const scalar_t* b, scalar_t* out, int64_t firs
   }
   for (int64_t i = 0; i < rows; ++i) {
     const scalar_t* ai = at.data() + i * dims * LANES;
-    for (int64_t j = 0; j < cols; ++j) {
-      const scalar_t* bj = bt.data() + j * dims * LANES;
-      scalar_t acc[LANES] = {};
-      for (int64_t d = 0; d < dims; ++d) {
-        for (int64_t l = 0; l < LANES; ++l) {
-          const scalar_t diff = ai[d * LANES + l] - bj[d * LANES + l];
-          acc[l] += diff * diff;
-        }
-      }
-      for (int64_t l = 0; l < LANES; ++l) cost[j * LANES + l] = acc[l];
-    }
-    if (i == 0) {
-      for (int64_t l = 0; l < LANES; ++l) cur[l] = cost[l];
-      for (int64_t j = 1; j < cols; ++j)
-        for (int64_t l = 0; l < LANES; ++l)
-          cur[j * LANES + l] = cur[(j - 1) * LANES + l] + cost[j * LANES + l];
-    } else {
-      for (int64_t l = 0; l < LANES; ++l) cur[l] = prev[l] + cost[l];
-      for (int64_t j = 1; j < cols; ++j) {
-        for (int64_t l = 0; l < LANES; ++l) {
-          const scalar_t diag = std::min(prev[j * LANES + l], prev[(j - 1) * LANES + l]);
-          cur[j * LANES + l] = cost[j * LANES + l] + std::min(diag, cur[(j - 1) * LANES + l]);
-        }
-      }
-    }
+    cost_row<scalar_t>(ai, bt.data(), cost.data(), cols, dims);
+    min_plus_row<scalar_t>(i == 0 ? nullptr : prev.data(), cost.data(), cur.data(), cols);
     std::swap(prev, cur);
   }
   for (int64_t l = 0; l < count; ++l) out[first + l] = std::sqrt(prev[(cols - 1) * LANES + l]);
