@@ -570,7 +570,7 @@ def fused_consistency_filter(chunks: Tensor, mask: Tensor,
     keep = torch.empty(valid.shape, dtype=torch.uint8)
     lib.rts_dtw_consistency_filter_f32(flat.data_ptr(), valid.data_ptr(), flat.shape[0], k, rows,
                                        dims, kappa, r.data_ptr(), keep.data_ptr())
-    return r.reshape(*batch, k), keep.to(torch.bool).reshape(*batch, k)
+    return r.reshape(*batch, k), keep.view(torch.bool).reshape(*batch, k)  # 0/1 bytes
 
 
 def _karcher_call(lib: ctypes.CDLL, rotvecs: Tensor, weights: Tensor, tol: float,

@@ -536,25 +536,42 @@ class RetrieveThenSteerPolicy(KeyedModule):
             td.set(keys.has_prior, mask.any(-1))  # what the aggregation writes
             self.guidance(td)
             has, t0 = td.get(keys.has_prior), td.get(keys.t0)
-            if self._step_rule() is not None:
-                has = has & self._step_rule().saves_a_step(t0)
-            if bool(has.any()):
-                self.aggregator(td)
-                if not bool(has.all()):
-                    keep = has.unsqueeze(-1)
-                    weights, prior = td.get(keys.weights), td.get(keys.prior)
-                    td.set(keys.weights, torch.where(keep, weights, torch.zeros_like(weights)))
-                    td.set(keys.prior, torch.where(keep.unsqueeze(-1), prior,
-                                                   torch.zeros_like(prior)))
+            rule = self._step_rule()
+            if has.shape == (1,) and has.device.type == "cpu":
+                # one decision: its test in Python numbers (the same float32 step rule)
+                kept = has.tolist()[0] and (rule is None or rule.saves_a_step_of(t0.tolist()[0]))
+                if kept:
+                    self.aggregator(td)
+                else:
+                    key = td.get(keys.key)
+                    td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
+                    td.set(keys.prior, key.new_zeros(shape))
+                    td.set(keys.t0, torch.ones_like(t0))
+                td.set(keys.has_prior, torch.tensor([kept]))
             else:
-                key = td.get(keys.key)
-                td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
-                td.set(keys.prior, key.new_zeros(shape))
-            td.set(keys.has_prior, has)
-            td.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
+                self._keep_priors(td, shape, has if rule is None else has & rule.saves_a_step(t0),
+                                  t0)
         if skipped is not None:
             rows, n = skipped
             td.set(keys.source_episodes, torch.where(rows, n, td.get(keys.source_episodes)))
+
+    def _keep_priors(self, td: TensorDictBase, shape: tuple[int, int, int], has: torch.Tensor,
+                     t0: torch.Tensor) -> None:
+        """Aggregates where ``has`` keeps a prior and writes the no-prior values elsewhere."""
+        keys = self.tensor_keys
+        if bool(has.any()):
+            self.aggregator(td)
+            if not bool(has.all()):
+                keep = has.unsqueeze(-1)
+                weights, prior = td.get(keys.weights), td.get(keys.prior)
+                td.set(keys.weights, torch.where(keep, weights, torch.zeros_like(weights)))
+                td.set(keys.prior, torch.where(keep.unsqueeze(-1), prior, torch.zeros_like(prior)))
+        else:
+            key = td.get(keys.key)
+            td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
+            td.set(keys.prior, key.new_zeros(shape))
+        td.set(keys.has_prior, has)
+        td.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
 
     def _retrieves(self, steer: torch.Tensor | None) -> bool:
         """Whether this decision runs retrieval: a prior-guided sampler, a non-empty memory
