@@ -206,9 +206,11 @@ class EvidenceGuidance(AdaptiveGuidance):
             n, value = count.tolist()[0], floor.tolist()[0]
             strength = min(max((n - self.min_episodes + 1)
                                / (self.full_episodes - self.min_episodes + 1), 0.0), 1.0)
-            value = 1.0 - strength * (1.0 - value) - 3 * self.ROUNDING_MARGIN
-            if steer is not None and not bool(steer.reshape(-1)[0]):
-                value = 1.0
+            if strength == 0.0 or value >= 1.0 or (steer is not None
+                                                   and not bool(steer.reshape(-1)[0])):
+                value = 1.0  # the batched path's exact 1 (no strength, no kept candidate)
+            else:
+                value = 1.0 - strength * (1.0 - value) - 3 * self.ROUNDING_MARGIN
             return floor.new_tensor([value])
         strength = evidence_strength(count, min_episodes=self.min_episodes,
                                      full_episodes=self.full_episodes)
@@ -396,19 +398,22 @@ class PolicyAgreementGate(KeyedModule):
             return self.step_count(t0) < self.step_count(torch.ones_like(t0))
         return torch.ceil(t0 * self.num_steps - 1e-6) < self.num_steps
 
-    def saves_a_step_of(self, t0: float) -> bool:
-        """:meth:`saves_a_step` of one float32 start time given as a Python number, with the
-        same float32 arithmetic (numpy float32 scalars: ~1 us against ~15 us of tensor ops).
+    def saves_a_step_of(self, t0: float, dtype: torch.dtype = torch.float32) -> bool:
+        """:meth:`saves_a_step` of one start time of ``dtype`` given as a Python number: for
+        float32 and this class's rule, the same float32 arithmetic in numpy scalars (~1 us
+        against ~15 us of tensor ops); otherwise (another dtype, ``step_count``, a subclass
+        with its own :meth:`saves_a_step`) that method on a one-element tensor.
 
         Examples:
             >>> gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
             >>> [gate.saves_a_step_of(t) for t in (0.3, 0.9, 0.95, 1.0)]
             [True, True, False, False]
         """
+        if (dtype != torch.float32 or self.step_count is not None
+                or type(self).saves_a_step is not PolicyAgreementGate.saves_a_step):
+            return bool(self.saves_a_step(torch.tensor([t0], dtype=dtype, device="cpu"))[0])
         if self.num_steps is None:
             return True
-        if self.step_count is not None:
-            return bool(self.saves_a_step(torch.tensor([t0]))[0])
         start = np.float32(t0) * np.float32(self.num_steps) - np.float32(1e-6)
         return bool(np.ceil(start) < self.num_steps)
 

@@ -163,11 +163,12 @@ class AdaptiveGuidance(KeyedModule):
         values where they are constants (``fixed_t0``, ``t_min``, 1 without a kept candidate);
         on the schedule, the same bound computed in double precision,
         :attr:`ROUNDING_MARGIN` lower."""
-        top = max((s for s, keep in zip(sims, kept) if keep), default=None)
-        if top is None:
+        kept_sims = [s for s, keep in zip(sims, kept) if keep]
+        if not kept_sims:
             return 1.0
-        if not math.isfinite(top):
-            return None
+        if not all(map(math.isfinite, kept_sims)):
+            return None  # a NaN anywhere (max would skip one after the first value)
+        top = max(kept_sims)
         p = self.params
         if self.fixed_t0 is not None:
             return float(self.fixed_t0)

@@ -144,7 +144,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
             stages' small torch ops take the interpreter lock in turn with the evaluation's,
             so with a small memory nothing is gained); ``False`` never. A retriever with its
             own ``forward`` or with hooks always runs on the calling thread. The candidates,
-            and so the chunks, are the same either way.
+            and so the chunks, are the same either way. In the background, a stage of your own
+            writes the pipeline's entries and entries new to the input; one it overwrites in
+            the input stays the input's for the gate and the caller.
 
     Examples:
         >>> import torch
@@ -460,7 +462,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         earlier than the guidance)."""
         mask = td.get(self.tensor_keys.cand_mask)
         if mask.shape[0] == 1 and mask.device.type == "cpu":
-            return torch.tensor([self._one_hopeless(td, mask, steer)])
+            return torch.tensor([self._one_hopeless(td, mask, steer)], device=mask.device)
         hopeless = ~mask.any(-1)
         if steer is not None:
             hopeless = hopeless | ~steer
@@ -479,11 +481,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if not any(mask.tolist()[0]) or (steer is not None and not bool(steer[0])):
             return True
         guidance = self.guidance
-        if (isinstance(guidance, EvidenceGuidance)
-                and guidance.source_episode_count(td).tolist()[0] < guidance.min_episodes):
+        if isinstance(guidance, EvidenceGuidance) and not guidance.can_steer(td).tolist()[0]:
             return True
         gate = self._step_rule()
-        return gate is not None and not gate.saves_a_step_of(guidance.t0_floor(td).tolist()[0])
+        if gate is None:
+            return False
+        floor = guidance.t0_floor(td)
+        return not gate.saves_a_step_of(floor.tolist()[0], floor.dtype)
 
     def _step_rule(self) -> PolicyAgreementGate | None:
         """The agreement gate where its step rule holds before its own scaling of ``t0``
@@ -539,15 +543,17 @@ class RetrieveThenSteerPolicy(KeyedModule):
             rule = self._step_rule()
             if has.shape == (1,) and has.device.type == "cpu":
                 # one decision: its test in Python numbers (the same float32 step rule)
-                kept = has.tolist()[0] and (rule is None or rule.saves_a_step_of(t0.tolist()[0]))
+                kept = has.tolist()[0] and (rule is None
+                                            or rule.saves_a_step_of(t0.tolist()[0], t0.dtype))
                 if kept:
                     self.aggregator(td)
+                    td.set(keys.t0, t0)  # the guidance's, whatever the aggregation wrote
                 else:
                     key = td.get(keys.key)
                     td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
                     td.set(keys.prior, key.new_zeros(shape))
                     td.set(keys.t0, torch.ones_like(t0))
-                td.set(keys.has_prior, torch.tensor([kept]))
+                td.set(keys.has_prior, torch.tensor([kept], device=has.device))
             else:
                 self._keep_priors(td, shape, has if rule is None else has & rule.saves_a_step(t0),
                                   t0)
@@ -750,7 +756,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 if self._prior_in_background(steer, retrieves):
                     # without the agreement filter nothing before the gate reads the mean
                     # action: the whole prior is built during the evaluation, on a copy
-                    aside = submit(self._steer_aside, td.copy(), shape, steer)
+                    # without the mean action (written here meanwhile: an input's from an
+                    # earlier step, e.g. kept by step_mdp, must not come back over it)
+                    early = td.copy()
+                    if early.get(keys.mean_action, None) is not None:
+                        del early[keys.mean_action]
+                    aside = submit(self._steer_aside, early, shape, steer)
                 elif self._search_in_background(steer, retrieves):
                     # the search reads only the key and the memory: it runs during the
                     # evaluation

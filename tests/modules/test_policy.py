@@ -1014,6 +1014,32 @@ def test_without_an_agreement_filter_the_whole_prior_is_built_in_the_background(
     assert {thread for _, thread in seen} == {"MainThread"}
 
 
+def test_a_background_prior_ignores_a_stale_mean_action_in_the_input():
+    """step_mdp keeps the last decision's ("rts", ...) entries in the next input: the worker's
+    copy must not bring the old mean action back over the one the gate reads."""
+    from torchrl.envs.utils import step_mdp
+
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(3)
+    obs, noise = torch.randn(2, OBS, generator=gen), torch.randn(2, H, A, generator=gen)
+    memory = SuccessMemory(OBS, H, A)
+    cond = policy.encode(TensorDict(observation=obs, batch_size=[2]))
+    near = policy.unnormalize(noise - policy.velocity(noise, torch.ones(2), cond))
+    memory.extend(obs.repeat(3, 1), near.repeat(3, 1, 1) + 0.01 * torch.randn(6, H, A, generator=gen),
+                  episode=torch.arange(6))
+    later = obs + 0.05 * torch.randn(2, OBS, generator=gen)
+    out = {}
+    for flag in (False, True):
+        rts = _rts_with_gate(policy, memory, "flow", flag)
+        td = rts(TensorDict({"observation": obs, ("rts", "noise"): noise}, [2]))
+        td.set("next", TensorDict({"observation": later}, [2]))
+        td = step_mdp(td).set(("rts", "noise"), noise.flip(0))  # what env.rollout does
+        assert ("rts", "mean_action") in td.keys(True)
+        out[flag] = rts(td)
+    for key in out[False].keys(True, True):
+        assert torch.equal(out[False][key], out[True][key]), key
+
+
 class FailingAggregator(EliteAggregator):
     def forward(self, tensordict):
         raise RuntimeError("the aggregation failed")

@@ -317,3 +317,33 @@ def test_one_decision_hopeless_test_agrees_with_the_batched_one(evidence):
                 assert torch.equal(single, batched)
             seen.add(bool(single))
     assert seen == {True, False}
+
+
+def test_one_decision_paths_keep_the_batched_semantics_at_the_edges():
+    # a NaN among the kept similarities, wherever it is: no finite floor (the batched NaN)
+    g = AdaptiveGuidance(s_ref=0.9, s_scale=0.05)
+    for sims in ([0.95, float("nan")], [float("nan"), 0.95]):
+        td = TensorDict({("rts", "sims"): torch.tensor([sims]),
+                         ("rts", "cand_mask"): torch.ones(1, 2, dtype=torch.bool)}, [1])
+        assert torch.isnan(g.t0_floor(td)).all(), sims
+    # the step rule of a subclass and of another dtype is the tensor method's
+    class Never(PolicyAgreementGate):
+        def saves_a_step(self, t0):
+            return torch.zeros(t0.shape, dtype=torch.bool)
+
+    never = Never(low=0.1, high=0.3, num_steps=10)
+    assert not never.saves_a_step_of(0.4)
+    gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
+    t = 0.9000000001  # above 0.9 in float64, 0.9 in float32
+    assert gate.saves_a_step_of(t) == bool(gate.saves_a_step(torch.tensor([t]))[0])
+    assert gate.saves_a_step_of(t, torch.float64) == bool(
+        gate.saves_a_step(torch.tensor([t], dtype=torch.float64))[0])
+    # the evidence floor is exactly 1 where the batched path's is (no strength, nothing kept)
+    memory = SuccessMemory(key_dim=2, horizon=2, action_dim=1)
+    memory.extend(torch.randn(4, 2), torch.randn(4, 2, 1), episode=torch.tensor([0, 0, 1, 1]))
+    ev = EvidenceGuidance(memory, s_ref=0.9, s_scale=0.05, min_episodes=3, full_episodes=4)
+    for mask in ([True, True, True], [False, False, False]):
+        td = TensorDict({("rts", "sims"): torch.full((1, 3), 0.95),
+                         ("rts", "cand_index"): torch.tensor([[0, 1, 2]]),
+                         ("rts", "cand_mask"): torch.tensor([mask])}, [1])
+        assert torch.equal(ev.t0_floor(td), torch.ones(1)), mask
