@@ -76,6 +76,13 @@ def evidence_strength(n_episodes: Tensor, *, min_episodes: int, full_episodes: i
     return ((n - min_episodes + 1) / (full_episodes - min_episodes + 1)).clamp(0.0, 1.0)
 
 
+def _evidence_strength_of_number(n_episodes: int, min_episodes: int, full_episodes: int) -> float:
+    """:func:`evidence_strength` of one count, in double precision (for a bound of one
+    decision; the arguments checked by the caller)."""
+    return min(max((n_episodes - min_episodes + 1) / (full_episodes - min_episodes + 1), 0.0),
+               1.0)
+
+
 def candidate_spread(actions: Tensor, mask: Tensor) -> Tensor:
     r"""RMS spread of the kept candidates' action windows around their mean:
 

@@ -93,10 +93,6 @@ def _cosine_topk(query: Tensor, keys: Tensor, k: int, threshold: float, valid: T
     else:
         sims = sims_all.new_empty(batch, 0)
         indices = torch.empty(batch, 0, dtype=torch.long, device=query.device)
-    if batch == 1 and k_eff == k and all(map(math.isfinite, sims.tolist()[0])):
-        # one query, k finite candidates (a decision's retrieval): gate_topk's result
-        # without its finiteness ops
-        return sims, indices, sims >= threshold
     if k_eff > 0 and not math.isfinite(sims[:, 0].sum().item()):
         bad = torch.isnan(sims) | torch.isposinf(sims)
         if bool(bad.any()):
@@ -124,6 +120,10 @@ def gate_topk(sims: Tensor, indices: Tensor, k: int,
         sims = torch.cat([sims, sims.new_full((batch, k - n), float("-inf"))], dim=-1)
         indices = torch.cat([indices, indices.new_zeros(batch, k - n)], dim=-1)
     sims, indices = sims[:, :k], indices[:, :k]
+    if batch == 1 and all(map(math.isfinite, sims.tolist()[0])):
+        # one query with k finite candidates (a decision's retrieval): the same result
+        # without the finiteness ops (~25 us of small tensor ops)
+        return sims, indices, sims >= threshold
     finite = torch.isfinite(sims)
     mask = finite if threshold == float("-inf") else finite & (sims >= threshold)
     return sims, indices.masked_fill(~finite, 0), mask

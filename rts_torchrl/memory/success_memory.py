@@ -1171,9 +1171,8 @@ class SuccessMemory:
             if (self.float16_search and query.shape[0] == 1
                     and len(self) * self.key_dim >= Float16KeyCodes.MIN_VALUES):
                 found = self._float16.search(self, query, k, valid)
-                if found is not None:  # k valid rows with finite similarities: only the gate
-                    sims, rows = found
-                    return sims, rows, sims >= threshold
+                if found is not None:
+                    return gate_topk(*found, k, threshold)
             return _cosine_topk(query, self.keys(), k, threshold, valid, normalized=True)
         fetch = k if valid is None else min(len(self), 4 * k)
         sims, rows = self.index.search(query, fetch)

@@ -11,6 +11,7 @@ from tensordict.utils import NestedKey
 
 from rts_torchrl.functional._checks import check_number
 from rts_torchrl.functional.evidence import (
+    _evidence_strength_of_number,
     agreement_strength,
     candidate_spread,
     distinct_count,
@@ -204,8 +205,7 @@ class EvidenceGuidance(AdaptiveGuidance):
         if floor.shape == (1,) and floor.device.type == "cpu":
             # one decision: Python numbers (a bound, 3 roundings of forward's float lower)
             n, value = count.tolist()[0], floor.tolist()[0]
-            strength = min(max((n - self.min_episodes + 1)
-                               / (self.full_episodes - self.min_episodes + 1), 0.0), 1.0)
+            strength = _evidence_strength_of_number(n, self.min_episodes, self.full_episodes)
             if strength == 0.0 or value >= 1.0 or (steer is not None
                                                    and not bool(steer.reshape(-1)[0])):
                 value = 1.0  # the batched path's exact 1 (no strength, no kept candidate)

@@ -542,42 +542,32 @@ class RetrieveThenSteerPolicy(KeyedModule):
             has, t0 = td.get(keys.has_prior), td.get(keys.t0)
             rule = self._step_rule()
             if has.shape == (1,) and has.device.type == "cpu":
-                # one decision: its test in Python numbers (the same float32 step rule)
+                # one decision: its step rule in Python numbers (the same float32 arithmetic)
                 kept = has.tolist()[0] and (rule is None
                                             or rule.saves_a_step_of(t0.tolist()[0], t0.dtype))
-                if kept:
-                    self.aggregator(td)
-                    td.set(keys.t0, t0)  # the guidance's, whatever the aggregation wrote
-                else:
-                    key = td.get(keys.key)
-                    td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
-                    td.set(keys.prior, key.new_zeros(shape))
-                    td.set(keys.t0, torch.ones_like(t0))
-                td.set(keys.has_prior, torch.tensor([kept], device=has.device))
+                has, some, every = torch.tensor([kept], device=has.device), kept, kept
             else:
-                self._keep_priors(td, shape, has if rule is None else has & rule.saves_a_step(t0),
-                                  t0)
+                if rule is not None:
+                    has = has & rule.saves_a_step(t0)
+                some, every = bool(has.any()), bool(has.all())
+            if some:
+                self.aggregator(td)
+                if not every:
+                    keep = has.unsqueeze(-1)
+                    weights, prior = td.get(keys.weights), td.get(keys.prior)
+                    td.set(keys.weights, torch.where(keep, weights, torch.zeros_like(weights)))
+                    td.set(keys.prior, torch.where(keep.unsqueeze(-1), prior,
+                                                   torch.zeros_like(prior)))
+            else:
+                key = td.get(keys.key)
+                td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
+                td.set(keys.prior, key.new_zeros(shape))
+            td.set(keys.has_prior, has)
+            # the guidance's t0 where a prior is kept (whatever the aggregation wrote), else 1
+            td.set(keys.t0, t0 if every else torch.where(has, t0, torch.ones_like(t0)))
         if skipped is not None:
             rows, n = skipped
             td.set(keys.source_episodes, torch.where(rows, n, td.get(keys.source_episodes)))
-
-    def _keep_priors(self, td: TensorDictBase, shape: tuple[int, int, int], has: torch.Tensor,
-                     t0: torch.Tensor) -> None:
-        """Aggregates where ``has`` keeps a prior and writes the no-prior values elsewhere."""
-        keys = self.tensor_keys
-        if bool(has.any()):
-            self.aggregator(td)
-            if not bool(has.all()):
-                keep = has.unsqueeze(-1)
-                weights, prior = td.get(keys.weights), td.get(keys.prior)
-                td.set(keys.weights, torch.where(keep, weights, torch.zeros_like(weights)))
-                td.set(keys.prior, torch.where(keep.unsqueeze(-1), prior, torch.zeros_like(prior)))
-        else:
-            key = td.get(keys.key)
-            td.set(keys.weights, key.new_zeros(shape[0], self.retriever.k))
-            td.set(keys.prior, key.new_zeros(shape))
-        td.set(keys.has_prior, has)
-        td.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
 
     def _retrieves(self, steer: torch.Tensor | None) -> bool:
         """Whether this decision runs retrieval: a prior-guided sampler, a non-empty memory
