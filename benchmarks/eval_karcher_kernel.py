@@ -13,6 +13,10 @@ another order.
 ``--compare last_bit`` (session 14): a placebo, the float32 scan with every returned
 similarity moved by one ulp (a seeded coin for the direction) vs the float32 scan: how often,
 and which way, episodes fork from the last bits alone.
+``--compare one_call_steering`` (session 17): the stages after retrieval of each decision
+(DTW filter, guidance, the gate's step rule, aggregation) in one compiled call
+(``csrc/steer.cpp``, ``RetrieveThenSteerPolicy.one_call_steering``) vs the stages' own
+forwards: the same candidates, masks and priors, ``t0`` to float rounding.
 ``--compare kernels``: both compiled calls (the shipped path) vs the torch aggregation with the
 Karcher mean's torch iteration: the path every deployment table recorded before session 12
 (the shift grid, the cross table, the ablations) ran, so the pairs say whether those tables
@@ -52,6 +56,7 @@ from rts_torchrl.deploy.deployment import run_arm  # noqa: E402
 from rts_torchrl.deploy.summary import paired_difference  # noqa: E402
 from rts_torchrl.functional import _dtw_kernel  # noqa: E402
 from rts_torchrl.memory import Float16KeyCodes, SuccessMemory  # noqa: E402
+from rts_torchrl.modules import RetrieveThenSteerPolicy  # noqa: E402
 from rts_torchrl.policies import load_policy  # noqa: E402
 
 SETTINGS = {"layout 0.1": {"layout": 0.1}, "nominal": "none", "default shift": "default",
@@ -77,7 +82,19 @@ COMPARISONS = {
                        "Float16 pre-scan of the exact search in deployment"),
     "last_bit": ((), (), ("similarities moved by one ulp", "float32 scan"),
                  "A last-bit change of the retrieved similarities in deployment"),
+    "one_call_steering": ((), (), ("stages after retrieval in one call", "the stages' forwards"),
+                          "The stages after retrieval in one compiled call, in deployment"),
 }
+
+
+@contextlib.contextmanager
+def _stages_one_by_one():
+    """Every RtS decision runs the stages' own forwards (``one_call_steering = False``)."""
+    RetrieveThenSteerPolicy.one_call_steering = False
+    try:
+        yield
+    finally:
+        RetrieveThenSteerPolicy.one_call_steering = True
 
 
 @contextlib.contextmanager
@@ -128,6 +145,8 @@ def run(setting: str, seed: int, episodes: int, kernel: bool, frozen, compare: s
     with contextlib.ExitStack() as stack:
         if compare == "float16_search":
             stack.enter_context(_float16_from_the_first_search())
+        if compare == "one_call_steering" and not kernel:
+            stack.enter_context(_stages_one_by_one())
         if compare == "last_bit" and kernel:
             stack.enter_context(_similarities_moved_by_one_ulp())
         for wrapper in always + (() if kernel else compared):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
+import struct
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
 
@@ -11,8 +13,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 
+from rts_torchrl.functional import _dtw_kernel as _kernels
 from rts_torchrl.functional._checks import check_finite
-from rts_torchrl.functional.evidence import flow_mean_action
+from rts_torchrl.functional.evidence import _evidence_strength_of_number, flow_mean_action
 from rts_torchrl.keys import (
     ACTION_CHUNK_KEY,
     AGREEMENT_KEY,
@@ -245,6 +248,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: ``torch.inference_mode(False), torch.no_grad()``: ``inference_mode(False)`` alone
     #: turns gradient tracking back on)
     inference_mode = True
+    #: run the stages after retrieval of a one-decision batch (DTW filter, guidance, the
+    #: agreement gate's step rule, aggregation) in one compiled call where each is the
+    #: shipped class, unhooked, with the policy's keys (:meth:`_steer_in_one_call`); ``False``
+    #: runs the stages' forwards (the reference the call is tested against)
+    one_call_steering = True
     _in = ()
 
     def __init__(
@@ -521,6 +529,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
             self.retriever.write(td, found.result())
         if self.agreement_filter is not None:
             self.agreement_filter(td)
+        if self.one_call_steering and self._steer_in_one_call(td, shape, steer):
+            return
         keys = self.tensor_keys
         mask = td.get(keys.cand_mask)
         skipped = None  # (rows dropped before DTW, their source-episode count), for the log
@@ -568,6 +578,156 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if skipped is not None:
             rows, n = skipped
             td.set(keys.source_episodes, torch.where(rows, n, td.get(keys.source_episodes)))
+
+    def _one_call_stages(self) -> tuple | None:
+        """``(DTW filter or None, guidance, aggregator, step rule or None)`` where the stages
+        after retrieval are the shipped classes :meth:`_steer_in_one_call` reproduces (no
+        subclass, no hook, no instance ``forward``, the policy's keys), else ``None``. Read
+        from ``_modules`` (an ``nn.Module`` attribute lookup costs ~2 us)."""
+        modules = self._modules
+        dtw, guidance, agg = (modules.get("consistency_filter"), modules.get("guidance"),
+                              modules.get("aggregator"))
+        gate = modules.get("agreement_gate")
+        if (type(guidance) not in (AdaptiveGuidance, EvidenceGuidance)
+                or type(agg) is not EliteAggregator
+                or (dtw is not None and type(dtw) is not DTWConsistencyFilter)):
+            return None
+        if type(guidance) is EvidenceGuidance and guidance.memory is not self.memory:
+            return None
+        rule = gate if gate is not None and gate.num_steps is not None and gate.num_steps >= 2 \
+            else None  # _step_rule
+        if rule is not None and (rule.step_count is not None
+                                 or type(rule).saves_a_step is not PolicyAgreementGate.saves_a_step
+                                 or type(rule).saves_a_step_of
+                                 is not PolicyAgreementGate.saves_a_step_of):
+            return None
+        hooks = torch.nn.modules.module
+        if hooks._global_forward_hooks or hooks._global_forward_pre_hooks:
+            return None
+        keys = vars(self._tensor_keys).items()
+        for stage in (guidance, agg, dtw):
+            if stage is None:
+                continue
+            if stage._forward_hooks or stage._forward_pre_hooks or "forward" in vars(stage):
+                return None
+            if not vars(stage._tensor_keys).items() <= keys:
+                return None  # a key renamed on the stage alone
+        return dtw, guidance, agg, rule
+
+    def _steer_in_one_call(self, td: TensorDictBase, shape: tuple[int, int, int],
+                           steer: torch.Tensor | None) -> bool:
+        """:meth:`_steer` after retrieval for a one-decision batch on the CPU, in Python
+        numbers and one compiled call (``csrc/steer.cpp``,
+        :func:`~rts_torchrl.functional._dtw_kernel.fused_steer_one`) instead of ~150 tensor
+        ops and ~60 tensordict reads and writes (~2 ms of a decision). The same entries with
+        the same values, the decisions that skip the filter and the guidance taken by the same
+        Python-number tests (:meth:`_one_hopeless`); ``t0`` (and so ``confidence``,
+        ``evidence``) agrees with the stages' torch path to float rounding, not bit for bit:
+        its sums run in candidate order (see :attr:`one_call_steering`).
+
+        Returns ``False`` before writing anything where it does not apply: a batch of more
+        than one decision, another device or dtype, a stage that is not the shipped class
+        (:meth:`_one_call_stages`), a layout the aggregation kernel does not take, no
+        compiled kernel, or a NaN/Inf window or kept similarity (the stages' own checks then
+        raise)."""
+        stages = self._one_call_stages()
+        if stages is None:
+            return False
+        f, guidance, agg, rule = stages
+        keys = self._tensor_keys
+        mask, actions = td.get(keys.cand_mask), td.get(keys.cand_actions)
+        sims = td.get(keys.sims)
+        layout = agg.layout
+        if (mask.shape[0] != 1 or actions.device.type != "cpu" or sims.device.type != "cpu"
+                or actions.dtype != torch.float32 or sims.dtype != torch.float32
+                or actions.ndim != 4 or actions.shape[-1] != layout.action_dim
+                or actions.shape[-2] == 0 or actions.shape[1] == 0):
+            return False
+        if not (0.0 < agg.tau < math.inf and 0.0 <= agg.contested <= 1.0
+                and layout.gripper_mode in ("continuous", "discrete")):
+            return False  # the stages' checks say what is wrong
+        euclidean = layout.euclidean  # a property: computed on each read
+        columns = [*euclidean, *layout.grippers,
+                   *(c + i for c in layout.rotations for i in range(3))]
+        if any(not 0 <= c < layout.action_dim for c in columns):
+            return False
+        kept = mask.tolist()[0]
+        if not any(kept):
+            self._fill_without_prior(td, shape)
+            return True
+        evidence = type(guidance) is EvidenceGuidance
+        episodes = counted = None
+        n_before = 0
+        if evidence:
+            rows = td.get(keys.cand_index)[0]
+            counted = rows >= 0
+            episodes = self.memory.column("episode", rows.clamp_min(0)).to(torch.int64).contiguous()
+            n_before = len({e for e, c, m in zip(episodes.tolist(), counted.tolist(), kept)
+                            if c and m})
+        # _one_hopeless in the same order: the steering switch, the source episodes, the floor
+        hopeless = steer is not None and not bool(steer[0])
+        if not hopeless and evidence and n_before < guidance.min_episodes:
+            hopeless = True
+        if not hopeless and rule is not None:
+            floor = guidance._one_row_floor(sims.tolist()[0], kept, torch.finfo(sims.dtype).eps)
+            if floor is None:
+                return False  # a NaN/Inf kept similarity: the stages raise
+            floor = _float32(floor)  # t0_floor's one-element float32 tensor
+            if evidence:
+                strength = _evidence_strength_of_number(n_before, guidance.min_episodes,
+                                                        guidance.full_episodes)
+                floor = 1.0 if strength == 0.0 or floor >= 1.0 else _float32(
+                    1.0 - strength * (1.0 - floor) - 3 * guidance.ROUNDING_MARGIN)
+            hopeless = not rule.saves_a_step_of(floor, torch.float32)
+        if hopeless:
+            td.set(keys.cand_mask, torch.zeros_like(mask))
+            self._fill_without_prior(td, shape)
+            if evidence:
+                td.set(keys.source_episodes, torch.tensor([n_before]))
+            return True
+        window = actions[0].contiguous()
+        dtw_actions = spread_actions = None
+        if f is not None and f.action_transform is not None:
+            dtw_actions = f.action_transform(window)
+        if evidence and guidance.action_transform is not None:
+            spread_actions = (dtw_actions if f is not None and dtw_actions is not None
+                              and guidance.action_transform == f.action_transform
+                              else guidance.action_transform(window))
+        for extra in (dtw_actions, spread_actions):
+            if extra is not None and (extra.dtype != torch.float32 or extra.shape != window.shape
+                                      or extra.device.type != "cpu"):
+                return False
+        p = guidance.params
+        out = _kernels.fused_steer_one(
+            window,
+            None if dtw_actions is None else dtw_actions.contiguous(),
+            None if spread_actions is None else spread_actions.contiguous(),
+            sims[0].contiguous(), mask[0].contiguous(), episodes,
+            None if counted is None else counted.contiguous(),
+            schedule=(p["s_ref"], p["s_scale"], p["c_max"], p["alpha"], p["beta"], p["gamma"],
+                      p["t_min"]),
+            fixed_t0=guidance.fixed_t0, kappa=None if f is None else f.kappa,
+            evidence=((guidance.min_episodes, guidance.full_episodes, guidance.spread_low,
+                       guidance.spread_high) if evidence else None),
+            num_steps=None if rule is None else rule.num_steps, tau=agg.tau,
+            euclidean=euclidean, rotations=layout.rotations, grippers=layout.grippers,
+            gripper_mode=layout.gripper_mode, contested=agg.contested, low=layout.gripper_low,
+            high=layout.gripper_high)
+        if out is None:
+            return False
+        keep, r, weights, prior, confidence, t0, strength, has, n = out
+        td.set(keys.cand_mask, keep.unsqueeze(0))
+        if f is not None:
+            td.set(keys.dtw_r, r.unsqueeze(0))
+        td.set(keys.weights, weights.unsqueeze(0))
+        td.set(keys.prior, prior.unsqueeze(0))
+        td.set(keys.has_prior, has)
+        td.set(keys.confidence, confidence)
+        td.set(keys.t0, t0)
+        if evidence:
+            td.set(keys.evidence, strength)
+            td.set(keys.source_episodes, torch.tensor([n]))
+        return True
 
     def _retrieves(self, steer: torch.Tensor | None) -> bool:
         """Whether this decision runs retrieval: a prior-guided sampler, a non-empty memory
@@ -809,3 +969,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 "weights and normalisation statistics."
             ) from None
         td.set(keys.action_chunk, chunk)
+
+
+def _float32(value: float) -> float:
+    """``value`` rounded to float32 (as a one-element float32 tensor would hold it)."""
+    return struct.unpack("f", struct.pack("f", value))[0]

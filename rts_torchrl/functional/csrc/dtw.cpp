@@ -273,7 +273,7 @@ void consistency_filter_f32(const float* chunks, const uint8_t* mask, int64_t ba
 extern "C" {
 
 // Bumped whenever a signature below changes; the loader refuses a library of another version.
-int rts_dtw_abi_version() { return 6; }
+int rts_dtw_abi_version() { return 7; }
 
 // Threads the kernel uses for `pairs` pairs of rows x cols steps given at most `threads`.
 int64_t rts_dtw_workers(int64_t pairs, int64_t rows, int64_t cols, int64_t threads) {
