@@ -18,7 +18,6 @@ from rts_torchrl.memory import SuccessMemory
 from rts_torchrl.modules import (
     ActionLayout,
     AdaptiveGuidance,
-    EliteAggregator,
     EvidenceGuidance,
     PolicyAgreementGate,
     RetrieveThenSteerPolicy,
