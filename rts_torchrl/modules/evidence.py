@@ -433,12 +433,19 @@ class PolicyAgreementGate(KeyedModule):
         if self.action_transform is not None:
             prior, mean = self.action_transform(prior), self.action_transform(mean)
         delta = prior_disagreement(prior, mean)
+        t0, evidence = tensordict.get(keys.t0), tensordict.get(keys.evidence, None)
+        if (incoming.shape == (1,) and delta.device.type == "cpu" and delta.dtype == torch.float32
+                and t0.dtype == torch.float32 and t0.shape == (1,)
+                and (evidence is None or (evidence.dtype == torch.float32
+                                          and evidence.shape == (1,)))):
+            self._decide_one(tensordict, delta, t0, evidence)  # its prior came in
+            return tensordict
         scale = self.scale()
         if scale is None:  # online scale not measured yet: no prior passes
             strength = torch.zeros_like(delta)
         else:
             strength = agreement_strength(delta, low=scale[0], high=scale[1])
-        t0 = evidence_t0(tensordict.get(keys.t0), strength)
+        t0 = evidence_t0(t0, strength)
         has = incoming & (strength > 0)
         if self.num_steps is not None:
             has = has & self.saves_a_step(t0)
@@ -446,11 +453,35 @@ class PolicyAgreementGate(KeyedModule):
         tensordict.set(keys.t0, torch.where(has, t0, torch.ones_like(t0)))
         # a decision that came without a prior has no distance to report
         tensordict.set(keys.agreement, torch.where(incoming, delta, torch.zeros_like(delta)))
-        evidence = tensordict.get(keys.evidence, None)
         if evidence is not None:
             tensordict.set(keys.evidence, torch.where(has, evidence * strength, torch.zeros_like(evidence)))
         return tensordict
 
+    def _decide_one(self, tensordict: TensorDictBase, delta: torch.Tensor, t0: torch.Tensor,
+                    evidence: torch.Tensor | None) -> None:
+        """:meth:`forward` of a one-decision batch whose prior came in, after the distance:
+        the strength, start time, step rule and evidence in numpy float32 scalars, the same
+        IEEE float32 operations as the tensor path (each rounded once), so the same values
+        bit for bit with ~15 tensor ops fewer."""
+        keys = self.tensor_keys
+        f32 = np.float32
+        d, start = f32(delta.tolist()[0]), f32(t0.tolist()[0])
+        scale = self.scale()
+        if scale is None:
+            strength = f32(0.0)
+        else:  # agreement_strength: (high - d) / (high - low), clipped to [0, 1]
+            low, high = scale
+            strength = min(max((f32(high) - d) / f32(high - low), f32(0.0)), f32(1.0))
+        start = f32(1.0) - strength * (f32(1.0) - start)  # evidence_t0
+        has = bool(strength > 0)
+        if has and self.num_steps is not None:
+            has = self.saves_a_step_of(float(start), torch.float32)
+        tensordict.set(keys.has_prior, torch.tensor([has], device=t0.device))
+        tensordict.set(keys.t0, t0.new_tensor([float(start) if has else 1.0]))
+        tensordict.set(keys.agreement, delta)
+        if evidence is not None:
+            value = f32(evidence.tolist()[0]) * strength if has else 0.0
+            tensordict.set(keys.evidence, evidence.new_tensor([float(value)]))
 
 class PolicyAgreementFilter(KeyedModule):
     r"""Drops retrieved candidates the frozen policy disagrees with, before DTW and aggregation.

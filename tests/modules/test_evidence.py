@@ -123,3 +123,31 @@ def test_agreement_filter_keeps_candidates_close_to_the_policy_mean():
                      ("rts", "mean_action"): torch.zeros(1, 2, 1)}, [1])
     # sqrt(0.2) = 0.447 > 0.3 drops candidate 1; candidate 2 was not kept before
     assert f(td)["rts", "cand_mask"].tolist() == [[True, False, False]]
+
+
+def test_agreement_gate_of_one_decision_is_the_batched_gate_bit_for_bit():
+    # the one-row path (numpy float32 scalars) against row 0 of a two-row batch (tensor ops)
+    from rts_torchrl.modules.evidence import PolicyAgreementGate
+
+    gen = torch.Generator().manual_seed(0)
+    gates = [PolicyAgreementGate(low=0.1, high=0.4, num_steps=10),
+             PolicyAgreementGate(low=0.2, high=0.5),
+             PolicyAgreementGate(low=0.1, high=0.4, num_steps=10, calibrate=3)]
+    gates[2].observe(torch.randn(2, 3, 2, generator=gen), torch.randn(2, 3, 2, generator=gen))
+    uncalibrated = PolicyAgreementGate(low=0.1, high=0.4, calibrate=50)  # no prior passes yet
+    outcomes = set()
+    for gate in [*gates, uncalibrated]:
+        for trial in range(200):
+            mean = torch.randn(2, 3, 2, generator=gen)
+            prior = mean + 0.3 * torch.rand(()) * torch.randn(2, 3, 2, generator=gen)
+            td = TensorDict({("rts", "prior"): prior, ("rts", "mean_action"): mean,
+                             ("rts", "has_prior"): torch.tensor([True, True]),
+                             ("rts", "t0"): 0.3 + 0.7 * torch.rand(2, generator=gen)}, [2])
+            if trial % 2:
+                td["rts", "evidence"] = torch.rand(2, generator=gen)
+            batched = gate(td.clone())[:1]
+            single = gate(td[:1].clone())
+            for key in batched.keys(True, True):
+                assert torch.equal(single[key], batched[key]), (key, trial)
+            outcomes.add(bool(single["rts", "has_prior"]))
+    assert outcomes == {True, False}
