@@ -345,6 +345,7 @@ class PolicyAgreementGate(KeyedModule):
         self.step_count = step_count
         self.calibrate = None if calibrate is None else int(calibrate)
         self._spread: list[float] = []
+        self._scale: tuple[tuple[float, float, int], tuple[float, float]] | None = None
 
     def observe(self, chunk: torch.Tensor, mean_action: torch.Tensor) -> None:
         """Records the distances of unsteered chunks ``[B, H, A]`` (the policy's own samples,
@@ -356,6 +357,7 @@ class PolicyAgreementGate(KeyedModule):
             chunk, mean_action = self.action_transform(chunk), self.action_transform(mean_action)
         self._spread.extend(prior_disagreement(chunk, mean_action).tolist())
         del self._spread[:-self.SPREAD_WINDOW]
+        self._scale = None  # the window changed: scale() takes the median again
 
     def scale(self) -> tuple[float, float] | None:
         r"""``(low, high)`` in use: the fixed ones, or the online ones (``None`` while fewer
@@ -373,8 +375,13 @@ class PolicyAgreementGate(KeyedModule):
             return self.low, self.high
         if len(self._spread) < self.calibrate:
             return None
-        low = float(torch.tensor(self._spread).median())
-        return low, low * self.high / self.low
+        # the median of up to SPREAD_WINDOW distances (~50 us) once after each observe(),
+        # which drops the cache, not once per prior (the cache also follows the settings)
+        settings = (self.low, self.high, self.calibrate)
+        if self._scale is None or self._scale[0] != settings:
+            low = float(torch.tensor(self._spread).median())
+            self._scale = settings, (low, low * self.high / self.low)
+        return self._scale[1]
 
     def saves_a_step(self, t0: torch.Tensor) -> torch.Tensor:
         r"""``[B]`` bool: whether starting at ``t0`` saves an Euler step of ``num_steps``

@@ -151,3 +151,22 @@ def test_agreement_gate_of_one_decision_is_the_batched_gate_bit_for_bit():
                 assert torch.equal(single[key], batched[key]), (key, trial)
             outcomes.add(bool(single["rts", "has_prior"]))
     assert outcomes == {True, False}
+
+
+def test_agreement_gate_online_scale_follows_every_observation():
+    from rts_torchrl.modules.evidence import PolicyAgreementGate
+
+    gen = torch.Generator().manual_seed(1)
+    gate = PolicyAgreementGate(low=0.1, high=0.3, calibrate=4)
+    seen = []
+    for step in range(12):
+        chunk, mean = torch.randn(1, 3, 2, generator=gen), torch.randn(1, 3, 2, generator=gen)
+        gate.observe(chunk, mean)
+        seen += ((chunk - mean).pow(2).mean((-2, -1)).sqrt()).tolist()
+        if len(seen) < 4:
+            assert gate.scale() is None
+            continue
+        low = float(torch.tensor(seen).median())
+        assert gate.scale() == (low, low * 0.3 / 0.1) == gate.scale()  # cached, the same
+    gate.high = 0.5  # a changed setting is not served from the cache
+    assert gate.scale()[1] == low * 0.5 / 0.1
