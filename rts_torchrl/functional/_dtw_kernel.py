@@ -62,7 +62,8 @@ from rts_torchrl.functional._modes import kept_state
 
 __all__ = ["kernel_available", "kernel_info", "kernel_threads", "small_problem_threads",
            "cache_key", "dtw_pairs", "dtw_pairs_torch", "fused_consistency_filter",
-           "fused_karcher_mean", "fused_elite_aggregate", "fused_steer_one", "float16_scores",
+           "fused_karcher_mean", "fused_elite_aggregate", "fused_steer_one", "steer_one_call",
+           "SteerCall", "float16_scores",
            "float16_topk"]
 
 SOURCES = tuple(Path(__file__).with_name("csrc") / name for name in ("dtw.cpp", "so3.cpp",
@@ -327,10 +328,10 @@ def _open(path: Path) -> ctypes.CDLL:
                       ctypes.c_int64, ctypes.c_float, ctypes.c_float, ctypes.c_int64]
                    + [ctypes.c_void_p] * 2)
     fn.restype = ctypes.c_int64
+    steer_args = ([ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 2
+                  + [ctypes.c_void_p, ctypes.c_int64] * 3 + [ctypes.c_void_p] * 6)
     fn = lib.rts_steer_one_f32
-    fn.argtypes = ([ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 2
-                   + [ctypes.c_void_p, ctypes.c_int64] * 3 + [ctypes.c_void_p] * 6)
-    fn.restype = ctypes.c_int64
+    fn.argtypes, fn.restype = steer_args, ctypes.c_int64
     fn = lib.rts_f16_scores
     fn.argtypes = [ctypes.c_void_p] * 2 + [ctypes.c_int64] * 2 + [ctypes.c_void_p]
     fn.restype = None
@@ -685,44 +686,76 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
 
 
 _NAN = float("nan")
+_COLUMNS: dict[tuple[int, ...], tuple[ctypes.Array, int]] = {}
 
 
-def fused_steer_one(actions: Tensor, dtw_actions: Tensor | None, spread_actions: Tensor | None,
-                    sims: Tensor, mask: Tensor, episodes: Tensor | None, counted: Tensor | None,
-                    *, schedule: tuple[float, ...], fixed_t0: float | None,
-                    kappa: float | None, evidence: tuple[int, int, float, float] | None,
-                    num_steps: int | None, tau: float, euclidean, rotations, grippers,
-                    gripper_mode: str, contested: float, low: float | None,
-                    high: float | None, tol: float = 1e-6,
-                    max_iter: int = 100) -> tuple[Tensor, ...] | None:
+def _cached_columns(columns) -> tuple[ctypes.Array, int]:
+    """:func:`_columns` of a layout's column list, kept (a layout has a few)."""
+    key = tuple(columns)
+    found = _COLUMNS.get(key)
+    if found is None:
+        if len(_COLUMNS) > 64:
+            _COLUMNS.clear()
+        found = _COLUMNS[key] = _columns(key)
+    return found
+
+
+class SteerCall:
+    """One prepared call of ``rts_steer_one_f32`` (see :func:`steer_one_call`), holding every
+    buffer the kernel reads or writes; :meth:`run` runs it."""
+
+    def __init__(self, lib: ctypes.CDLL, args: tuple, keep: tuple, outputs: tuple) -> None:
+        self._lib, self._args, self._keep, self._outputs = lib, args, keep, outputs
+
+    def run(self) -> tuple[Tensor, ...] | None:
+        """``(keep [K] bool, dtw_r [K], weights [K], prior [H, A], confidence [1], t0 [1],
+        evidence [1], has_prior [1] bool, source_episodes)``, or ``None`` for a NaN/Inf window
+        or kept similarity (nothing was written)."""
+        code = self._lib.rts_steer_one_f32(*self._args)
+        if code == -1:
+            raise MemoryError("rts_torchrl steering kernel: could not allocate its work buffers")
+        if code < 0:
+            return None
+        return (*self._outputs, int(code))
+
+
+def steer_one_call(actions: Tensor, dtw_actions: Tensor | None, spread_actions: Tensor | None,
+                   sims: Tensor, mask: Tensor, episodes: Tensor | None, counted: Tensor | None,
+                   *, schedule: tuple[float, ...], fixed_t0: float | None, kappa: float | None,
+                   evidence: tuple[int, int, float, float] | None, num_steps: int | None,
+                   tau: float, euclidean, rotations, grippers, gripper_mode: str,
+                   contested: float, low: float | None, high: float | None, tol: float = 1e-6,
+                   max_iter: int = 100) -> SteerCall | None:
     """What :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` runs after retrieval for
-    one decision whose candidates can still give a prior, in one kernel call
-    (``csrc/steer.cpp``): the DTW consistency filter (``kappa``; ``None``: no filter), the
-    guidance's start time (``schedule`` = ``s_ref, s_scale, c_max, alpha, beta, gamma,
-    t_min`` of :class:`~rts_torchrl.modules.AdaptiveGuidance`, with ``evidence`` =
-    ``min_episodes, full_episodes, spread_low, spread_high`` the strengths of
+    one decision whose candidates can still give a prior, prepared as one kernel call
+    (``csrc/steer.cpp``; ``None`` without the compiled library): the DTW consistency filter
+    (``kappa``; ``None``: no filter), the guidance's start time (``schedule`` = ``s_ref,
+    s_scale, c_max, alpha, beta, gamma, t_min`` of
+    :class:`~rts_torchrl.modules.AdaptiveGuidance`, with ``evidence`` = ``min_episodes,
+    full_episodes, spread_low, spread_high`` the strengths of
     :class:`~rts_torchrl.modules.EvidenceGuidance`), the agreement gate's step rule over
-    ``num_steps`` and the elite aggregation of the kept candidates (the layout's columns,
-    as :func:`fused_elite_aggregate`).
+    ``num_steps`` and the elite aggregation of the kept candidates (the layout's columns, as
+    :func:`fused_elite_aggregate`).
 
     ``actions`` ``[K, H, A]`` float32 (environment space), ``dtw_actions`` /
-    ``spread_actions`` the same windows in the filter's / the spread's space (``None``: no
-    filter / no evidence), ``sims`` ``[K]``, ``mask`` ``[K]`` bool (the candidates kept so
+    ``spread_actions`` the same windows in the filter's / the spread's space (``None``: the
+    actions themselves), ``sims`` ``[K]``, ``mask`` ``[K]`` bool (the candidates kept so
     far), ``episodes`` ``[K]`` int64 with ``counted`` ``[K]`` bool (the rows whose source
-    episode counts; with ``evidence``). All on the CPU, C-contiguous (the caller checks).
+    episode counts; with ``evidence``). All float32 / int64 / bool on the CPU, C-contiguous
+    (the caller checks).
 
-    Returns ``(keep [K] bool, dtw_r [K], weights [K], prior [H, A], confidence [1], t0 [1],
-    evidence [1], has_prior [1] bool, source_episodes)``, or ``None`` for no compiled kernel
-    or a NaN/Inf window or kept similarity (the stages' torch paths then run and raise).
     The filter and the aggregation are the stages' kernels; the guidance sums in candidate
     order, so ``t0`` agrees with the stages' to float rounding, not bit for bit."""
     lib = _load_kernel()
     if lib is None:
         return None
     k, h, a = actions.shape
-    out = torch.empty(2 * k + h * a + 3, dtype=torch.float32)
+    tail = 2 * k + h * a
+    out = torch.empty(tail + 3, dtype=torch.float32)
     flags = torch.empty(k + 1, dtype=torch.uint8)
     m = mask.view(torch.uint8)
+    dtw_actions = actions if dtw_actions is None else dtw_actions
+    spread_actions = actions if spread_actions is None else spread_actions
     params = (ctypes.c_double * 16)(
         *schedule, _NAN if fixed_t0 is None else fixed_t0, 0.0 if kappa is None else kappa,
         *((0.0, 1.0) if evidence is None else evidence[2:]), tau, contested,
@@ -730,23 +763,27 @@ def fused_steer_one(actions: Tensor, dtw_actions: Tensor | None, spread_actions:
     ints = (ctypes.c_int64 * 7)(
         kappa is not None, evidence is not None, *((1, 1) if evidence is None else evidence[:2]),
         num_steps or 0, gripper_mode == "discrete", min(int(max_iter), 1 << 62))
-    eu, rot, grip = _columns(euclidean), _columns(rotations), _columns(grippers)
-    base = out.data_ptr()
-    code = lib.rts_steer_one_f32(
-        actions.data_ptr(), (actions if dtw_actions is None else dtw_actions).data_ptr(),
-        (actions if spread_actions is None else spread_actions).data_ptr(), sims.data_ptr(),
-        m.data_ptr(), None if episodes is None else episodes.data_ptr(),
-        None if counted is None else counted.view(torch.uint8).data_ptr(), k, h, a, params,
-        ints, eu[0], eu[1], rot[0], rot[1], grip[0], grip[1], flags.data_ptr(), base,
-        base + 4 * k, base + 8 * k, base + 4 * (2 * k + h * a), flags.data_ptr() + k)
-    if code == -1:
-        raise MemoryError("rts_torchrl steering kernel: could not allocate its work buffers")
-    if code < 0:
-        return None
-    tail = 2 * k + h * a
-    return (flags[:k].view(torch.bool), out[:k], out[k:2 * k], out[2 * k:tail].view(h, a),
-            out[tail:tail + 1], out[tail + 1:tail + 2], out[tail + 2:], flags[k:].view(torch.bool),
-            int(code))
+    eu, rot, grip = (_cached_columns(euclidean), _cached_columns(rotations),
+                     _cached_columns(grippers))
+    base, bits = out.data_ptr(), flags.data_ptr()
+    args = (actions.data_ptr(), dtw_actions.data_ptr(), spread_actions.data_ptr(),
+            sims.data_ptr(), m.data_ptr(), None if episodes is None else episodes.data_ptr(),
+            None if counted is None else counted.view(torch.uint8).data_ptr(), k, h, a, params,
+            ints, eu[0], eu[1], rot[0], rot[1], grip[0], grip[1], bits, base, base + 4 * k,
+            base + 8 * k, base + 4 * tail, bits + k)
+    outputs = (flags[:k].view(torch.bool), out[:k], out[k:2 * k], out[2 * k:tail].view(h, a),
+               out[tail:tail + 1], out[tail + 1:tail + 2], out[tail + 2:],
+               flags[k:].view(torch.bool))
+    held = (actions, dtw_actions, spread_actions, sims, m, episodes, counted, params, ints, eu,
+            rot, grip, out, flags)
+    return SteerCall(lib, args, held, outputs)
+
+
+def fused_steer_one(*args, **kwargs) -> tuple[Tensor, ...] | None:
+    """:func:`steer_one_call` run: its :meth:`SteerCall.run`, or ``None`` without the
+    compiled library or for a NaN/Inf window or kept similarity."""
+    call = steer_one_call(*args, **kwargs)
+    return None if call is None else call.run()
 
 
 def float16_scores(codes: Tensor, query: Tensor) -> Tensor | None:

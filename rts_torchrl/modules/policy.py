@@ -101,7 +101,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
     that keeps tensors and updates them in place later.
 
     A one-decision batch on the CPU whose stages after retrieval are the shipped classes (no
-    subclass, no hook) runs them in one compiled call, :meth:`_steer_in_one_call` (~150
+    subclass, no hook) runs them in one compiled call, :meth:`_one_call` (~150
     tensor ops and ~60 tensordict reads and writes fewer, ~1-2 ms of a decision): the same
     candidates, masks, weights, priors and decisions; ``t0``, ``confidence`` and
     ``evidence`` agree with the stages' torch path to float rounding (sums in candidate
@@ -258,7 +258,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
     inference_mode = True
     #: run the stages after retrieval of a one-decision batch (DTW filter, guidance, the
     #: agreement gate's step rule, aggregation) in one compiled call where each is the
-    #: shipped class, unhooked, with the policy's keys (:meth:`_steer_in_one_call`); ``False``
+    #: shipped class, unhooked, with the policy's keys (:meth:`_one_call`); ``False``
     #: runs the stages' forwards (the reference the call is tested against)
     one_call_steering = True
     _in = ()
@@ -531,14 +531,26 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
         ``found``: the retriever's search, already started on the background thread.
         """
+        self._retrieve(td, found)
+        self._steer_retrieved(td, shape, steer)
+
+    def _retrieve(self, td: TensorDictBase, found: Future | None = None) -> None:
+        """Retrieval (``found``: its search, started on the background thread) and the
+        agreement filter: the first half of :meth:`_steer`."""
         if found is None:
             self.retriever(td)
         else:
             self.retriever.write(td, found.result())
         if self.agreement_filter is not None:
             self.agreement_filter(td)
-        if self.one_call_steering and self._steer_in_one_call(td, shape, steer):
-            return
+
+    def _steer_retrieved(self, td: TensorDictBase, shape: tuple[int, int, int],
+                         steer: torch.Tensor | None) -> None:
+        """:meth:`_steer` after retrieval."""
+        if self.one_call_steering:
+            call = self._one_call(td, shape, steer)
+            if call is True or (call is not False and self._write_one_call(td, call)):
+                return
         keys = self.tensor_keys
         mask = td.get(keys.cand_mask)
         skipped = None  # (rows dropped before DTW, their source-episode count), for the log
@@ -589,7 +601,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
     def _one_call_stages(self) -> tuple | None:
         """``(DTW filter or None, guidance, aggregator, step rule or None)`` where the stages
-        after retrieval are the shipped classes :meth:`_steer_in_one_call` reproduces (no
+        after retrieval are the shipped classes :meth:`_one_call` reproduces (no
         subclass, no hook, no instance ``forward``, the policy's keys), else ``None``. Read
         from ``_modules`` (an ``nn.Module`` attribute lookup costs ~2 us)."""
         modules = self._modules
@@ -622,22 +634,23 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 return None  # a key renamed on the stage alone
         return dtw, guidance, agg, rule
 
-    def _steer_in_one_call(self, td: TensorDictBase, shape: tuple[int, int, int],
-                           steer: torch.Tensor | None) -> bool:
+    def _one_call(self, td: TensorDictBase, shape: tuple[int, int, int],
+                  steer: torch.Tensor | None) -> bool | _OneCall:
         """:meth:`_steer` after retrieval for a one-decision batch on the CPU, in Python
         numbers and one compiled call (``csrc/steer.cpp``,
-        :func:`~rts_torchrl.functional._dtw_kernel.fused_steer_one`) instead of ~150 tensor
+        :func:`~rts_torchrl.functional._dtw_kernel.steer_one_call`) instead of ~150 tensor
         ops and ~60 tensordict reads and writes (~2 ms of a decision). The same entries with
         the same values, the decisions that skip the filter and the guidance taken by the same
         Python-number tests (:meth:`_one_hopeless`); ``t0`` (and so ``confidence``,
         ``evidence``) agrees with the stages' torch path to float rounding, not bit for bit:
         its sums run in candidate order (see :attr:`one_call_steering`).
 
-        Returns ``False`` before writing anything where it does not apply: a batch of more
-        than one decision, another device or dtype, a stage that is not the shipped class
-        (:meth:`_one_call_stages`), a layout the aggregation kernel does not take, no
-        compiled kernel, or a NaN/Inf window or kept similarity (the stages' own checks then
-        raise)."""
+        Returns ``True`` where it has written the decision's entries (no candidate left, or a
+        decision that cannot get a prior), the prepared kernel call (:class:`_OneCall`, run
+        by :meth:`_write_one_call`), or ``False`` before writing anything where it
+        does not apply: a batch of more than one decision, another device or dtype, a stage
+        that is not the shipped class (:meth:`_one_call_stages`), a layout the aggregation
+        kernel does not take, or no compiled kernel."""
         stages = self._one_call_stages()
         if stages is None:
             return False
@@ -706,7 +719,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
                                       or extra.device.type != "cpu"):
                 return False
         p = guidance.params
-        out = _kernels.fused_steer_one(
+        call = _kernels.steer_one_call(
             window,
             None if dtw_actions is None else dtw_actions.contiguous(),
             None if spread_actions is None else spread_actions.contiguous(),
@@ -721,18 +734,28 @@ class RetrieveThenSteerPolicy(KeyedModule):
             euclidean=euclidean, rotations=layout.rotations, grippers=layout.grippers,
             gripper_mode=layout.gripper_mode, contested=agg.contested, low=layout.gripper_low,
             high=layout.gripper_high)
+        if call is None:
+            return False
+        return _OneCall(call, f is not None, evidence)
+
+    def _write_one_call(self, td: TensorDictBase, call: _OneCall) -> bool:
+        """Runs :meth:`_one_call`'s kernel call and writes its entries; ``False`` (nothing
+        written) where the kernel declined a NaN/Inf window or kept similarity: the stages'
+        own checks then raise."""
+        out = call.kernel.run()
         if out is None:
             return False
+        keys = self.tensor_keys
         keep, r, weights, prior, confidence, t0, strength, has, n = out
         td.set(keys.cand_mask, keep.unsqueeze(0))
-        if f is not None:
+        if call.dtw:
             td.set(keys.dtw_r, r.unsqueeze(0))
         td.set(keys.weights, weights.unsqueeze(0))
         td.set(keys.prior, prior.unsqueeze(0))
         td.set(keys.has_prior, has)
         td.set(keys.confidence, confidence)
         td.set(keys.t0, t0)
-        if evidence:
+        if call.evidence:
             td.set(keys.evidence, strength)
             td.set(keys.source_episodes, torch.tensor([n]))
         return True
@@ -982,3 +1005,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
 def _float32(value: float) -> float:
     """``value`` rounded to float32 (as a one-element float32 tensor would hold it)."""
     return struct.unpack("f", struct.pack("f", value))[0]
+
+
+@dataclass
+class _OneCall:
+    """A prepared kernel call of :meth:`RetrieveThenSteerPolicy._one_call`."""
+
+    kernel: _kernels.SteerCall
+    dtw: bool  # the DTW filter ran: dtw_r is written
+    evidence: bool  # EvidenceGuidance: evidence and source_episodes are written

@@ -159,7 +159,7 @@ def test_agreement_gate_online_scale_follows_every_observation():
     gen = torch.Generator().manual_seed(1)
     gate = PolicyAgreementGate(low=0.1, high=0.3, calibrate=4)
     seen = []
-    for step in range(12):
+    for _ in range(12):
         chunk, mean = torch.randn(1, 3, 2, generator=gen), torch.randn(1, 3, 2, generator=gen)
         gate.observe(chunk, mean)
         seen += ((chunk - mean).pow(2).mean((-2, -1)).sqrt()).tolist()

@@ -1,6 +1,6 @@
 """The stages after retrieval of a one-decision batch in one compiled call.
 
-``RetrieveThenSteerPolicy._steer_in_one_call`` (``csrc/steer.cpp``) replaces the DTW filter,
+``RetrieveThenSteerPolicy._one_call`` (``csrc/steer.cpp``) replaces the DTW filter,
 the guidance, the agreement gate's step rule and the aggregation of a one-decision batch
 whose stages are the shipped classes. Every test compares it with the stages' own forwards
 (``one_call_steering = False``) or with the paper's equations.
@@ -33,15 +33,15 @@ EXACT = (torch.bool, torch.int64, torch.uint8)
 
 @pytest.fixture
 def calls(monkeypatch):
-    """Counts the calls of the real fused kernel (which still runs)."""
+    """Counts the kernel calls the policy prepares (the real kernel still runs)."""
     count = {"n": 0}
-    real = _dtw_kernel.fused_steer_one
+    real = _dtw_kernel.steer_one_call
 
     def counting(*args, **kwargs):
         count["n"] += 1
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(_dtw_kernel, "fused_steer_one", counting)
+    monkeypatch.setattr(_dtw_kernel, "steer_one_call", counting)
     return count
 
 
@@ -230,7 +230,9 @@ def test_a_nan_window_declines_and_the_stages_raise():
     td = candidates()
     td["rts", "cand_actions"][0, 1, 0, 0] = float("nan")
     before = td.clone()
-    assert not rts._steer_in_one_call(td, (1, H, A), None)
+    call = rts._one_call(td, (1, H, A), None)
+    assert call is not True and call is not False  # prepared: the kernel finds the NaN
+    assert not rts._write_one_call(td, call)
     assert_unchanged(td, before)  # declined before writing anything
     with pytest.raises(ValueError, match="NaN"):
         rts.consistency_filter(td)
@@ -311,8 +313,8 @@ def test_an_aggregator_layout_the_kernel_does_not_take_runs_the_stages():
     memory.extend(torch.randn(4, OBS), torch.randn(4, H, A))
     rts = RetrieveThenSteerPolicy(policy, memory, k=3)
     td = candidates()
-    assert rts._steer_in_one_call(td.clone(), (1, H, A), None)
+    assert rts._one_call(td.clone(), (1, H, A), None) not in (True, False)
     rts.aggregator.layout.grippers.append(A + 3)  # edited after its checks
     before = td.clone()
-    assert not rts._steer_in_one_call(td, (1, H, A), None)
+    assert rts._one_call(td, (1, H, A), None) is False
     assert_unchanged(td, before)
