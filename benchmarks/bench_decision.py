@@ -30,6 +30,9 @@ its cap).
 With ``--torch-dtw-filter`` the forced-t0 path is also timed with the DTW consistency
 filter's torch path instead of its one-call kernel (the chunks are the same bit for bit).
 
+With ``--stage-forwards`` the forced-t0 path is also timed with the stages after retrieval
+run one by one (``one_call_steering = False``) instead of in one compiled call.
+
 With ``--float32-search`` the forced-t0 path is also timed with the memory's float32 scan
 instead of its float16 pre-scan (``SuccessMemory(float16_search=False)``; the memory uses the
 pre-scan from :attr:`~rts_torchrl.memory.Float16KeyCodes.MIN_VALUES` key values, e.g.
@@ -164,6 +167,9 @@ def main() -> int:
     parser.add_argument("--float32-search", action="store_true",
                         help="also time the forced-t0 path with the memory's float32 scan "
                              "instead of its float16 pre-scan")
+    parser.add_argument("--stage-forwards", action="store_true",
+                        help="also time the forced-t0 path with the stages' own forwards "
+                             "instead of their one compiled call (one_call_steering=False)")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
     args = parser.parse_args()
 
@@ -261,6 +267,15 @@ def main() -> int:
                 memory.float16_search = True
 
         paths["full RtS, t0 forced to 1, float32 scan"] = run_t1_float32_search
+    if args.stage_forwards:
+        def run_t1_stage_forwards():
+            rts_t1.one_call_steering = False  # the stages one by one, for this call only
+            try:
+                return rts_t1(obs.clone().set(("rts", "noise"), noise))
+            finally:
+                rts_t1.one_call_steering = True
+
+        paths["full RtS, t0 forced to 1, stage forwards"] = run_t1_stage_forwards
     timings = timeit_interleaved(
         paths,
         repeats=args.repeats,

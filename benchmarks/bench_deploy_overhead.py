@@ -18,7 +18,8 @@ replay ``rts deploy`` reports as ``results.json`` -> ``latency``) for
   (``num_steps=None``), so DTW, guidance, aggregation and the gate run on every decision
   with a candidate and the sampler starts from the prior at t0 = 1: the pipeline's own cost.
 
-With ``--torch-aggregation`` the *every stage* path is also timed with the aggregation on
+With ``--torch-aggregation`` the *every stage* path is also timed, stage by stage
+(``one_call_steering = False``), with the aggregation on
 its torch path (the compiled Karcher mean inside it) instead of the one compiled call of
 ``csrc/aggregate.cpp``, and with ``--torch-karcher`` with the torch aggregation and the
 Karcher mean's torch iteration (``csrc/so3.cpp`` off too: the path before session 12), in
@@ -28,6 +29,10 @@ With ``--no-grad`` base, full RtS and the *every stage* path are also timed with
 decisions under ``torch.no_grad`` instead of ``torch.inference_mode``
 (``RetrieveThenSteerPolicy.inference_mode = False``, the path before session 15), in the
 same interleaved run.
+
+With ``--stage-forwards`` full RtS and the *every stage* path are also timed with the stages
+after retrieval run one by one (``one_call_steering = False``, their forwards before session
+17) instead of in one compiled call.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_deploy_overhead.py`` (target: full <= 1.05x).
 """
@@ -80,6 +85,9 @@ def main() -> int:
                         help="also time full RtS and the every-stage path with "
                              "background_search=false (the prior built after the gate's "
                              "first evaluation, on the calling thread)")
+    parser.add_argument("--stage-forwards", action="store_true",
+                        help="also time full RtS and every stage with the stages' own forwards "
+                             "instead of their one compiled call (one_call_steering=False)")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
@@ -123,11 +131,20 @@ def main() -> int:
                                                          generator=gen)) for o in observations]
     paths = {"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced,
              "full RtS, t0 forced to 1, every stage": every}
+    def stage_by_stage(td):
+        """The every-stage path with the stages' forwards (the aggregation's own call)."""
+        every.one_call_steering = False
+        try:
+            return every(td)
+        finally:
+            every.one_call_steering = True
+
     if args.torch_aggregation:
         def every_torch_aggregation(td):
-            # the aggregation's torch path (what csrc/aggregate.cpp replaced), for this call only
+            # the aggregation's torch path (what csrc/aggregate.cpp replaced), for this call
+            # only, with the stages one by one (the one compiled call has it built in)
             with torch_path(_dtw_kernel, "fused_elite_aggregate"):
-                return every(td)
+                return stage_by_stage(td)
 
         paths["full RtS, t0 forced to 1, every stage, torch aggregation"] = every_torch_aggregation
     if args.torch_karcher:
@@ -135,7 +152,7 @@ def main() -> int:
             # and the Karcher mean's torch iteration (what csrc/so3.cpp replaced)
             with torch_path(_dtw_kernel, "fused_elite_aggregate"), \
                     torch_path(_dtw_kernel, "fused_karcher_mean"):
-                return every(td)
+                return stage_by_stage(td)
 
         paths["full RtS, t0 forced to 1, every stage, torch aggregation and Karcher mean"] = (
             every_torch_karcher)
@@ -159,6 +176,9 @@ def main() -> int:
         paths["full RtS, serial"] = with_setting(rts, "background_search", False)
         paths["full RtS, t0 forced to 1, every stage, serial"] = with_setting(
             every, "background_search", False)
+    if args.stage_forwards:  # the stages after retrieval one by one (before session 17)
+        paths["full RtS, stage forwards"] = with_setting(rts, "one_call_steering", False)
+        paths["full RtS, t0 forced to 1, every stage, stage forwards"] = stage_by_stage
     timings = time_decisions(paths, observations, repeats=args.repeats, warmup=1)
     t0s = [float(out["rts", "t0"]) for out in timings.outputs["full RtS"]]
     per = len(observations)
