@@ -639,7 +639,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         """:meth:`_steer` after retrieval for a one-decision batch on the CPU, in Python
         numbers and one compiled call (``csrc/steer.cpp``,
         :func:`~rts_torchrl.functional._dtw_kernel.steer_one_call`) instead of ~150 tensor
-        ops and ~60 tensordict reads and writes (~2 ms of a decision). The same entries with
+        ops and ~60 tensordict reads and writes (~1-2 ms of a decision). The same entries with
         the same values, the decisions that skip the filter and the guidance taken by the same
         Python-number tests (:meth:`_one_hopeless`); ``t0`` (and so ``confidence``,
         ``evidence``) agrees with the stages' torch path to float rounding, not bit for bit:
