@@ -601,9 +601,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
 
     def _one_call_stages(self) -> tuple | None:
         """``(DTW filter or None, guidance, aggregator, step rule or None)`` where the stages
-        after retrieval are the shipped classes :meth:`_one_call` reproduces (no
-        subclass, no hook, no instance ``forward``, the policy's keys), else ``None``. Read
-        from ``_modules`` (an ``nn.Module`` attribute lookup costs ~2 us)."""
+        after retrieval are the shipped classes :meth:`_one_call` reproduces (no subclass, no
+        hook, no method replaced on the instance, the policy's keys), else ``None``; a
+        method patched on a shipped class itself is not detected. Read from ``_modules`` (an
+        ``nn.Module`` attribute lookup costs ~2 us)."""
         modules = self._modules
         dtw, guidance, agg = (modules.get("consistency_filter"), modules.get("guidance"),
                               modules.get("aggregator"))
@@ -625,11 +626,15 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if hooks._global_forward_hooks or hooks._global_forward_pre_hooks:
             return None
         keys = vars(self._tensor_keys).items()
-        for stage in (guidance, agg, dtw):
+        for stage in (guidance, agg, dtw, rule):
             if stage is None:
                 continue
-            if stage._forward_hooks or stage._forward_pre_hooks or "forward" in vars(stage):
-                return None
+            if stage._forward_hooks or stage._forward_pre_hooks or any(
+                    callable(value) for name, value in vars(stage).items()
+                    if name != "action_transform"):
+                return None  # a hook, or a method replaced on the instance (forward, ...)
+            if stage is rule:
+                continue
             if not vars(stage._tensor_keys).items() <= keys:
                 return None  # a key renamed on the stage alone
         return dtw, guidance, agg, rule
@@ -660,10 +665,14 @@ class RetrieveThenSteerPolicy(KeyedModule):
         sims = td.get(keys.sims)
         layout = agg.layout
         if (mask.shape[0] != 1 or actions.device.type != "cpu" or sims.device.type != "cpu"
-                or actions.dtype != torch.float32 or sims.dtype != torch.float32
+                or mask.device.type != "cpu" or actions.dtype != torch.float32
+                or sims.dtype != torch.float32 or mask.dtype != torch.bool
                 or actions.ndim != 4 or actions.shape[-1] != layout.action_dim
-                or actions.shape[-2] == 0 or actions.shape[1] == 0):
-            return False
+                or actions.shape[-2] == 0 or actions.shape[1] == 0
+                or sims.shape != actions.shape[:2] or mask.shape != actions.shape[:2]):
+            return False  # candidates of a retriever of your own: the stages say what is wrong
+        if f is None and td.get(keys.dtw_r, None) is not None:
+            return False  # the guidance reads an input's dtw_r where no DTW filter runs
         if not (0.0 < agg.tau < math.inf and 0.0 <= agg.contested <= 1.0
                 and layout.gripper_mode in ("continuous", "discrete")):
             return False  # the stages' checks say what is wrong
@@ -680,7 +689,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
         episodes = counted = None
         n_before = 0
         if evidence:
-            rows = td.get(keys.cand_index)[0]
+            rows = td.get(keys.cand_index)
+            if rows.shape != mask.shape or rows.dtype != torch.int64:
+                return False
+            rows = rows[0]
             counted = rows >= 0
             episodes = self.memory.column("episode", rows.clamp_min(0)).to(torch.int64).contiguous()
             n_before = len({e for e, c, m in zip(episodes.tolist(), counted.tolist(), kept)

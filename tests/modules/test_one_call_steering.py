@@ -318,3 +318,52 @@ def test_an_aggregator_layout_the_kernel_does_not_take_runs_the_stages():
     before = td.clone()
     assert rts._one_call(td, (1, H, A), None) is False
     assert_unchanged(td, before)
+
+
+def test_a_kept_candidate_without_a_memory_row_counts_for_neither_episodes_nor_spread():
+    # a retriever of your own may keep a slot with cand_index -1: EvidenceGuidance measures
+    # the spread and the episodes over the valid rows only, and so does the call
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(7)
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(4, OBS, generator=gen), torch.randn(4, H, A, generator=gen),
+                  episode=torch.arange(4))
+    guidance = EvidenceGuidance(memory, s_ref=0.9, s_scale=0.05, min_episodes=2,
+                                full_episodes=3, spread_low=0.1, spread_high=3.0)
+    rts = RetrieveThenSteerPolicy(policy, memory, k=4, use_dtw=False, guidance=guidance)
+    td = candidates(k=4, seed=7)
+    td["rts", "cand_index"] = torch.tensor([[0, 1, 2, -1]])
+    td["rts", "cand_actions"][0, 3] += 5.0  # far away: it would widen the spread
+    staged, fused = td.clone(), td.clone()
+    rts.one_call_steering = False
+    rts._steer_retrieved(staged, (1, H, A), None)
+    rts.one_call_steering = True
+    rts._steer_retrieved(fused, (1, H, A), None)
+    assert int(fused["rts", "source_episodes"]) == 3
+    assert_same_entries(staged, fused)
+
+
+def test_candidates_the_call_cannot_read_run_the_stages():
+    _, policy = flow_policy()
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(4, OBS), torch.randn(4, H, A), episode=torch.arange(4))
+    rts = RetrieveThenSteerPolicy(policy, memory, k=3, guidance=EvidenceGuidance(
+        memory, s_ref=0.9, min_episodes=1, full_episodes=2))
+    assert rts._one_call(candidates(), (1, H, A), None) not in (True, False)
+    cases = {"an integer mask": ("cand_mask", torch.tensor([[0, 1, 1]])),
+             "similarities of another K": ("sims", torch.full((1, 2), 0.95)),
+             "a mask of another K": ("cand_mask", torch.ones(1, 4, dtype=torch.bool)),
+             "rows of another K": ("cand_index", torch.arange(2).unsqueeze(0))}
+    for name, (key, value) in cases.items():
+        td = candidates()
+        td["rts", key] = value
+        assert rts._one_call(td, (1, H, A), None) is False, name
+    # an input's dtw_r where no DTW filter runs: the guidance reads it
+    plain = RetrieveThenSteerPolicy(policy, memory, k=3, use_dtw=False)
+    td = candidates()
+    assert plain._one_call(td.clone(), (1, H, A), None) not in (True, False)
+    td["rts", "dtw_r"] = torch.rand(1, 3)
+    assert plain._one_call(td, (1, H, A), None) is False
+    # a method replaced on a stage's instance
+    plain.aggregator.aggregate = lambda actions, sims, mask: None
+    assert plain._one_call_stages() is None

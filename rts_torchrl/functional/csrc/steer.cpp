@@ -13,6 +13,10 @@
 #include <new>
 #include <vector>
 
+#if defined(__clang__)
+#pragma clang fp contract(off)  // clang ignores the optimize attribute below
+#endif
+
 extern "C" void rts_dtw_consistency_filter_f32(const float* chunks, const uint8_t* mask,
                                                int64_t batch, int64_t k, int64_t rows,
                                                int64_t dims, float kappa, float* r_out,
@@ -159,7 +163,10 @@ int64_t rts_steer_one_f32(const float* actions, const float* dtw_actions,
           (static_cast<float>(n) - static_cast<float>(f[2]) + 1.0f)
               / static_cast<float>(f[3] - f[2] + 1),
           0.0f, 1.0f);
-      const float spread = spread_of(spread_actions, keep, k, ha);
+      // the spread of the kept candidates with a valid memory row, as the episode count
+      std::vector<uint8_t> valid(static_cast<size_t>(k));
+      for (int64_t j = 0; j < k; ++j) valid[j] = keep[j] && counted[j];
+      const float spread = spread_of(spread_actions, valid.data(), k, ha);
       const float lam_d = clampf((static_cast<float>(p[10]) - spread)
                                      / static_cast<float>(p[10] - p[9]),
                                  0.0f, 1.0f);
