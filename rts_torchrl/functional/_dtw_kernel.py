@@ -622,6 +622,20 @@ def _columns(columns) -> tuple[ctypes.Array, int]:
     return (ctypes.c_int64 * max(len(values), 1))(*values), len(values)
 
 
+_COLUMNS: dict[tuple[int, ...], tuple[ctypes.Array, int]] = {}
+
+
+def _cached_columns(columns) -> tuple[ctypes.Array, int]:
+    """:func:`_columns` of a layout's column list, kept (a layout has a few)."""
+    key = tuple(columns)
+    found = _COLUMNS.get(key)
+    if found is None:
+        if len(_COLUMNS) > 64:
+            _COLUMNS.clear()
+        found = _COLUMNS[key] = _columns(key)
+    return found
+
+
 def _aggregate_call(lib: ctypes.CDLL, actions: Tensor, sims: Tensor, mask: Tensor, tau: float,
                     euclidean, rotations, grippers, gripper_mode: str, contested: float,
                     low: float | None, high: float | None, tol: float,
@@ -634,7 +648,8 @@ def _aggregate_call(lib: ctypes.CDLL, actions: Tensor, sims: Tensor, mask: Tenso
     b, k, h, a = flat.shape
     prior = torch.empty(b, h, a, dtype=torch.float32)
     weights = torch.empty(b, k, dtype=torch.float32)
-    eu, rot, grip = _columns(euclidean), _columns(rotations), _columns(grippers)
+    eu, rot, grip = (_cached_columns(euclidean), _cached_columns(rotations),
+                     _cached_columns(grippers))
     code = lib.rts_elite_aggregate_f32(
         flat.data_ptr(), s.data_ptr(), m.data_ptr(), b, k, h, a, tau, eu[0], eu[1], rot[0],
         rot[1], grip[0], grip[1], int(gripper_mode == "discrete"), contested,
@@ -644,6 +659,18 @@ def _aggregate_call(lib: ctypes.CDLL, actions: Tensor, sims: Tensor, mask: Tenso
     if code < 0:
         raise MemoryError("rts_torchrl aggregation kernel: could not allocate its work buffers")
     return None if code else (prior, weights)
+
+
+def _aggregation_takes(tau: float, contested: float, gripper_mode: str, euclidean, rotations,
+                       grippers, size: int) -> bool:
+    """Whether the aggregation kernel takes these settings and layout columns: otherwise the
+    torch path's checks say what is wrong, or (a column outside an action of ``size``, a
+    layout edited after its checks) the kernel would read out of bounds."""
+    if not (0.0 < tau < math.inf and 0.0 <= contested <= 1.0) or gripper_mode not in (
+            "continuous", "discrete"):
+        return False
+    columns = [*euclidean, *grippers, *(c + i for c in rotations for i in range(3))]
+    return all(0 <= c < size for c in columns)
 
 
 def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: float, euclidean,
@@ -671,13 +698,9 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
         return None
     if torch.is_grad_enabled() and (actions.requires_grad or sims.requires_grad):
         return None
-    if (mask.dtype != torch.bool or not (0.0 < tau < math.inf and 0.0 <= contested <= 1.0)
-            or gripper_mode not in ("continuous", "discrete")):
-        return None  # the torch path's checks say what is wrong
-    size = actions.shape[-1]
-    columns = [*euclidean, *grippers, *(c + i for c in rotations for i in range(3))]
-    if any(not 0 <= c < size for c in columns):
-        return None  # a layout edited after its checks: the kernel would read out of bounds
+    if mask.dtype != torch.bool or not _aggregation_takes(
+            tau, contested, gripper_mode, euclidean, rotations, grippers, actions.shape[-1]):
+        return None
     lib = _load_kernel()
     if lib is None:
         return None
@@ -686,20 +709,6 @@ def fused_elite_aggregate(actions: Tensor, sims: Tensor, mask: Tensor, tau: floa
 
 
 _NAN = float("nan")
-_COLUMNS: dict[tuple[int, ...], tuple[ctypes.Array, int]] = {}
-
-
-def _cached_columns(columns) -> tuple[ctypes.Array, int]:
-    """:func:`_columns` of a layout's column list, kept (a layout has a few)."""
-    key = tuple(columns)
-    found = _COLUMNS.get(key)
-    if found is None:
-        if len(_COLUMNS) > 64:
-            _COLUMNS.clear()
-        found = _COLUMNS[key] = _columns(key)
-    return found
-
-
 class SteerCall:
     """One prepared call of ``rts_steer_one_f32`` (see :func:`steer_one_call`), holding every
     buffer the kernel reads or writes; :meth:`run` runs it."""
@@ -728,7 +737,8 @@ def steer_one_call(actions: Tensor, dtw_actions: Tensor | None, spread_actions: 
                    max_iter: int = 100) -> SteerCall | None:
     """What :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` runs after retrieval for
     one decision whose candidates can still give a prior, prepared as one kernel call
-    (``csrc/steer.cpp``; ``None`` without the compiled library): the DTW consistency filter
+    (``csrc/steer.cpp``; ``None`` without the compiled library or for settings or layout
+    columns the aggregation kernel does not take): the DTW consistency filter
     (``kappa``; ``None``: no filter), the guidance's start time (``schedule`` = ``s_ref,
     s_scale, c_max, alpha, beta, gamma, t_min`` of
     :class:`~rts_torchrl.modules.AdaptiveGuidance`, with ``evidence`` = ``min_episodes,
@@ -747,9 +757,10 @@ def steer_one_call(actions: Tensor, dtw_actions: Tensor | None, spread_actions: 
     The filter and the aggregation are the stages' kernels; the guidance sums in candidate
     order, so ``t0`` agrees with the stages' to float rounding, not bit for bit."""
     lib = _load_kernel()
-    if lib is None:
-        return None
     k, h, a = actions.shape
+    if lib is None or not _aggregation_takes(tau, contested, gripper_mode, euclidean, rotations,
+                                             grippers, a):
+        return None
     tail = 2 * k + h * a
     out = torch.empty(tail + 3, dtype=torch.float32)
     flags = torch.empty(k + 1, dtype=torch.uint8)

@@ -204,14 +204,9 @@ class EvidenceGuidance(AdaptiveGuidance):
         steer = tensordict.get(self.tensor_keys.steer, None)
         if floor.shape == (1,) and floor.device.type == "cpu":
             # one decision: Python numbers (a bound, 3 roundings of forward's float lower)
-            n, value = count.tolist()[0], floor.tolist()[0]
-            strength = _evidence_strength_of_number(n, self.min_episodes, self.full_episodes)
-            if strength == 0.0 or value >= 1.0 or (steer is not None
-                                                   and not bool(steer.reshape(-1)[0])):
-                value = 1.0  # the batched path's exact 1 (no strength, no kept candidate)
-            else:
-                value = 1.0 - strength * (1.0 - value) - 3 * self.ROUNDING_MARGIN
-            return floor.new_tensor([value])
+            steered = steer is None or bool(steer.reshape(-1)[0])
+            return floor.new_tensor([self._floor_of_one(count.tolist()[0], floor.tolist()[0],
+                                                        steered)])
         strength = evidence_strength(count, min_episodes=self.min_episodes,
                                      full_episodes=self.full_episodes)
         floor = evidence_t0(floor, strength.to(floor.dtype))
@@ -219,6 +214,14 @@ class EvidenceGuidance(AdaptiveGuidance):
             floor = torch.where(steer.reshape(floor.shape).to(torch.bool), floor,
                                 torch.ones_like(floor))
         return floor
+
+    def _floor_of_one(self, episodes: int, floor: float, steered: bool) -> float:
+        """:meth:`t0_floor` of one decision in Python numbers, from its distinct source
+        episodes and the schedule's floor (a bound, 3 roundings of forward's float lower)."""
+        strength = _evidence_strength_of_number(episodes, self.min_episodes, self.full_episodes)
+        if strength == 0.0 or floor >= 1.0 or not steered:
+            return 1.0  # the batched path's exact 1 (no strength, no kept candidate)
+        return 1.0 - strength * (1.0 - floor) - 3 * self.ROUNDING_MARGIN
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
@@ -489,6 +492,7 @@ class PolicyAgreementGate(KeyedModule):
         if evidence is not None:
             value = f32(evidence.tolist()[0]) * strength if has else 0.0
             tensordict.set(keys.evidence, evidence.new_tensor([float(value)]))
+
 
 class PolicyAgreementFilter(KeyedModule):
     r"""Drops retrieved candidates the frozen policy disagrees with, before DTW and aggregation.

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import struct
 from concurrent.futures import Future, wait
 from dataclasses import dataclass
@@ -15,7 +14,7 @@ from tensordict.utils import NestedKey, unravel_key
 
 from rts_torchrl.functional import _dtw_kernel as _kernels
 from rts_torchrl.functional._checks import check_finite
-from rts_torchrl.functional.evidence import _evidence_strength_of_number, flow_mean_action
+from rts_torchrl.functional.evidence import flow_mean_action
 from rts_torchrl.keys import (
     ACTION_CHUNK_KEY,
     AGREEMENT_KEY,
@@ -509,7 +508,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         """The agreement gate where its step rule holds before its own scaling of ``t0``
         (``num_steps >= 2``: a start time that saves no step is above 0.5, where the gate's
         start time is never earlier in float arithmetic either), else ``None``."""
-        gate = self.agreement_gate
+        gate = self._modules.get("agreement_gate")  # None or a module (attribute lookup ~2 us)
         if gate is None or gate.num_steps is None or gate.num_steps < 2:
             return None
         return gate
@@ -608,15 +607,13 @@ class RetrieveThenSteerPolicy(KeyedModule):
         modules = self._modules
         dtw, guidance, agg = (modules.get("consistency_filter"), modules.get("guidance"),
                               modules.get("aggregator"))
-        gate = modules.get("agreement_gate")
         if (type(guidance) not in (AdaptiveGuidance, EvidenceGuidance)
                 or type(agg) is not EliteAggregator
                 or (dtw is not None and type(dtw) is not DTWConsistencyFilter)):
             return None
         if type(guidance) is EvidenceGuidance and guidance.memory is not self.memory:
             return None
-        rule = gate if gate is not None and gate.num_steps is not None and gate.num_steps >= 2 \
-            else None  # _step_rule
+        rule = self._step_rule()
         if rule is not None and (rule.step_count is not None
                                  or type(rule).saves_a_step is not PolicyAgreementGate.saves_a_step
                                  or type(rule).saves_a_step_of
@@ -673,14 +670,6 @@ class RetrieveThenSteerPolicy(KeyedModule):
             return False  # candidates of a retriever of your own: the stages say what is wrong
         if f is None and td.get(keys.dtw_r, None) is not None:
             return False  # the guidance reads an input's dtw_r where no DTW filter runs
-        if not (0.0 < agg.tau < math.inf and 0.0 <= agg.contested <= 1.0
-                and layout.gripper_mode in ("continuous", "discrete")):
-            return False  # the stages' checks say what is wrong
-        euclidean = layout.euclidean  # a property: computed on each read
-        columns = [*euclidean, *layout.grippers,
-                   *(c + i for c in layout.rotations for i in range(3))]
-        if any(not 0 <= c < layout.action_dim for c in columns):
-            return False
         kept = mask.tolist()[0]
         if not any(kept):
             self._fill_without_prior(td, shape)
@@ -705,12 +694,9 @@ class RetrieveThenSteerPolicy(KeyedModule):
             floor = guidance._one_row_floor(sims.tolist()[0], kept, torch.finfo(sims.dtype).eps)
             if floor is None:
                 return False  # a NaN/Inf kept similarity: the stages raise
-            floor = _float32(floor)  # t0_floor's one-element float32 tensor
+            floor = _float32(floor)  # t0_floor's one-element float32 tensors
             if evidence:
-                strength = _evidence_strength_of_number(n_before, guidance.min_episodes,
-                                                        guidance.full_episodes)
-                floor = 1.0 if strength == 0.0 or floor >= 1.0 else _float32(
-                    1.0 - strength * (1.0 - floor) - 3 * guidance.ROUNDING_MARGIN)
+                floor = _float32(guidance._floor_of_one(n_before, floor, True))
             hopeless = not rule.saves_a_step_of(floor, torch.float32)
         if hopeless:
             td.set(keys.cand_mask, torch.zeros_like(mask))
@@ -743,10 +729,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
             evidence=((guidance.min_episodes, guidance.full_episodes, guidance.spread_low,
                        guidance.spread_high) if evidence else None),
             num_steps=None if rule is None else rule.num_steps, tau=agg.tau,
-            euclidean=euclidean, rotations=layout.rotations, grippers=layout.grippers,
+            euclidean=layout.euclidean, rotations=layout.rotations, grippers=layout.grippers,
             gripper_mode=layout.gripper_mode, contested=agg.contested, low=layout.gripper_low,
             high=layout.gripper_high)
-        if call is None:
+        if call is None:  # no compiled kernel, or a layout it does not take
             return False
         return _OneCall(call, f is not None, evidence)
 

@@ -71,6 +71,15 @@ def assert_unchanged(td, before):
         torch.testing.assert_close(td[key], before[key], rtol=0, atol=0, equal_nan=True)
 
 
+def mixed_setup():
+    """A policy, three observations and noises, and the shortcut tests' mixed memory."""
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(3, OBS, generator=gen)
+    noise = torch.randn(3, H, A, generator=gen)
+    return policy, obs, noise, mixed_memory(policy, obs, noise)
+
+
 def gated_rts(policy, memory, guidance, gate):
     agreement = None
     if gate != "none":
@@ -84,11 +93,7 @@ def gated_rts(policy, memory, guidance, gate):
 @pytest.mark.parametrize("gate", ["none", "gate", "gate without step rule"])
 @pytest.mark.parametrize("steer", [None, True, False])
 def test_one_call_writes_the_stages_entries(guidance, gate, steer, calls):
-    _, policy = flow_policy()
-    gen = torch.Generator().manual_seed(0)
-    obs = torch.randn(3, OBS, generator=gen)
-    noise = torch.randn(3, H, A, generator=gen)
-    memory = mixed_memory(policy, obs, noise)
+    policy, obs, noise, memory = mixed_setup()
     rts = gated_rts(policy, memory, guidance, gate)
     priors = candidates_left = 0
     for row in range(3):
@@ -113,11 +118,7 @@ def test_one_call_writes_the_stages_entries(guidance, gate, steer, calls):
 
 
 def test_one_call_runs_on_the_shipped_stages_and_builds_priors(calls):
-    _, policy = flow_policy()
-    gen = torch.Generator().manual_seed(0)
-    obs = torch.randn(3, OBS, generator=gen)
-    noise = torch.randn(3, H, A, generator=gen)
-    memory = mixed_memory(policy, obs, noise)
+    policy, obs, noise, memory = mixed_setup()
     rts = gated_rts(policy, memory, "evidence", "gate")
     td = TensorDict({"observation": obs[:1], ("rts", "noise"): noise[:1]}, [1])
     staged, fused = both_paths(rts, td)
@@ -243,11 +244,7 @@ class CountingGuidance(Counting, AdaptiveGuidance):
 
 
 def test_a_stage_of_your_own_runs_its_forward(calls):
-    _, policy = flow_policy()
-    gen = torch.Generator().manual_seed(0)
-    obs = torch.randn(3, OBS, generator=gen)
-    noise = torch.randn(3, H, A, generator=gen)
-    memory = mixed_memory(policy, obs, noise)
+    policy, obs, noise, memory = mixed_setup()
     td = TensorDict({"observation": obs[:1], ("rts", "noise"): noise[:1]}, [1])
     # a subclass
     rts = RetrieveThenSteerPolicy(policy, memory, k=6, gamma_sim=0.9,
@@ -278,11 +275,7 @@ def test_a_stage_of_your_own_runs_its_forward(calls):
 
 
 def test_one_call_in_the_background_decides_as_on_the_caller():
-    _, policy = flow_policy()
-    gen = torch.Generator().manual_seed(0)
-    obs = torch.randn(3, OBS, generator=gen)
-    noise = torch.randn(3, H, A, generator=gen)
-    memory = mixed_memory(policy, obs, noise)
+    policy, obs, noise, memory = mixed_setup()
     gate = dict(agreement_gate=PolicyAgreementGate(low=0.15, high=0.3,
                                                    action_transform=policy.normalize,
                                                    num_steps=policy.num_steps))
