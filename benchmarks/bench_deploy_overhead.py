@@ -16,7 +16,12 @@ replay ``rts deploy`` reports as ``results.json`` -> ``latency``) for
   runs retrieval only;
 - ``full RtS, t0 forced to 1, every stage``: the same with the gate's step rule off
   (``num_steps=None``), so DTW, guidance, aggregation and the gate run on every decision
-  with a candidate and the sampler starts from the prior at t0 = 1: the pipeline's own cost.
+  with a candidate and the sampler starts from the prior at t0 = 1: the pipeline's own cost;
+- ``full RtS, no candidate passes the similarity gate``: the same policy with the retriever's
+  gate at ``+inf``: the key, the search, the candidates' windows, the policy's mean action
+  and the agreement gate run, then the decision takes its no-prior values. The least a
+  decision that retrieves costs in this pipeline (what a memory that never helps costs),
+  against which *full RtS* <= 1.0x on a memory that rarely steers is to be read.
 
 With ``--torch-aggregation`` the *every stage* path is also timed, stage by stage
 (``one_call_steering = False``), with the aggregation on
@@ -112,6 +117,8 @@ def main() -> int:
     if every.agreement_gate is not None:
         every.agreement_gate.num_steps = None  # no step rule: priors that agree are kept
     every.set_keys()
+    nothing = make_policy(cfg, frozen, memory, "rts")
+    nothing.retriever.gamma_sim = float("inf")  # no candidate is kept
 
     # observations of fresh episodes (new seeds), decided by RtS as in the deployment
     env = make_env(cfg, frozen)
@@ -130,7 +137,8 @@ def main() -> int:
     observations = [o.set(("rts", "noise"), torch.randn(frozen.chunk_size, frozen.action_dim,
                                                          generator=gen)) for o in observations]
     paths = {"base": base, "full RtS": rts, "full RtS, t0 forced to 1": forced,
-             "full RtS, t0 forced to 1, every stage": every}
+             "full RtS, t0 forced to 1, every stage": every,
+             "full RtS, no candidate passes the similarity gate": nothing}
     def stage_by_stage(td):
         """The every-stage path with the stages' forwards (the aggregation's own call)."""
         every.one_call_steering = False
@@ -208,6 +216,8 @@ def main() -> int:
     pipeline = paired("full RtS, t0 forced to 1, every stage")
     verdicts = [("full RtS <= 1.05x", ok), ("full RtS <= 1.0x", ratio <= 1.0),
                 ("every stage at t0 = 1 <= 1.03x", pipeline <= 1.03)]
+    floor = paired("full RtS, no candidate passes the similarity gate")
+    print(f"a decision whose retrieval keeps no candidate: {floor:.3f}x")
     line = "; ".join(f"{name}: {'met' if met else 'NOT met'}" for name, met in verdicts)
     print(f"targets: {line}")
     if not args.no_write:
@@ -222,7 +232,9 @@ def main() -> int:
             + ". With the policy-agreement gate, a t0 forced to 1 saves no Euler step, so the "
             "gate would drop every prior: the pipeline drops them before DTW (guidance "
             "`t0_floor`), and the row *every stage* turns the gate's step rule off to time "
-            "the whole pipeline.",
+            "the whole pipeline. The row *no candidate passes the similarity gate* is the "
+            f"least a decision that retrieves costs here ({floor:.3f}x): the key, the search, "
+            "the candidates' windows, the mean action and the gate, no prior.",
         ])
         title = "Decision overhead in a real deployment"
         if args.layout != parser.get_default("layout"):  # another memory: its own section
