@@ -55,6 +55,21 @@ from rts_torchrl.policies.base import GenerativePolicy, freeze
 
 __all__ = ["RetrieveThenSteerPolicy"]
 
+#: ``(class, name, method)`` of the shipped stages' methods whose work the one call
+#: (:meth:`RetrieveThenSteerPolicy._one_call`) does, as imported: a method patched on its class
+#: afterwards (``EliteAggregator.forward = counting``, e.g. to instrument it) makes the
+#: decisions run the stages' forwards again
+_ONE_CALL_METHODS = tuple(
+    (cls, name, getattr(cls, name)) for cls, names in (
+        (DTWConsistencyFilter, ("forward",)),
+        (AdaptiveGuidance, ("forward", "t0_floor", "_schedule_floor", "_one_row_floor")),
+        (EvidenceGuidance, ("forward", "t0_floor", "_schedule_floor", "_one_row_floor",
+                            "_floor_of_one", "can_steer",
+                            "source_episode_count", "_source_episodes", "_candidate_episodes")),
+        (EliteAggregator, ("forward", "aggregate")),
+        (PolicyAgreementGate, ("saves_a_step", "saves_a_step_of")),
+    ) for name in names)
+
 
 class RetrieveThenSteerPolicy(KeyedModule):
     """Retrieve-then-Steer around a frozen generative policy.
@@ -100,7 +115,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
     that keeps tensors and updates them in place later.
 
     A one-decision batch on the CPU whose stages after retrieval are the shipped classes (no
-    subclass, no hook) runs them in one compiled call, :meth:`_one_call` (~150
+    subclass, no hook, no method patched on them) runs them in one compiled call, :meth:`_one_call` (~150
     tensor ops and ~60 tensordict reads and writes fewer, ~1-2 ms of a decision): the same
     candidates, masks, weights, priors and decisions; ``t0``, ``confidence`` and
     ``evidence`` agree with the stages' torch path to float rounding (sums in candidate
@@ -601,9 +616,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
     def _one_call_stages(self) -> tuple | None:
         """``(DTW filter or None, guidance, aggregator, step rule or None)`` where the stages
         after retrieval are the shipped classes :meth:`_one_call` reproduces (no subclass, no
-        hook, no method replaced on the instance, the policy's keys), else ``None``; a
-        method patched on a shipped class itself is not detected. Read from ``_modules`` (an
-        ``nn.Module`` attribute lookup costs ~2 us)."""
+        hook, no method replaced on the instance or patched on the class, the policy's keys),
+        else ``None``. Read from ``_modules`` (an ``nn.Module`` attribute lookup costs
+        ~2 us)."""
+        for cls, name, method in _ONE_CALL_METHODS:
+            if getattr(cls, name) is not method:
+                return None  # patched on the shipped class: its stages run
         modules = self._modules
         dtw, guidance, agg = (modules.get("consistency_filter"), modules.get("guidance"),
                               modules.get("aggregator"))

@@ -274,6 +274,44 @@ def test_a_stage_of_your_own_runs_its_forward(calls):
     assert calls["n"] == 1
 
 
+@pytest.mark.parametrize("cls, name", [
+    ("EliteAggregator", "forward"),
+    ("DTWConsistencyFilter", "forward"),
+    ("AdaptiveGuidance", "_schedule_floor"),
+    ("EvidenceGuidance", "can_steer"),
+    ("PolicyAgreementGate", "saves_a_step_of"),
+])
+def test_a_method_patched_on_a_shipped_class_runs_the_stages(cls, name, calls, monkeypatch):
+    from rts_torchrl.modules import DTWConsistencyFilter, EliteAggregator
+
+    classes = {c.__name__: c for c in (EliteAggregator, DTWConsistencyFilter, AdaptiveGuidance,
+                                       EvidenceGuidance, PolicyAgreementGate)}
+    policy, obs, noise, memory = mixed_setup()
+    td = TensorDict({"observation": obs[:1], ("rts", "noise"): noise[:1]}, [1])
+    rts = gated_rts(policy, memory, "evidence", "gate")
+    expected = rts(td.clone())
+    assert calls["n"] == 1  # the one call, as shipped
+    seen = []
+    original = getattr(classes[cls], name)
+
+    def counting(self, *args, **kwargs):  # e.g. instrumentation: the same result, counted
+        seen.append(name)
+        return original(self, *args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(classes[cls], name, counting)
+        assert rts._one_call_stages() is None
+        out = rts(td.clone())
+    assert seen and calls["n"] == 1  # the patched method ran, the kernel did not
+    rts.one_call_steering = False
+    staged = rts(td.clone())
+    assert_same_entries(staged, out, atol=0)  # the stages' own result
+    assert_same_entries(staged, expected)
+    rts.one_call_steering = True
+    rts(td.clone())  # the patch undone: the one call again
+    assert calls["n"] == 2
+
+
 def test_one_call_in_the_background_decides_as_on_the_caller():
     policy, obs, noise, memory = mixed_setup()
     gate = dict(agreement_gate=PolicyAgreementGate(low=0.15, high=0.3,
