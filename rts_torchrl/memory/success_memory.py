@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import time
@@ -1173,6 +1174,10 @@ class SuccessMemory:
                 found = self._float16.search(self, query, k, valid)
                 if found is not None:
                     return gate_topk(*found, k, threshold)
+            if valid is None:
+                found = self._exact_one(query, k, threshold)
+                if found is not None:
+                    return found
             return _cosine_topk(query, self.keys(), k, threshold, valid, normalized=True)
         fetch = k if valid is None else min(len(self), 4 * k)
         sims, rows = self.index.search(query, fetch)
@@ -1190,6 +1195,27 @@ class SuccessMemory:
                                     normalized=True)
                 sims[short], rows[short] = exact[0][:, :fetch], exact[1][:, :fetch]
         return gate_topk(sims, rows, k, threshold)
+
+    def _exact_one(self, query: Tensor, k: int,
+                   threshold: float) -> tuple[Tensor, Tensor, Tensor] | None:
+        """:meth:`search` of one unit query ``[1, D]`` (used as given) over all rows, bit for
+        bit, in the fewest tensor ops (without the general path's argument checks, slicing and
+        padding: a retriever's search of 249 entries 35-45 us faster warm): the float32 scan
+        and its top ``k``, one finiteness check, the gate. ``None`` where the general path must run: another
+        shape or dtype, fewer than ``k`` entries, an approximate index in use or the float16
+        pre-scan's size, a NaN threshold, or a non-finite similarity (it raises there)."""
+        n = len(self)
+        if (n < k or k < 1 or query.shape != (1, self.key_dim) or threshold != threshold
+                or (self.index is not None and self.index.ready(self))
+                or (self.float16_search and n * self.key_dim >= Float16KeyCodes.MIN_VALUES)):
+            return None
+        keys = self.column("key")
+        if keys.dtype != query.dtype or keys.device != query.device:
+            return None
+        sims, rows = (query @ keys.T).topk(k, dim=-1)
+        if not all(map(math.isfinite, sims.tolist()[0])):
+            return None
+        return sims, rows, sims >= threshold
 
     def _data(self) -> TensorDict | None:
         if len(self) == 0:

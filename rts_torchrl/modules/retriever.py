@@ -96,6 +96,10 @@ class SuccessRetriever(KeyedModule):
             return (query.new_full((batch, self.k), float("-inf")),
                     torch.zeros(batch, self.k, dtype=torch.long, device=query.device),
                     torch.zeros(batch, self.k, dtype=torch.bool, device=query.device))
+        if self.task is None:  # one query over a small memory: its exact scan, lean
+            found = memory._exact_one(query, self.k, self.gamma_sim)
+            if found is not None:
+                return found
         # exact, or the memory's approximate index once it is large enough
         return memory.search(query, self.k, self.gamma_sim, valid=memory.task_mask(self.task),
                              normalized=True)
@@ -110,7 +114,9 @@ class SuccessRetriever(KeyedModule):
             actions = sims.new_zeros(batch, self.k, horizon, adim)
         else:
             actions = memory.column("actions", index.reshape(-1))
-            actions = actions.reshape(batch, self.k, horizon, adim).to(sims)
+            actions = actions.reshape(batch, self.k, horizon, adim)
+            if actions.dtype != sims.dtype or actions.device != sims.device:
+                actions = actions.to(sims)
         tensordict.set(self.tensor_keys.sims, sims)
         tensordict.set(self.tensor_keys.cand_index, index)
         tensordict.set(self.tensor_keys.cand_actions, actions)

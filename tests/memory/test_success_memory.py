@@ -961,3 +961,49 @@ class TestSignalsAtTheDoor:
         with pytest.raises(ValueError, match="final_signal.*outside \\[0, 4\\]"):
             memory.commit(0, final_signal=torch.tensor(5))
         assert memory.commit(0, final_signal=torch.tensor(4)).written == 1
+
+
+class TestExactOneQuery:
+    """``SuccessMemory._exact_one``: the exact search of one unit query in the fewest ops,
+    bit for bit the general path's, or ``None`` where that path must run."""
+
+    def memory(self, n=30, d=8, seed=0):
+        gen = torch.Generator().manual_seed(seed)
+        memory = SuccessMemory(d, 2, 1)
+        memory.extend(torch.randn(n, d, generator=gen), torch.zeros(n, 2, 1))
+        query = torch.nn.functional.normalize(torch.randn(1, d, generator=gen), dim=-1)
+        return memory, query
+
+    @pytest.mark.parametrize("k", [1, 4, 30])
+    @pytest.mark.parametrize("threshold", [float("-inf"), -0.2, 0.3, 1.5])
+    def test_is_the_general_path_bit_for_bit(self, k, threshold):
+        from rts_torchrl.functional.retrieval import _cosine_topk
+
+        memory, query = self.memory()
+        got = memory._exact_one(query, k, threshold)
+        want = _cosine_topk(query, memory.keys(), k, threshold, None, normalized=True)
+        for x, y in zip(got, want):
+            assert x.dtype == y.dtype and x.shape == y.shape and torch.equal(x, y)
+        # and what search() returns for one query
+        for x, y in zip(memory.search(query, k, threshold, normalized=True), want):
+            assert torch.equal(x, y)
+
+    def test_steps_aside_where_the_general_path_runs(self, monkeypatch):
+        from rts_torchrl.memory import ApproximateKeyIndex, Float16KeyCodes
+
+        memory, query = self.memory()
+        assert memory._exact_one(query, 31, 0.0) is None  # fewer entries than k
+        assert memory._exact_one(query.repeat(2, 1), 3, 0.0) is None  # two queries
+        assert memory._exact_one(query.double(), 3, 0.0) is None  # another dtype
+        assert memory._exact_one(query, 3, float("nan")) is None  # search raises for it
+        monkeypatch.setattr(Float16KeyCodes, "MIN_VALUES", 30 * 8)
+        assert memory._exact_one(query, 3, 0.0) is None  # the float16 pre-scan's size
+        memory.float16_search = False
+        assert memory._exact_one(query, 3, 0.0) is not None
+        indexed = SuccessMemory(8, 2, 1, index=ApproximateKeyIndex(min_size=10, nprobe=2))
+        indexed.extend(memory.keys().clone(), torch.zeros(30, 2, 1))
+        assert indexed.index.ready(indexed) and indexed._exact_one(query, 3, 0.0) is None
+        memory._rb.storage._storage.get("key")[7] = float("inf")
+        assert memory._exact_one(query, 3, 0.0) is None  # a non-finite similarity
+        with pytest.raises(ValueError, match=r"rows \[7\]"):
+            memory.search(query, 3, 0.0, normalized=True)

@@ -170,3 +170,53 @@ def test_set_keys():
 def test_invalid_k():
     with pytest.raises(ValueError, match="k"):
         SuccessRetriever(SuccessMemory(2, 1, 1), k=0)
+
+
+def test_one_query_search_is_the_memorys_general_search_bit_for_bit(monkeypatch):
+    """The lean one-query path (SuccessMemory._exact_one) returns what the general search
+    returns, bit for bit, and steps aside for a task, too few entries or a NaN key."""
+    from rts_torchrl.functional import cosine_topk
+
+    gen = torch.Generator().manual_seed(7)
+    memory = filled_memory(n=40, seed=3)
+    # exact ties: a key stored twice, and the gate at a stored similarity
+    memory.extend(memory.keys()[:1].clone(), torch.zeros(1, H, A), episode=99)
+    query = torch.randn(1, D, generator=gen)
+    unit_query = torch.nn.functional.normalize(query, dim=-1)
+    gammas = [-1.0, 0.0, float((unit_query @ memory.keys().T)[0, 5]), 2.0, float("-inf")]
+    calls = []
+    exact_one = SuccessMemory._exact_one
+
+    def counted(self, *args, **kwargs):
+        out = exact_one(self, *args, **kwargs)
+        calls.append(out is not None)
+        return out
+
+    monkeypatch.setattr(SuccessMemory, "_exact_one", counted)
+    for k in (1, 5, 41):
+        for gamma in gammas:
+            retriever = SuccessRetriever(memory, k=k, gamma_sim=gamma)
+            calls.clear()
+            got = retriever.search(query)
+            assert calls == [True]
+            want = cosine_topk(unit_query, memory.keys(), k, gamma, normalized=True)
+            for x, y in zip(got, want):
+                assert x.dtype == y.dtype and torch.equal(x, y)
+            td = retrieve(retriever, query)
+            assert torch.equal(td["rts", "cand_actions"][0],
+                               memory.column("actions", want[1][0]))
+    # more candidates than entries: the general path pads
+    calls.clear()
+    sims, rows, mask = SuccessRetriever(memory, k=50).search(query)
+    assert calls and not any(calls)
+    assert torch.isinf(sims[0, 41:]).all() and not mask[0, 41:].any()
+    # a task restriction: the general path with the task mask
+    tasks = filled_memory(n=8, tasks=[0, 1] * 4)
+    calls.clear()
+    assert (tasks.column("task")[SuccessRetriever(tasks, k=2, task=1).search(query)[1][0]]
+            == 1).all()
+    assert calls == []
+    # a NaN stored key: the general path's error, naming the row
+    memory._rb.storage._storage.get("key")[3, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"rows \[3\] hold NaN"):
+        SuccessRetriever(memory, k=3).search(query)
