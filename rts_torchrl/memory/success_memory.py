@@ -1203,7 +1203,8 @@ class SuccessMemory:
         padding: a retriever's search of 249 entries 35-45 us faster warm): the float32 scan
         and its top ``k``, one finiteness check, the gate. ``None`` where the general path must run: another
         shape or dtype, fewer than ``k`` entries, an approximate index in use or the float16
-        pre-scan's size, a NaN threshold, or a non-finite similarity (it raises there)."""
+        pre-scan's size, a NaN threshold, or a NaN / +inf similarity among the top ``k`` (it
+        raises there; a -inf one is kept, as there)."""
         n = len(self)
         if (n < k or k < 1 or query.shape != (1, self.key_dim) or threshold != threshold
                 or (self.index is not None and self.index.ready(self))

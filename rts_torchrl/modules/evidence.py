@@ -412,7 +412,8 @@ class PolicyAgreementGate(KeyedModule):
         """:meth:`saves_a_step` of one start time of ``dtype`` given as a Python number: for
         float32 and this class's rule, the same float32 arithmetic in numpy scalars (~1 us
         against ~15 us of tensor ops); otherwise (another dtype, ``step_count``, a subclass
-        with its own :meth:`saves_a_step`) that method on a one-element tensor.
+        with its own :meth:`saves_a_step`, or one patched on this class) that method on a
+        one-element tensor.
 
         Examples:
             >>> gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
@@ -420,7 +421,7 @@ class PolicyAgreementGate(KeyedModule):
             [True, True, False, False]
         """
         if (dtype != torch.float32 or self.step_count is not None
-                or type(self).saves_a_step is not PolicyAgreementGate.saves_a_step):
+                or type(self).saves_a_step is not _SHIPPED_SAVES_A_STEP):
             return bool(self.saves_a_step(torch.tensor([t0], dtype=dtype, device="cpu"))[0])
         if self.num_steps is None:
             return True
@@ -492,6 +493,10 @@ class PolicyAgreementGate(KeyedModule):
         if evidence is not None:
             value = f32(evidence.tolist()[0]) * strength if has else 0.0
             tensordict.set(keys.evidence, evidence.new_tensor([float(value)]))
+
+
+#: the shipped rule: a subclass's own, or one patched on the class, runs as a tensor op
+_SHIPPED_SAVES_A_STEP = PolicyAgreementGate.saves_a_step
 
 
 class PolicyAgreementFilter(KeyedModule):

@@ -15,6 +15,9 @@ from rts_torchrl.modules._keys import KeyedModule
 
 __all__ = ["SuccessRetriever"]
 
+#: the shipped SuccessMemory.search: the retriever's lean path applies only while it is in place
+_MEMORY_SEARCH = SuccessMemory.search
+
 
 class SuccessRetriever(KeyedModule):
     """Retrieves the top-``k`` memory entries by cosine similarity, gated by ``gamma_sim``.
@@ -96,7 +99,10 @@ class SuccessRetriever(KeyedModule):
             return (query.new_full((batch, self.k), float("-inf")),
                     torch.zeros(batch, self.k, dtype=torch.long, device=query.device),
                     torch.zeros(batch, self.k, dtype=torch.bool, device=query.device))
-        if self.task is None:  # one query over a small memory: its exact scan, lean
+        if (self.task is None and type(memory).search is _MEMORY_SEARCH
+                and "search" not in vars(memory)):
+            # one query over a small memory: its exact scan, lean (a search of your own, or
+            # one patched on the class, runs instead)
             found = memory._exact_one(query, self.k, self.gamma_sim)
             if found is not None:
                 return found

@@ -101,6 +101,18 @@ def test_agreement_gate_step_rule_of_one_number_is_the_tensor_rule():
     assert [counted.saves_a_step_of(t) for t in (0.7, 0.8)] == [True, False]
 
 
+def test_agreement_gate_step_rule_patched_on_the_class_is_the_rule_of_one_number(monkeypatch):
+    from rts_torchrl.modules import PolicyAgreementGate
+
+    gate = PolicyAgreementGate(low=0.1, high=0.3, num_steps=10)
+    assert gate.saves_a_step_of(0.3)
+    monkeypatch.setattr(PolicyAgreementGate, "saves_a_step",
+                        lambda self, t0: torch.zeros(t0.shape, dtype=torch.bool))
+    assert not gate.saves_a_step_of(0.3)  # the patched rule, not the shipped one in numpy
+    monkeypatch.undo()
+    assert gate.saves_a_step_of(0.3)
+
+
 def test_agreement_gate_refuses_bad_bands():
     import pytest
 

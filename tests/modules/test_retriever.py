@@ -220,3 +220,38 @@ def test_one_query_search_is_the_memorys_general_search_bit_for_bit(monkeypatch)
     memory._rb.storage._storage.get("key")[3, 0] = float("nan")
     with pytest.raises(ValueError, match=r"rows \[3\] hold NaN"):
         SuccessRetriever(memory, k=3).search(query)
+
+
+def test_a_search_of_your_own_on_the_memory_is_called(monkeypatch):
+    """The lean one-query path steps aside for SuccessMemory.search replaced on the class,
+    overridden in a subclass or set on the instance (e.g. the last-bit placebo of
+    benchmarks/eval_karcher_kernel.py)."""
+    query = unit(torch.randn(1, D, generator=torch.Generator().manual_seed(5)))
+    calls = []
+
+    class Logged(SuccessMemory):
+        def search(self, *args, **kwargs):
+            calls.append("subclass")
+            return super().search(*args, **kwargs)
+
+    logged = Logged(D, H, A)
+    logged.extend(filled_memory(n=12).keys().clone(), torch.zeros(12, H, A))
+    want = SuccessRetriever(filled_memory(n=12), k=3).search(query)
+    got = SuccessRetriever(logged, k=3).search(query)
+    assert calls == ["subclass"] and all(torch.equal(x, y) for x, y in zip(got, want))
+    memory = filled_memory(n=12)
+    shipped = SuccessMemory.search
+
+    def moved(self, *args, **kwargs):  # every similarity moved up, as a placebo would
+        calls.append("class")
+        sims, rows, mask = shipped(self, *args, **kwargs)
+        return sims + 1.0, rows, mask
+
+    monkeypatch.setattr(SuccessMemory, "search", moved)
+    got = SuccessRetriever(memory, k=3).search(query)
+    assert calls[-1] == "class" and torch.equal(got[0], want[0] + 1.0)
+    monkeypatch.undo()
+    memory.search = lambda *args, **kwargs: calls.append("instance") or shipped(
+        memory, *args, **kwargs)
+    SuccessRetriever(memory, k=3).search(query)
+    assert calls[-1] == "instance"
