@@ -167,7 +167,8 @@ def main() -> int:
     if not args.no_write:
         md = (f"Command: `{command_line()}` (seed {args.seed}, {args.n:,} keys of d = {DIM}, "
               f"{nlist} cells, {args.queries} queries, {args.repeats} timed calls per row, one "
-              f"faiss thread).\n\nMachine: {info}\n\n{format_table(headers, rows, markdown=True)}\n\n{verdict}\n")
+              f"faiss thread).\n\nMachine: {info}\n\n"
+              f"{format_table(headers, rows, markdown=True)}\n\n{verdict}\n")
         write_section("Index codes: float32 vs 8-bit", md)
     return 0
 

@@ -1116,12 +1116,21 @@ class SuccessMemory:
 
     def _sync_float16(self) -> None:
         """Encodes what was written since into the float16 copy of the keys, where the exact
-        search uses it (at least :attr:`Float16KeyCodes.MIN_VALUES` key values, no index in
-        use)."""
-        if (getattr(self, "float16_search", False)
-                and len(self) * self.key_dim >= Float16KeyCodes.MIN_VALUES
-                and (self.index is None or not self.index.ready(self))):
+        search uses it (:meth:`_float16_in_use`)."""
+        if self._float16_in_use():
             self._float16.update(self)
+
+    def _index_in_use(self) -> bool:
+        """Whether :meth:`search` asks the approximate index (attached and ready)."""
+        return self.index is not None and self.index.ready(self)
+
+    def _float16_in_use(self) -> bool:
+        """Whether the exact search of one query tries the float16 pre-scan first
+        (``float16_search``, at least :attr:`Float16KeyCodes.MIN_VALUES` key values, no index
+        in use)."""
+        return (getattr(self, "float16_search", False)
+                and len(self) * self.key_dim >= Float16KeyCodes.MIN_VALUES
+                and not self._index_in_use())
 
     def search(self, query: Tensor, k: int, threshold: float = float("-inf"),
                valid: Tensor | None = None, *,
@@ -1168,9 +1177,8 @@ class SuccessMemory:
         check_finite(query, "SuccessMemory.search", "the query")
         if not normalized:
             query = torch.nn.functional.normalize(query, dim=-1)
-        if self.index is None or not self.index.ready(self):
-            if (self.float16_search and query.shape[0] == 1
-                    and len(self) * self.key_dim >= Float16KeyCodes.MIN_VALUES):
+        if not self._index_in_use():
+            if query.shape[0] == 1 and self._float16_in_use():
                 found = self._float16.search(self, query, k, valid)
                 if found is not None:
                     return gate_topk(*found, k, threshold)
@@ -1201,14 +1209,12 @@ class SuccessMemory:
         """:meth:`search` of one unit query ``[1, D]`` (used as given) over all rows, bit for
         bit, in the fewest tensor ops (without the general path's argument checks, slicing and
         padding: a retriever's search of 249 entries 35-45 us faster warm): the float32 scan
-        and its top ``k``, one finiteness check, the gate. ``None`` where the general path must run: another
-        shape or dtype, fewer than ``k`` entries, an approximate index in use or the float16
-        pre-scan's size, a NaN threshold, or a NaN / +inf similarity among the top ``k`` (it
-        raises there; a -inf one is kept, as there)."""
-        n = len(self)
-        if (n < k or k < 1 or query.shape != (1, self.key_dim) or threshold != threshold
-                or (self.index is not None and self.index.ready(self))
-                or (self.float16_search and n * self.key_dim >= Float16KeyCodes.MIN_VALUES)):
+        and its top ``k``, one finiteness check, the gate. ``None`` where the general path
+        must run: another shape or dtype, fewer than ``k`` entries, an approximate index or
+        the float16 pre-scan in use, a NaN threshold, or a NaN / +inf similarity among the
+        top ``k`` (it raises there; a -inf one is kept, as there)."""
+        if (len(self) < k or k < 1 or query.shape != (1, self.key_dim) or threshold != threshold
+                or self._index_in_use() or self._float16_in_use()):
             return None
         keys = self.column("key")
         if keys.dtype != query.dtype or keys.device != query.device:

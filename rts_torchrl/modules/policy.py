@@ -115,11 +115,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
     that keeps tensors and updates them in place later.
 
     A one-decision batch on the CPU whose stages after retrieval are the shipped classes (no
-    subclass, no hook, no method patched on them) runs them in one compiled call, :meth:`_one_call` (~150
-    tensor ops and ~60 tensordict reads and writes fewer, ~1-2 ms of a decision): the same
-    candidates, masks, weights, priors and decisions; ``t0``, ``confidence`` and
-    ``evidence`` agree with the stages' torch path to float rounding (sums in candidate
-    order), not bit for bit. Set :attr:`one_call_steering` to ``False`` for the stages'
+    subclass, no hook, no method patched on them) runs them in one compiled call,
+    :meth:`_one_call` (~150 tensor ops and ~60 tensordict reads and writes fewer, ~1-2 ms of
+    a decision): the same candidates, masks, weights, priors and decisions; ``t0``,
+    ``confidence`` and ``evidence`` agree with the stages' torch path to float rounding (sums
+    in candidate order), not bit for bit. Set :attr:`one_call_steering` to ``False`` for the stages'
     forwards.
 
     Wrap it in :class:`~torchrl.modules.MultiStepActorWrapper` to execute chunks.
