@@ -45,7 +45,11 @@ without the gate's step rule, so every stage runs), whose first network evaluati
 retrieval: the memory search then runs beside it on a background thread where the cores hold
 twice torch's threads (``background_search``), and each RtS path is also timed with the search
 kept serial (``background_search=False``), interleaved in the same run. That run writes its
-own section.
+own section. While the search runs there, the policy takes the base sampler's Euler steps
+(``RetrieveThenSteerPolicy.base_steps_during_search``), kept where the decision ends at
+``t0 = 1`` and dropped where it steers; with ``--wait-for-search`` both RtS paths are also
+timed waiting for the search instead (``base_steps_during_search = False``, the path before
+session 19).
 
 Run: ``python benchmarks/bench_decision.py`` (targets: full <= 1.05x, sampler alone < 1.0x).
 """
@@ -170,6 +174,9 @@ def main() -> int:
     parser.add_argument("--stage-forwards", action="store_true",
                         help="also time the forced-t0 path with the stages' own forwards "
                              "instead of their one compiled call (one_call_steering=False)")
+    parser.add_argument("--wait-for-search", action="store_true",
+                        help="also time the background-search paths waiting for the search "
+                        "instead of taking base Euler steps meanwhile (with --agreement-gate)")
     parser.add_argument("--no-write", action="store_true", help="print only, do not touch docs/")
     args = parser.parse_args()
 
@@ -218,6 +225,14 @@ def main() -> int:
     if args.agreement_gate:  # the same two paths with the search on the calling thread
         serial["full RtS, serial search"] = make_rts(background=False)
         serial["full RtS, t0 forced to 1, serial search"] = make_rts(1.0, background=False)
+    if args.wait_for_search:
+        if not args.agreement_gate:
+            parser.error("--wait-for-search needs --agreement-gate (the search runs in the "
+                         "background only after the gate's first evaluation)")
+        for name, fixed in (("full RtS", None), ("full RtS, t0 forced to 1", 1.0)):
+            waiting = make_rts(fixed)
+            waiting.base_steps_during_search = False
+            serial[f"{name}, waiting for the search"] = waiting
     noise = torch.randn(1, cfg.chunk_size, cfg.action_dim, generator=gen)
     ready = rts(obs.clone().set(("rts", "noise"), noise))
     prior = policy.normalize(ready["rts", "prior"])
@@ -349,6 +364,8 @@ def main() -> int:
             title += ", DTW filter kernel vs torch path"
         if args.float32_search:
             title += ", float16 pre-scan vs float32 scan"
+        if args.wait_for_search:
+            title += ", base steps during the search vs waiting"
         write_section(title, md)
     return 0 if ok else 1
 

@@ -50,7 +50,13 @@ from rts_torchrl.modules.evidence import (
 from rts_torchrl.modules.guidance import AdaptiveGuidance
 from rts_torchrl.modules.key_encoder import RetrievalKeyEncoder
 from rts_torchrl.modules.retriever import SuccessRetriever
-from rts_torchrl.modules.samplers import DDIMSampler, FlowEulerSampler, Sampler, make_sampler
+from rts_torchrl.modules.samplers import (
+    DDIMSampler,
+    FlowEulerSampler,
+    PriorGuidedFlowSampler,
+    Sampler,
+    make_sampler,
+)
 from rts_torchrl.policies.base import GenerativePolicy, freeze
 
 __all__ = ["RetrieveThenSteerPolicy"]
@@ -275,6 +281,14 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: shipped class, unhooked, with the policy's keys (:meth:`_one_call`); ``False``
     #: runs the stages' forwards (the reference the call is tested against)
     one_call_steering = True
+    #: while the memory search runs on the background thread (``background_search``) after
+    #: the agreement stages' first evaluation, take the base sampler's Euler steps from the
+    #: noise (flow policies with :class:`~rts_torchrl.modules.PriorGuidedFlowSampler`): a
+    #: decision that ends without a prior (or at ``t0 = 1``) finishes those steps instead of
+    #: starting over, bit for bit, so a search it does not use costs it little; one that
+    #: steers drops them (at most the step under way when the search ended is lost).
+    #: ``False`` waits for the search
+    base_steps_during_search = True
     _in = ()
 
     def __init__(
@@ -822,6 +836,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
             len(memory) * memory.key_dim >= self.BACKGROUND_SEARCH_MIN_VALUES)
         return large and spare_core()
 
+    def _steps_during_search(self) -> bool:
+        """Whether base Euler steps run while this decision's search is on the background
+        thread (:attr:`base_steps_during_search`): the shipped prior-guided flow sampler,
+        whose ``base_run`` finishes them or drops them."""
+        return self.base_steps_during_search and type(self.sampler) is PriorGuidedFlowSampler
+
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""
         for key in self.in_keys:
@@ -966,9 +986,19 @@ class RetrieveThenSteerPolicy(KeyedModule):
                 # the base path's first evaluation: the policy's mean action, reused by the
                 # sampler
                 if policy.kind == "flow":
-                    first = policy.velocity(noise, noise.new_ones(batch), cond)
+                    ones = noise.new_ones(batch)
+                    first = policy.velocity(noise, ones, cond)
                     td.set(keys.mean_action, policy.unnormalize(flow_mean_action(noise, first)))
                     extra["first_velocity"] = first
+                    job = aside if aside is not None else found
+                    if job is not None and not job.done() and self._steps_during_search():
+                        # the base schedule goes on while the search runs (see
+                        # base_steps_during_search); the sampler keeps or drops it
+                        run = FlowEulerSampler.start(policy, cond, noise, ones,
+                                                     first_velocity=first)
+                        while not job.done() and not run.done:
+                            run.step()
+                        extra["base_run"] = run
                 else:  # DDIM: the denoised estimate from pure noise at the top grid step
                     first, mean = self.sampler.first_estimate(policy, cond, noise)
                     td.set(keys.mean_action, policy.unnormalize(mean))

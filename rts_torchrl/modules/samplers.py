@@ -21,6 +21,7 @@ __all__ = [
     "Sampler",
     "FlowEulerSampler",
     "PriorGuidedFlowSampler",
+    "EulerRun",
     "chain_noise",
     "DDPMSampler",
     "PriorGuidedDDPMSampler",
@@ -108,6 +109,96 @@ class Sampler:
         return f"{type(self).__name__}()"
 
 
+class EulerRun:
+    r"""An Euler integration of a flow policy's velocity (:meth:`FlowEulerSampler.integrate`)
+    under way: :meth:`step` takes its next iteration, :meth:`finish` the rest.
+
+    Built by :meth:`FlowEulerSampler.start`. Each row runs ``ceil(t0 N)`` steps of the base
+    size ``1/N`` (the last one shortened), right-aligned, so a batch takes
+    ``max ceil(t0 N)`` iterations (:attr:`total`); rows that start at ``t0 = 1`` take their
+    first step from ``first_velocity`` where it is given. Stepping it to the end is
+    :meth:`~FlowEulerSampler.integrate`, bit for bit.
+    :class:`~rts_torchrl.modules.RetrieveThenSteerPolicy` steps the base schedule (every
+    row from :math:`x_1 = \epsilon`) while its memory search runs on the background thread,
+    and hands the run to :class:`PriorGuidedFlowSampler`, which finishes it where no row
+    starts from a prior.
+
+    Attributes:
+        x (Tensor): the state after :attr:`iterations` iterations.
+        iterations (int): iterations taken so far (a row that took its first step from
+            ``first_velocity`` at construction sits out its first iteration).
+        total (int): iterations to take in all.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.modules import FlowMatchingPolicy
+        >>> from rts_torchrl.policies import FlowMatchingPolicyAdapter
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> actor = FlowMatchingPolicy(torch.nn.Linear(3 + 4 + 1, 4), action_dim=4)
+        >>> policy = FlowMatchingPolicyAdapter(actor, chunk_size=2, action_dim=2)
+        >>> cond = policy.encode(TensorDict(observation=torch.randn(1, 3), batch_size=[1]))
+        >>> noise, ones = torch.randn(1, 2, 2), torch.ones(1)
+        >>> run = FlowEulerSampler.start(policy, cond, noise, ones)
+        >>> run.step(); run.iterations, run.total
+        (1, 10)
+        >>> torch.equal(run.finish(), FlowEulerSampler.integrate(policy, cond, noise, ones))
+        True
+    """
+
+    def __init__(self, policy: GenerativePolicy, cond: TensorDictBase, x: Tensor, t0: Tensor, *,
+                 first_velocity: Tensor | None = None) -> None:
+        n = policy.num_steps
+        t0 = t0.to(x.dtype)
+        self._start = start = t0 * n
+        steps = torch.ceil(start - 1e-6).clamp(1, n).to(torch.long)
+        self._done_first = torch.zeros_like(steps, dtype=torch.bool)
+        if first_velocity is not None:
+            if first_velocity.shape != x.shape:
+                raise ValueError(
+                    f"FlowEulerSampler: first_velocity {tuple(first_velocity.shape)} must have "
+                    f"the shape of the state {tuple(x.shape)}."
+                )
+            self._done_first = t0 >= 1.0  # only these rows' first step is at t = 1
+            dt = (start / n).clamp(max=1.0 / n).reshape(-1, *([1] * (x.ndim - 1)))
+            x = torch.where(self._done_first.reshape(dt.shape), x - dt * first_velocity, x)
+        self._policy, self._cond, self._n = policy, cond, n
+        self.x = x
+        self.total = int(steps.max())
+        self._offset = self.total - steps  # right-aligned schedules
+        self.iterations = 0
+
+    @property
+    def done(self) -> bool:
+        """Whether every iteration has been taken."""
+        return self.iterations >= self.total
+
+    def step(self) -> None:
+        """Take the next iteration (nothing once :attr:`done`)."""
+        j = self.iterations
+        if j >= self.total:
+            return
+        policy, n = self._policy, self._n
+        k = (j - self._offset).clamp(min=0)  # each row's own step index
+        t = (self._start - k) / n
+        dt = t.clamp(max=1.0 / n)
+        active = (j >= self._offset) & ~(self._done_first & (k == 0))
+
+        def step(x_sub, cond_sub, t=t, dt=dt):
+            v = policy.velocity(x_sub, t, cond_sub)
+            return x_sub - dt.reshape(-1, *([1] * (x_sub.ndim - 1))) * v
+
+        self.x = _masked_update(self.x, active, self._cond, step)
+        self.iterations = j + 1
+
+    def finish(self) -> Tensor:
+        """Take the remaining iterations; the final state."""
+        while self.iterations < self.total:
+            self.step()
+        return self.x
+
+
 class FlowEulerSampler(Sampler):
     r"""The base flow sampler: Euler from :math:`x_1 = \epsilon` to :math:`t = 0` in ``N`` steps.
 
@@ -124,6 +215,7 @@ class FlowEulerSampler(Sampler):
         ``ceil(t0 N)`` steps; for ``t0 = 1`` this is exactly the base sampler. The rows'
         schedules are right-aligned: a row with fewer steps starts later, so every row takes
         its last step in the last iteration and a batch costs ``max ceil(t0 N)`` evaluations.
+        :meth:`start` runs the same integration an iteration at a time.
 
         Keyword Args:
             first_velocity (Tensor, optional): ``[B, H, A]`` :math:`v_\theta(x, 1, z)`, already
@@ -132,39 +224,23 @@ class FlowEulerSampler(Sampler):
                 first step from it instead of evaluating the velocity again, with the same
                 arithmetic, so a batch costs no more evaluations than the base sampler.
         """
-        n = policy.num_steps
-        t0 = t0.to(x.dtype)
-        start = t0 * n
-        steps = torch.ceil(start - 1e-6).clamp(1, n).to(torch.long)
-        base_dt = 1.0 / n
-        done_first = torch.zeros_like(steps, dtype=torch.bool)
-        if first_velocity is not None:
-            if first_velocity.shape != x.shape:
-                raise ValueError(
-                    f"FlowEulerSampler: first_velocity {tuple(first_velocity.shape)} must have "
-                    f"the shape of the state {tuple(x.shape)}."
-                )
-            done_first = t0 >= 1.0  # only these rows' first step is at t = 1
-            dt = (start / n).clamp(max=base_dt).reshape(-1, *([1] * (x.ndim - 1)))
-            x = torch.where(done_first.reshape(dt.shape), x - dt * first_velocity, x)
-        total = int(steps.max())
-        offset = total - steps  # right-aligned schedules
-        for j in range(total):
-            k = (j - offset).clamp(min=0)  # each row's own step index
-            t = (start - k) / n
-            dt = t.clamp(max=base_dt)
-            active = (j >= offset) & ~(done_first & (k == 0))
+        return EulerRun(policy, cond, x, t0, first_velocity=first_velocity).finish()
 
-            def step(x_sub, cond_sub, t=t, dt=dt):
-                v = policy.velocity(x_sub, t, cond_sub)
-                return x_sub - dt.reshape(-1, *([1] * (x_sub.ndim - 1))) * v
-
-            x = _masked_update(x, active, cond, step)
-        return x
+    @staticmethod
+    def start(policy: GenerativePolicy, cond: TensorDictBase, x: Tensor, t0: Tensor, *,
+              first_velocity: Tensor | None = None) -> EulerRun:
+        """:meth:`integrate` prepared, not run: an :class:`EulerRun` whose
+        :meth:`~EulerRun.step` takes its iterations one at a time (the same arithmetic)."""
+        return EulerRun(policy, cond, x, t0, first_velocity=first_velocity)
 
     def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
-                 first_velocity=None):
+                 first_velocity=None, base_run=None):
+        """The base chunk; ``base_run``: an :class:`EulerRun` of this schedule from ``noise``
+        (``start(policy, cond, noise, ones, first_velocity=first_velocity)``), part of the
+        way, which is finished instead of starting over."""
         self._check(policy)
+        if base_run is not None:
+            return base_run.finish()
         ones = noise.new_ones(noise.shape[0])
         return self.integrate(policy, cond, noise, ones, first_velocity=first_velocity)
 
@@ -175,18 +251,25 @@ class PriorGuidedFlowSampler(FlowEulerSampler):
     Integrates the same velocity field from the per-element :math:`t_0` to 0 with the base
     step size, i.e. ``ceil(t0 N)`` velocity evaluations instead of ``N``. ``first_velocity``
     (see :meth:`FlowEulerSampler.integrate`) is reused by the elements without a prior.
+    ``base_run`` (see :class:`EulerRun`): the base schedule from ``noise``, part of the way
+    (the policy's steps while its memory search ran), finished where every element's start is
+    the base sampler's (no prior, or a prior at ``t0 = 1`` whose start state is the noise) and
+    otherwise dropped.
     """
 
     uses_prior = True
 
     def __call__(self, policy, cond, noise, *, prior=None, t0=None, has_prior=None,
-                 first_velocity=None):
+                 first_velocity=None, base_run=None):
         self._check(policy)
         if prior is None or t0 is None or has_prior is None or not bool(has_prior.any()):
             # no element steers: the base sampler (the same arithmetic, without the prior)
-            return super().__call__(policy, cond, noise, first_velocity=first_velocity)
+            return super().__call__(policy, cond, noise, first_velocity=first_velocity,
+                                    base_run=base_run)
         t0 = torch.where(has_prior, t0.to(noise.dtype), torch.ones_like(t0, dtype=noise.dtype))
         x = torch.where(has_prior.reshape(-1, 1, 1), prior_init(prior, noise, t0), noise)
+        if base_run is not None and bool((t0 >= 1.0).all()) and torch.equal(x, noise):
+            return base_run.finish()  # every element starts where the base sampler does
         return self.integrate(policy, cond, x, t0, first_velocity=first_velocity)
 
 

@@ -955,6 +955,75 @@ def test_background_search_through_the_index_and_a_task_decides_as_the_serial_se
         torch.set_num_threads(threads)
 
 
+class _CountingVelocity:
+    """Wraps a policy's ``velocity``: counts its calls, and those made while ``busy()``."""
+
+    def __init__(self, policy, busy):
+        self.velocity, self.busy, self.calls, self.during = policy.velocity, busy, 0, 0
+
+    def __call__(self, *args):
+        self.calls += 1
+        self.during += bool(self.busy())
+        return self.velocity(*args)
+
+
+def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
+    """While the background search runs, the base schedule's Euler steps go on: kept by a
+    decision without a prior (no evaluation taken twice), dropped by one that steers; every
+    entry is the serial decision's."""
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.randn(2, OBS, generator=gen)
+    noise = torch.randn(2, H, A, generator=gen)
+    memory = SuccessMemory(OBS, H, A)
+    cond = policy.encode(TensorDict(observation=obs[:1], batch_size=[1]))
+    near = policy.unnormalize(noise[:1] - policy.velocity(noise[:1], torch.ones(1), cond))
+    memory.extend(obs[:1].repeat(4, 1), near.repeat(4, 1, 1) + 0.01, episode=torch.arange(4))
+    serial = _rts_with_gate(policy, memory, "flow", False)
+    recorders = [ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5, delay=0.2) for _ in "ab"]
+    stepping = _rts_with_gate(policy, memory, "flow", True, recorders[0])
+    waiting = _rts_with_gate(policy, memory, "flow", True, recorders[1])
+    waiting.base_steps_during_search = False
+    assert stepping._steps_during_search() and not waiting._steps_during_search()
+    for row, steered in ((0, True), (1, False)):
+        a = decide(serial, obs[row:row + 1], noise[row:row + 1])
+        assert a["rts", "has_prior"].item() is steered
+        for rts, recorder, taken in ((stepping, recorders[0], 9), (waiting, recorders[1], 0)):
+            done = len(recorder.threads)
+            counter = _CountingVelocity(
+                policy, lambda r=recorder, n=done: len(r.threads) == n)
+            policy.velocity = counter
+            try:
+                b = decide(rts, obs[row:row + 1], noise[row:row + 1])
+            finally:
+                del policy.velocity
+            for key in a.keys(True, True):
+                assert torch.equal(a[key], b[key]), (row, key)
+            # the first evaluation and (stepping) the 9 base steps ran during the 0.2 s search
+            assert counter.during == 1 + taken
+            # steered at t0 = 0.4: 4 steps from the prior (the base steps dropped); without a
+            # prior the base steps are the chunk: 10 evaluations in all, as the base sampler
+            assert counter.calls == (1 + taken + 4 if steered else 10)
+
+
+def test_base_steps_during_the_search_only_with_the_shipped_prior_guided_flow_sampler():
+    _, policy = flow_policy()
+    memory = SuccessMemory(OBS, H, A)
+    memory.extend(torch.randn(8, OBS), torch.randn(8, H, A), episode=torch.arange(8))
+    rts = _rts_with_gate(policy, memory, "flow", True)
+    assert rts._steps_during_search()
+
+    class MySampler(PriorGuidedFlowSampler):
+        pass
+
+    rts.sampler = MySampler()  # its __call__ may not take a base run
+    assert not rts._steps_during_search()
+    torch.manual_seed(0)
+    diffusion = DiffusionActorAdapter(DiffusionActor(action_dim=H * A, obs_dim=OBS, num_steps=20),
+                                      H, A)
+    assert not _rts_with_gate(diffusion, memory, "ddim", True)._steps_during_search()
+
+
 def test_a_hooked_or_replaced_retriever_runs_on_the_calling_thread():
     _, policy = flow_policy()
     memory = SuccessMemory(OBS, H, A)

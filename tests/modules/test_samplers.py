@@ -15,6 +15,7 @@ from rts_torchrl.modules import (
     DDIMSampler,
     DDPMSampler,
     DirectReplay,
+    EulerRun,
     FlowEulerSampler,
     OutputInterpolation,
     PriorGuidedDDIMSampler,
@@ -554,6 +555,88 @@ class TestRegistry:
         cond = policy.encode(TensorDict(observation=torch.randn(1, 4), batch_size=[1]))
         with pytest.raises(ValueError, match="flow"):
             make_sampler(name)(policy, cond, torch.randn(1, H, A))
+
+
+class TestEulerRun:
+    """``FlowEulerSampler.start``: the integration an iteration at a time, and a base run
+    handed to the samplers (``base_run``) finished or dropped."""
+
+    @pytest.mark.parametrize("with_first", [False, True])
+    def test_stepped_to_the_end_is_integrate_bit_for_bit(self, with_first):
+        _, policy = mlp_flow(num_steps=10)
+        cond = policy.encode(TensorDict(observation=torch.randn(4, 4), batch_size=[4]))
+        noise = torch.randn(4, H, A)
+        t0 = torch.tensor([1.0, 0.35, 0.7, 1.0])
+        first = policy.velocity(noise, torch.ones(4), cond) if with_first else None
+        run = FlowEulerSampler.start(policy, cond, noise, t0, first_velocity=first)
+        assert isinstance(run, EulerRun)
+        assert (run.iterations, run.total, run.done) == (0, 10, False)
+        for _ in range(3):
+            run.step()
+        assert run.iterations == 3 and not run.done
+        out = run.finish()
+        assert run.done and run.iterations == 10 and out is run.x
+        run.step()  # nothing left: a no-op
+        assert run.iterations == 10 and torch.equal(run.x, out)
+        assert torch.equal(out, FlowEulerSampler.integrate(policy, cond, noise, t0,
+                                                           first_velocity=first))
+
+    def test_a_base_run_is_finished_where_no_element_steers(self):
+        c = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]], dtype=F64)
+        policy = LinearFlow(c, num_steps=10)
+        noise = torch.randn(2, H, A, dtype=F64)
+        cond = empty_cond(policy, 2)
+        ones = torch.ones(2, dtype=F64)
+        first = policy.velocity(noise, ones, cond)
+        base = FlowEulerSampler()(policy, cond, noise, first_velocity=first)
+        for sampler, kwargs in [
+            (FlowEulerSampler(), {}),
+            (PriorGuidedFlowSampler(), {}),  # no prior at all
+            (PriorGuidedFlowSampler(), dict(prior=torch.randn(2, H, A, dtype=F64),
+                                            t0=torch.tensor([0.3, 0.5], dtype=F64),
+                                            has_prior=torch.tensor([False, False]))),
+            # a prior at t0 = 1 starts from the noise itself: (1 - 1) a + 1 eps
+            (PriorGuidedFlowSampler(), dict(prior=torch.randn(2, H, A, dtype=F64),
+                                            t0=torch.tensor([1.0, 0.2], dtype=F64),
+                                            has_prior=torch.tensor([True, False]))),
+        ]:
+            run = FlowEulerSampler.start(policy, cond, noise, ones, first_velocity=first)
+            for _ in range(4):
+                run.step()
+            policy.times.clear()
+            out = sampler(policy, cond, noise, first_velocity=first, base_run=run, **kwargs)
+            assert torch.equal(out, base)
+            # the 4 iterations taken (3 evaluations: the first is the given velocity) are not
+            # taken again: 6 evaluations at t = 0.6 ... 0.1
+            assert [round(float(t[0]), 6) for t in policy.times] == [0.6, 0.5, 0.4, 0.3, 0.2, 0.1]
+            torch.testing.assert_close(out, hand_euler(noise, c, [0.1] * 10), rtol=1e-10,
+                                       atol=1e-10)
+
+    def test_a_base_run_is_dropped_where_an_element_steers(self):
+        c = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]], dtype=F64)
+        policy = LinearFlow(c, num_steps=10)
+        noise, prior = torch.randn(2, H, A, dtype=F64), torch.randn(2, H, A, dtype=F64)
+        cond = empty_cond(policy, 2)
+        ones = torch.ones(2, dtype=F64)
+        first = policy.velocity(noise, ones, cond)
+        kwargs = dict(prior=prior, t0=torch.tensor([0.4, 1.0], dtype=F64),
+                      has_prior=torch.tensor([True, False]))
+        ref = PriorGuidedFlowSampler()(policy, cond, noise, first_velocity=first, **kwargs)
+        run = FlowEulerSampler.start(policy, cond, noise, ones, first_velocity=first)
+        for _ in range(4):
+            run.step()
+        policy.times.clear()
+        out = PriorGuidedFlowSampler()(policy, cond, noise, first_velocity=first, base_run=run,
+                                       **kwargs)
+        assert torch.equal(out, ref)
+        assert len(policy.times) == 9  # integrated from the start: the run's steps are dropped
+        x0 = (0.6 * prior[0] + 0.4 * noise[0])
+        torch.testing.assert_close(out[0], hand_euler(x0, c, flow_dts(0.4, 10)), rtol=1e-10,
+                                   atol=1e-10)
+        # a NaN prior still fails as without a run
+        with pytest.raises(ValueError, match="prior"):
+            PriorGuidedFlowSampler()(policy, cond, noise, first_velocity=first, base_run=run,
+                                     **{**kwargs, "prior": torch.full_like(prior, float("nan"))})
 
 
 class TestFirstVelocityReuse:
