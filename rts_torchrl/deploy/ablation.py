@@ -127,7 +127,8 @@ _ADDED_LATER = (("rts", "agreement_filter", False), ("latency", "decisions", 20)
                 ("memory", "index_min_size", 100_000), ("memory", "index_nprobe", 32),
                 ("memory", "key_dim", None), ("memory", "key_seed", 0),
                 ("rts", "same_task", False), ("rts", "agreement_scale", "fixed"),
-                ("rts", "background_search", None), ("memory", "float16_search", True))
+                ("rts", "background_search", None), ("memory", "float16_search", True),
+                ("rts", "base_steps_during_search", True))
 
 
 def _run_id(cfg: DeployConfig, arm: str) -> str:

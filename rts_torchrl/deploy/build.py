@@ -192,10 +192,13 @@ def make_policy(cfg: DeployConfig, frozen, memory, arm: str):
                                    **steps)
     if r.agreement_filter and mean_action:
         candidates = PolicyAgreementFilter(high=r.agreement_high, action_transform=frozen.normalize)
-    return RetrieveThenSteerPolicy(
+    rts = RetrieveThenSteerPolicy(
         frozen, memory, layout=make_layout(cfg.env), sampler=sampler, k=r.k,
         key_encoder=key_encoder, task=cfg.env.task if r.same_task else None,
         gamma_sim=gamma_sim, tau=r.tau, use_dtw=r.use_dtw, kappa=r.kappa, guidance=guidance,
         agreement_gate=gate, agreement_filter=candidates, generator=gen,
         background_search=r.background_search,
     )
+    if not r.base_steps_during_search:
+        rts.base_steps_during_search = False  # the class default is True
+    return rts

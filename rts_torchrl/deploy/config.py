@@ -408,6 +408,10 @@ class RtSConfig:
             twice torch's threads, e.g. ``OMP_NUM_THREADS=1`` on two, and the memory is
             large), ``true`` always, ``false`` never. Where the search runs changes no
             candidate and no chunk, only the latency.
+        base_steps_during_search: while that background search runs, take the base
+            sampler's Euler steps from the noise (flow policies, the prior-guided flow
+            sampler), kept by a decision that ends without a prior and dropped by one that
+            steers; ``false`` waits for the search. No chunk changes, only the latency.
     """
 
     k: int = 10
@@ -435,12 +439,16 @@ class RtSConfig:
     agreement_scale: str = "fixed"
     same_task: bool = False
     background_search: bool | None = None
+    base_steps_during_search: bool = True
 
     def __post_init__(self) -> None:
         owner = "rts"
         if self.background_search is not None and not isinstance(self.background_search, bool):
             _fail(owner, f"background_search must be true, false or null, got "
                          f"{self.background_search!r}.")
+        if not isinstance(self.base_steps_during_search, bool):
+            _fail(owner, f"base_steps_during_search must be true or false, got "
+                         f"{self.base_steps_during_search!r}.")
         if self.confidence not in CONFIDENCE_RULES:
             _fail(owner, f"confidence must be one of {list(CONFIDENCE_RULES)}, got {self.confidence!r}.")
         _check_range(owner, "min_episodes", self.min_episodes, 1)

@@ -286,8 +286,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: noise (flow policies with :class:`~rts_torchrl.modules.PriorGuidedFlowSampler`): a
     #: decision that ends without a prior (or at ``t0 = 1``) finishes those steps instead of
     #: starting over, bit for bit, so a search it does not use costs it little; one that
-    #: steers drops them (at most the step under way when the search ended is lost).
-    #: ``False`` waits for the search
+    #: steers drops them and loses the step under way when the search ended. So they are
+    #: taken where the last decision that searched in the background did not steer
+    #: (steering comes in stretches: the memory covers a situation or it does not).
+    #: ``False`` always waits for the search
     base_steps_during_search = True
     _in = ()
 
@@ -367,6 +369,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
             raise ValueError(f"RetrieveThenSteerPolicy: background_search must be None, True or "
                              f"False, got {background_search!r}.")
         self.background_search = background_search
+        self._steered_last = False  # the last background-search decision steered
         self.generator = generator
         self._pull_observation_keys()
         self._forward_stage_keys()
@@ -839,8 +842,10 @@ class RetrieveThenSteerPolicy(KeyedModule):
     def _steps_during_search(self) -> bool:
         """Whether base Euler steps run while this decision's search is on the background
         thread (:attr:`base_steps_during_search`): the shipped prior-guided flow sampler,
-        whose ``base_run`` finishes them or drops them."""
-        return self.base_steps_during_search and type(self.sampler) is PriorGuidedFlowSampler
+        whose ``base_run`` finishes them or drops them, and the last decision that searched
+        there did not steer."""
+        return (self.base_steps_during_search and not self._steered_last
+                and type(self.sampler) is PriorGuidedFlowSampler)
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""
@@ -1030,6 +1035,8 @@ class RetrieveThenSteerPolicy(KeyedModule):
             # a verifier over the memory (best-of-N): the candidates that passed the filters
             extra["candidates"] = policy.normalize(td.get(keys.cand_actions))
             extra["weights"] = td.get(keys.weights)
+        if found is not None or aside is not None:  # what the next such decision expects
+            self._steered_last = bool((has_prior & (t0 < 1.0)).any())
         x = self.sampler(policy, cond, noise, prior=prior, t0=t0, has_prior=has_prior, **extra)
         chunk = policy.unnormalize(x)
         if self.agreement_gate is not None and self.agreement_gate.calibrate is not None:

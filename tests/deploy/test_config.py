@@ -153,6 +153,29 @@ def test_background_search_reaches_the_policy_and_keeps_cached_run_ids():
     memory.close()
 
 
+def test_base_steps_during_search_reaches_the_policy_and_keeps_cached_run_ids():
+    from pathlib import Path
+
+    from rts_torchrl.deploy.ablation import _run_id
+    from rts_torchrl.deploy.build import make_memory, make_policy
+    from rts_torchrl.deploy.config import DeployConfig, RtSConfig
+    from rts_torchrl.policies import ReferenceVLA
+
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match="base_steps_during_search must be true or false"):
+            RtSConfig(base_steps_during_search=bad)
+    stepping = DeployConfig(logger="", progress=False)
+    waiting = DeployConfig(logger="", progress=False, rts={"base_steps_during_search": False})
+    # the default keeps the ids of runs cached before the setting; false changes the latency
+    assert _run_id(stepping, "rts") != _run_id(waiting, "rts")
+    assert _run_id(stepping, "base") == _run_id(waiting, "base")
+    frozen = ReferenceVLA.load(Path(__file__).resolve().parents[2] / waiting.checkpoint)
+    memory = make_memory(waiting, frozen, 1)
+    assert make_policy(waiting, frozen, memory, "rts").base_steps_during_search is False
+    assert make_policy(stepping, frozen, memory, "rts").base_steps_during_search is True
+    memory.close()
+
+
 def test_float16_search_reaches_the_memory_and_keeps_cached_run_ids():
     from pathlib import Path
 

@@ -969,8 +969,9 @@ class _CountingVelocity:
 
 def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
     """While the background search runs, the base schedule's Euler steps go on: kept by a
-    decision without a prior (no evaluation taken twice), dropped by one that steers; every
-    entry is the serial decision's."""
+    decision without a prior (no evaluation taken twice), dropped by one that steers, and
+    taken only where the last such decision did not steer; every entry is the serial
+    decision's."""
     _, policy = flow_policy()
     gen = torch.Generator().manual_seed(3)
     obs = torch.randn(2, OBS, generator=gen)
@@ -985,10 +986,15 @@ def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
     waiting = _rts_with_gate(policy, memory, "flow", True, recorders[1])
     waiting.base_steps_during_search = False
     assert stepping._steps_during_search() and not waiting._steps_during_search()
-    for row, steered in ((0, True), (1, False)):
+    # row 0 steers (t0 = 0.4), row 1 finds nothing; the steps are taken after a decision
+    # that did not steer (the first one too)
+    rows = [1, 1, 0, 0, 1, 1]
+    stepped = [True, True, True, False, False, True]
+    for row, steps in zip(rows, stepped):
+        steered = row == 0
         a = decide(serial, obs[row:row + 1], noise[row:row + 1])
         assert a["rts", "has_prior"].item() is steered
-        for rts, recorder, taken in ((stepping, recorders[0], 9), (waiting, recorders[1], 0)):
+        for rts, recorder, taken in ((stepping, recorders[0], 9 * steps), (waiting, recorders[1], 0)):
             done = len(recorder.threads)
             counter = _CountingVelocity(
                 policy, lambda r=recorder, n=done: len(r.threads) == n)
@@ -1004,6 +1010,7 @@ def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
             # steered at t0 = 0.4: 4 steps from the prior (the base steps dropped); without a
             # prior the base steps are the chunk: 10 evaluations in all, as the base sampler
             assert counter.calls == (1 + taken + 4 if steered else 10)
+        assert stepping._steered_last is steered
 
 
 def test_base_steps_during_the_search_only_with_the_shipped_prior_guided_flow_sampler():
