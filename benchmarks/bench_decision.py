@@ -46,10 +46,10 @@ retrieval: the memory search then runs beside it on a background thread where th
 twice torch's threads (``background_search``), and each RtS path is also timed with the search
 kept serial (``background_search=False``), interleaved in the same run. That run writes its
 own section. While the search runs there, the policy takes the base sampler's Euler steps
-(``RetrieveThenSteerPolicy.base_steps_during_search``), kept where the decision ends at
-``t0 = 1`` and dropped where it steers; with ``--wait-for-search`` both RtS paths are also
-timed waiting for the search instead (``base_steps_during_search = False``, the path before
-session 19).
+(``RetrieveThenSteerPolicy.base_steps_during_search``, where the memory searches its
+approximate index: ``--index-min-size``), kept where the decision ends at ``t0 = 1`` and
+dropped where it steers; with ``--wait-for-search`` both RtS paths are also timed waiting for
+the search instead (``base_steps_during_search = False``, the path before session 19).
 
 Run: ``python benchmarks/bench_decision.py`` (targets: full <= 1.05x, sampler alone < 1.0x).
 """
@@ -229,6 +229,10 @@ def main() -> int:
         if not args.agreement_gate:
             parser.error("--wait-for-search needs --agreement-gate (the search runs in the "
                          "background only after the gate's first evaluation)")
+        if args.index_min_size is None or args.index_min_size > args.entries:
+            parser.error("--wait-for-search needs the approximate index in use "
+                         "(--index-min-size <= --entries): with an exact memory the policy "
+                         "waits for the search either way")
         for name, fixed in (("full RtS", None), ("full RtS, t0 forced to 1", 1.0)):
             waiting = make_rts(fixed)
             waiting.base_steps_during_search = False

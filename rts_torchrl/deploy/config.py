@@ -410,8 +410,9 @@ class RtSConfig:
             candidate and no chunk, only the latency.
         base_steps_during_search: while that background search runs, take the base
             sampler's Euler steps from the noise (flow policies, the prior-guided flow
-            sampler), kept by a decision that ends without a prior and dropped by one that
-            steers; ``false`` waits for the search. No chunk changes, only the latency.
+            sampler, a memory that searches its approximate index), kept by a decision that
+            ends without a prior and dropped by one that steers; ``false`` waits for the
+            search. No chunk changes, only the latency.
     """
 
     k: int = 10

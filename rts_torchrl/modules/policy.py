@@ -288,8 +288,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: starting over, bit for bit, so a search it does not use costs it little; one that
     #: steers drops them and loses the step under way when the search ended. So they are
     #: taken where the last decision that searched in the background did not steer
-    #: (steering comes in stretches: the memory covers a situation or it does not).
-    #: ``False`` always waits for the search
+    #: (steering comes in stretches: the memory covers a situation or it does not), and only
+    #: while the memory searches its approximate index: that search (faiss) and the DTW kernel
+    #: release the GIL, whereas an exact memory's background job is the whole prior, mostly
+    #: Python, and the steps' small torch calls contend with it for the GIL (measured slower
+    #: than waiting at 5,000 entries). ``False`` always waits for the search
     base_steps_during_search = True
     _in = ()
 
@@ -842,10 +845,12 @@ class RetrieveThenSteerPolicy(KeyedModule):
     def _steps_during_search(self) -> bool:
         """Whether base Euler steps run while this decision's search is on the background
         thread (:attr:`base_steps_during_search`): the shipped prior-guided flow sampler,
-        whose ``base_run`` finishes them or drops them, and the last decision that searched
-        there did not steer."""
+        whose ``base_run`` finishes them or drops them, a memory that searches its
+        approximate index (an exact memory's background job holds the GIL: the steps would
+        slow it), and the last decision that searched there did not steer."""
         return (self.base_steps_during_search and not self._steered_last
-                and type(self.sampler) is PriorGuidedFlowSampler)
+                and type(self.sampler) is PriorGuidedFlowSampler
+                and self.memory._index_in_use())
 
     def _check_observation(self, td: TensorDictBase) -> None:
         """Every floating entry the frozen policy reads must be finite (integer images pass)."""

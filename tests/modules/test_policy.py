@@ -971,15 +971,17 @@ def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
     """While the background search runs, the base schedule's Euler steps go on: kept by a
     decision without a prior (no evaluation taken twice), dropped by one that steers, and
     taken only where the last such decision did not steer; every entry is the serial
-    decision's."""
+    decision's. (The memory searches its approximate index: one cell, so it finds what the
+    exact search finds.)"""
     _, policy = flow_policy()
     gen = torch.Generator().manual_seed(3)
     obs = torch.randn(2, OBS, generator=gen)
     noise = torch.randn(2, H, A, generator=gen)
-    memory = SuccessMemory(OBS, H, A)
+    memory = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=4, nlist=1))
     cond = policy.encode(TensorDict(observation=obs[:1], batch_size=[1]))
     near = policy.unnormalize(noise[:1] - policy.velocity(noise[:1], torch.ones(1), cond))
     memory.extend(obs[:1].repeat(4, 1), near.repeat(4, 1, 1) + 0.01, episode=torch.arange(4))
+    assert memory.index.ready(memory)
     serial = _rts_with_gate(policy, memory, "flow", False)
     recorders = [ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5, delay=0.2) for _ in "ab"]
     stepping = _rts_with_gate(policy, memory, "flow", True, recorders[0])
@@ -1014,11 +1016,18 @@ def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
 
 
 def test_base_steps_during_the_search_only_with_the_shipped_prior_guided_flow_sampler():
+    """And only where the memory searches its approximate index: an exact memory's background
+    job (the whole prior at this size) holds the GIL, which the steps' torch calls would slow."""
     _, policy = flow_policy()
-    memory = SuccessMemory(OBS, H, A)
-    memory.extend(torch.randn(8, OBS), torch.randn(8, H, A), episode=torch.arange(8))
+    memory = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=8, nlist=1))
+    memory.extend(torch.randn(7, OBS), torch.randn(7, H, A), episode=torch.arange(7))
     rts = _rts_with_gate(policy, memory, "flow", True)
-    assert rts._steps_during_search()
+    assert rts._search_in_background(None) and not rts._steps_during_search()  # exact yet
+    memory.extend(torch.randn(1, OBS), torch.randn(1, H, A), episode=torch.arange(7, 8))
+    assert memory.index.ready(memory) and rts._steps_during_search()
+    exact = SuccessMemory(OBS, H, A)
+    exact.extend(torch.randn(8, OBS), torch.randn(8, H, A), episode=torch.arange(8))
+    assert not _rts_with_gate(policy, exact, "flow", True)._steps_during_search()
 
     class MySampler(PriorGuidedFlowSampler):
         pass
