@@ -1,6 +1,7 @@
 """Which codes the approximate index stores: float32 keys (faiss IVF-Flat, what
-:class:`~rts_torchrl.memory.ApproximateKeyIndex` holds) vs 8-bit scalar-quantised keys (faiss
-IVF-SQ8, a quarter of the bytes), on the same cells and the same scan cap.
+:class:`~rts_torchrl.memory.ApproximateKeyIndex` holds) vs float16 keys (faiss IVF-SQfp16, half
+the bytes) vs 8-bit scalar-quantised keys (faiss IVF-SQ8, a quarter of the bytes), on the same
+cells and the same scan cap.
 
 Issue 12 asks for int8 keys "if it pays". An 8-bit code reads a quarter of the bytes of a
 cell, but a query's neighbourhood in a deployment memory is made of near-copies of one key
@@ -16,7 +17,7 @@ memory) in three structures:
 * *random*: unit Gaussian keys (no structure).
 
 Queries are the source key with 5 % relative noise (random unit queries for *random*). The
-SQ8 rows ask the index for ``4 k`` candidates and rerank them by their exact float32
+SQ rows (float16, 8-bit) ask the index for ``4 k`` candidates and rerank them by their exact float32
 similarity (the memory holds the float32 keys, and the retriever's similarities must be
 exact); recall@10 is the share of the exact top-10 (faiss ``IndexFlatIP``) found. One query
 per call, one faiss thread; the cells (``sqrt(n)``, k-means on 64 points per cell) and the
@@ -76,8 +77,9 @@ def build(faiss, keys: np.ndarray, codes: str, nlist: int, seed: int):
     if codes == "float32":
         index = faiss.IndexIVFFlat(quantizer, DIM, nlist, faiss.METRIC_INNER_PRODUCT)
     else:
-        index = faiss.IndexIVFScalarQuantizer(quantizer, DIM, nlist,
-                                              faiss.ScalarQuantizer.QT_8bit,
+        qtype = {"float16": faiss.ScalarQuantizer.QT_fp16,
+                 "8-bit": faiss.ScalarQuantizer.QT_8bit}[codes]
+        index = faiss.IndexIVFScalarQuantizer(quantizer, DIM, nlist, qtype,
                                               faiss.METRIC_INNER_PRODUCT)
     index.own_fields = True
     quantizer.this.disown()
@@ -135,13 +137,13 @@ def main() -> int:
         exact.add(keys)
         truth = exact.search(queries, K)[1]
         del exact
-        for codes in ("float32", "8-bit"):
+        for codes in ("float32", "float16", "8-bit"):
             faiss.omp_set_num_threads(2)
             t = time.perf_counter()
             index = build(faiss, keys, codes, nlist, args.seed)
             build_s = time.perf_counter() - t
             faiss.omp_set_num_threads(1)
-            bytes_per = DIM * (4 if codes == "float32" else 1)
+            bytes_per = DIM * {"float32": 4, "float16": 2, "8-bit": 1}[codes]
             for nprobe in (8, 32):
                 for rerank in ((False,) if codes == "float32" else (False, True)):
                     ms, recall = measure(faiss, index, keys, queries, truth, nprobe, rerank,
@@ -154,22 +156,26 @@ def main() -> int:
     headers = ["keys", "codes in the cells", "code bytes / entry", "nprobe", "ms / query",
                "recall@10", "build s"]
     print(format_table(headers, rows))
-    # per key set at nprobe 32: the 8-bit rows (reranked) against float32
-    summary = []
-    for name in dict.fromkeys(r[0] for r in rows):
-        flat = next(r for r in rows if r[0] == name and r[1] == "float32" and r[3] == 32)
-        sq = next(r for r in rows if r[0] == name and r[1].startswith("8-bit,") and r[3] == 32)
-        summary.append(f"{name}: recall@10 {flat[5]} -> {sq[5]} at "
-                       f"{float(sq[4]) / float(flat[4]):.2f}x the time")
-    verdict = ("8-bit codes reranked in float32, against float32 codes (nprobe 32): "
-               + "; ".join(summary) + ".")
+    # per key set at nprobe 32: the SQ rows (reranked) against float32
+    verdicts = []
+    for codes in ("float16", "8-bit"):
+        summary = []
+        for name in dict.fromkeys(r[0] for r in rows):
+            flat = next(r for r in rows if r[0] == name and r[1] == "float32" and r[3] == 32)
+            sq = next(r for r in rows
+                      if r[0] == name and r[1].startswith(f"{codes},") and r[3] == 32)
+            summary.append(f"{name}: recall@10 {flat[5]} -> {sq[5]} at "
+                           f"{float(sq[4]) / float(flat[4]):.2f}x the time")
+        verdicts.append(f"{codes} codes reranked in float32, against float32 codes "
+                        "(nprobe 32): " + "; ".join(summary) + ".")
+    verdict = "\n\n".join(verdicts)
     print(verdict)
     if not args.no_write:
         md = (f"Command: `{command_line()}` (seed {args.seed}, {args.n:,} keys of d = {DIM}, "
               f"{nlist} cells, {args.queries} queries, {args.repeats} timed calls per row, one "
               f"faiss thread).\n\nMachine: {info}\n\n"
               f"{format_table(headers, rows, markdown=True)}\n\n{verdict}\n")
-        write_section("Index codes: float32 vs 8-bit", md)
+        write_section("Index codes: float32 vs float16 vs 8-bit", md)
     return 0
 
 
