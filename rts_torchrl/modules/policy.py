@@ -292,7 +292,11 @@ class RetrieveThenSteerPolicy(KeyedModule):
     #: while the memory searches its approximate index: that search (faiss) and the DTW kernel
     #: release the GIL, whereas an exact memory's background job is the whole prior, mostly
     #: Python, and the steps' small torch calls contend with it for the GIL (measured slower
-    #: than waiting at 5,000 entries). ``False`` always waits for the search
+    #: than waiting at 5,000 entries). Bit for bit with waiting for a velocity without side
+    #: effects (the shipped adapters): a steered decision still evaluates the dropped steps,
+    #: so a velocity that draws from the global RNG, counts calls or can raise on one of those
+    #: states sees them (an error there is raised, after the search is waited for).
+    #: ``False`` always waits for the search
     base_steps_during_search = True
     _in = ()
 

@@ -268,8 +268,11 @@ class PriorGuidedFlowSampler(FlowEulerSampler):
                                     base_run=base_run)
         t0 = torch.where(has_prior, t0.to(noise.dtype), torch.ones_like(t0, dtype=noise.dtype))
         x = torch.where(has_prior.reshape(-1, 1, 1), prior_init(prior, noise, t0), noise)
-        if base_run is not None and bool((t0 >= 1.0).all()) and torch.equal(x, noise):
-            return base_run.finish()  # every element starts where the base sampler does
+        if (base_run is not None and bool((t0 >= 1.0).all()) and torch.equal(x, noise)
+                and torch.equal(torch.signbit(x), torch.signbit(noise))):
+            # every element starts where the base sampler does, to the bit (the start of a
+            # prior at t0 = 1 turns a -0.0 of the noise into +0.0: that start is not the run's)
+            return base_run.finish()
         return self.integrate(policy, cond, x, t0, first_velocity=first_velocity)
 
 

@@ -1015,6 +1015,67 @@ def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
         assert stepping._steered_last is steered
 
 
+@pytest.mark.parametrize("fixed_t0", [0.4, 1.0])
+def test_base_steps_during_the_search_alone_decide_mixed_batches_as_the_serial_search(
+        fixed_t0, monkeypatch):
+    """With the agreement filter only the search runs in the background (the filter reads the
+    mean action before DTW); batches mixing rows that steer, rows the gate drops and rows
+    without a match, and priors at t0 = 1 (their start is the noise: the run is finished).
+    Every entry is the serial decision's."""
+    _, policy = flow_policy()
+    gen = torch.Generator().manual_seed(7)
+    obs = torch.randn(4, OBS, generator=gen)
+    noise = torch.randn(4, H, A, generator=gen)
+    memory = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=4, nlist=1))
+    cond = policy.encode(TensorDict(observation=obs[:2], batch_size=[2]))
+    own = policy.unnormalize(noise[:2] - policy.velocity(noise[:2], torch.ones(2), cond))
+    # row 0: entries near the policy's own action; row 1: far from it (the gate drops them);
+    # rows 2-3: nothing similar
+    actions = torch.cat([own[:1].repeat(3, 1, 1) + 0.01, own[1:].repeat(3, 1, 1) + 5.0])
+    memory.extend(obs[:2].repeat_interleave(3, 0), actions, episode=torch.arange(6))
+
+    def make(background, retriever=None):
+        gate = PolicyAgreementGate(low=0.15, high=0.30,
+                                   num_steps=None if fixed_t0 == 1.0 else 10,
+                                   action_transform=policy.normalize)
+        rts = RetrieveThenSteerPolicy(
+            policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
+            agreement_filter=PolicyAgreementFilter(high=1e6, action_transform=policy.normalize),
+            sampler="prior_guided_flow", background_search=background,
+            guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=fixed_t0))
+        if retriever is not None:
+            rts.retriever = retriever
+            rts.set_keys()
+        return rts
+
+    serial = make(False)
+    recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5, delay=0.05)
+    stepping = make(True, recorder)
+    assert not stepping._prior_in_background(None) and stepping._search_in_background(None)
+    finished = []
+    original = PriorGuidedFlowSampler.__call__
+
+    def call(sampler, *args, base_run=None, **kwargs):
+        out = original(sampler, *args, base_run=base_run, **kwargs)
+        finished.append(base_run is not None and out is base_run.x)  # the run's own state
+        return out
+
+    monkeypatch.setattr(PriorGuidedFlowSampler, "__call__", call)
+    for rows in ([3, 2], [0, 1, 2, 3], [2, 3], [1, 0], [0]):
+        stepping._steered_last = False  # take the steps in every decision
+        a = decide(serial, obs[rows], noise[rows])
+        b = decide(stepping, obs[rows], noise[rows])
+        for key in a.keys(True, True):
+            assert torch.equal(a[key], b[key]), (rows, key)
+        steered = bool((a["rts", "has_prior"] & (a["rts", "t0"] < 1)).any())
+        # the base run is finished (it is the chunk) exactly where no row steers
+        assert finished[-1] is not steered
+        if 0 in rows:  # row 0 keeps its prior: at t0 = 1 it starts from the noise
+            assert a["rts", "has_prior"][rows.index(0)].item() is True
+            assert steered is (fixed_t0 < 1)
+    assert recorder.threads == ["rts-search_0"] * 5
+
+
 def test_base_steps_during_the_search_only_with_the_shipped_prior_guided_flow_sampler():
     """And only where the memory searches its approximate index: an exact memory's background
     job (the whole prior at this size) holds the GIL, which the steps' torch calls would slow."""

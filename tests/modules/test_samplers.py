@@ -612,6 +612,27 @@ class TestEulerRun:
             torch.testing.assert_close(out, hand_euler(noise, c, [0.1] * 10), rtol=1e-10,
                                        atol=1e-10)
 
+    def test_a_negative_zero_of_the_noise_drops_the_run_at_t0_one(self):
+        """A prior's start at t0 = 1 is (1 - 1) a + 1 eps: +0.0 where the noise holds -0.0.
+        (a prior > 0). Where the velocity there is 0, the run from the noise keeps -0.0; the
+        sampler drops it and the chunk is the one without a run, to the bit."""
+        c = torch.tensor([[-0.0, 1.0], [0.5, -0.0], [2.0, 1.0]], dtype=F64)  # v = x - c = 0
+        policy = LinearFlow(c, num_steps=4)
+        noise = torch.randn(1, H, A, dtype=F64)
+        noise[0, 0, 0] = noise[0, 1, 1] = -0.0
+        cond = empty_cond(policy, 1)
+        ones = torch.ones(1, dtype=F64)
+        first = policy.velocity(noise, ones, cond)
+        kwargs = dict(prior=torch.rand(1, H, A, dtype=F64) + 0.1, t0=ones.clone(),  # > 0
+                      has_prior=torch.tensor([True]), first_velocity=first)
+        ref = PriorGuidedFlowSampler()(policy, cond, noise, **kwargs)
+        run = FlowEulerSampler.start(policy, cond, noise, ones, first_velocity=first)
+        run.step()
+        out = PriorGuidedFlowSampler()(policy, cond, noise, base_run=run, **kwargs)
+        assert torch.signbit(ref[0, 0, 0]).item() is False  # the prior's start: +0.0
+        assert torch.signbit(run.finish()[0, 0, 0]).item() is True  # the run's: -0.0
+        assert torch.equal(out.view(torch.int64), ref.view(torch.int64))
+
     def test_a_base_run_is_dropped_where_an_element_steers(self):
         c = torch.tensor([[1.0, -2.0], [0.5, 0.0], [3.0, 1.0]], dtype=F64)
         policy = LinearFlow(c, num_steps=10)
