@@ -967,6 +967,12 @@ class _CountingVelocity:
         return self.velocity(*args)
 
 
+def _own_action(policy, obs, noise):
+    """The flow policy's own (mean) action from ``noise``: what the agreement gate compares."""
+    cond = policy.encode(TensorDict(observation=obs, batch_size=obs.shape[:1]))
+    return policy.unnormalize(noise - policy.velocity(noise, torch.ones(len(obs)), cond))
+
+
 def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
     """While the background search runs, the base schedule's Euler steps go on: kept by a
     decision without a prior (no evaluation taken twice), dropped by one that steers, and
@@ -978,8 +984,7 @@ def test_base_steps_during_a_slow_search_decide_as_waiting_for_it():
     obs = torch.randn(2, OBS, generator=gen)
     noise = torch.randn(2, H, A, generator=gen)
     memory = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=4, nlist=1))
-    cond = policy.encode(TensorDict(observation=obs[:1], batch_size=[1]))
-    near = policy.unnormalize(noise[:1] - policy.velocity(noise[:1], torch.ones(1), cond))
+    near = _own_action(policy, obs[:1], noise[:1])
     memory.extend(obs[:1].repeat(4, 1), near.repeat(4, 1, 1) + 0.01, episode=torch.arange(4))
     assert memory.index.ready(memory)
     serial = _rts_with_gate(policy, memory, "flow", False)
@@ -1027,8 +1032,7 @@ def test_base_steps_during_the_search_alone_decide_mixed_batches_as_the_serial_s
     obs = torch.randn(4, OBS, generator=gen)
     noise = torch.randn(4, H, A, generator=gen)
     memory = SuccessMemory(OBS, H, A, index=ApproximateKeyIndex(min_size=4, nlist=1))
-    cond = policy.encode(TensorDict(observation=obs[:2], batch_size=[2]))
-    own = policy.unnormalize(noise[:2] - policy.velocity(noise[:2], torch.ones(2), cond))
+    own = _own_action(policy, obs[:2], noise[:2])
     # row 0: entries near the policy's own action; row 1: far from it (the gate drops them);
     # rows 2-3: nothing similar
     actions = torch.cat([own[:1].repeat(3, 1, 1) + 0.01, own[1:].repeat(3, 1, 1) + 5.0])
