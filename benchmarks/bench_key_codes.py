@@ -17,9 +17,9 @@ memory) in three structures:
 * *random*: unit Gaussian keys (no structure).
 
 Queries are the source key with 5 % relative noise (random unit queries for *random*). The
-SQ rows (float16, 8-bit) ask the index for ``4 k`` candidates and rerank them by their exact float32
-similarity (the memory holds the float32 keys, and the retriever's similarities must be
-exact); recall@10 is the share of the exact top-10 (faiss ``IndexFlatIP``) found. One query
+scalar-quantised rows (float16, 8-bit) also ask the index for ``4 k`` candidates and rerank
+them by their exact float32 similarity (the memory holds the float32 keys, and the
+retriever's similarities must be exact); recall@10 is the share of the exact top-10 (faiss ``IndexFlatIP``) found. One query
 per call, one faiss thread; the cells (``sqrt(n)``, k-means on 64 points per cell) and the
 scan cap (twice what ``nprobe`` balanced cells hold) are the index's.
 

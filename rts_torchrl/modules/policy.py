@@ -842,7 +842,7 @@ class RetrieveThenSteerPolicy(KeyedModule):
         if self.background_search:
             return True
         memory = self.memory
-        large = (memory.index is not None and memory.index.ready(memory)) or (
+        large = memory._index_in_use() or (
             len(memory) * memory.key_dim >= self.BACKGROUND_SEARCH_MIN_VALUES)
         return large and spare_core()
 

@@ -880,13 +880,15 @@ class ThreadRecordingRetriever(SuccessRetriever):
         return found
 
 
-def _rts_with_gate(policy, memory, kind, background, retriever=None):
-    gate = PolicyAgreementGate(low=0.15, high=0.30, num_steps=10,
+def _rts_with_gate(policy, memory, kind, background, retriever=None, *, fixed_t0=0.4,
+                   gate_steps=10, agreement_filter=None):
+    gate = PolicyAgreementGate(low=0.15, high=0.30, num_steps=gate_steps,
                                action_transform=policy.normalize)
     sampler = "prior_guided_flow" if kind == "flow" else "prior_guided_ddim"
     rts = RetrieveThenSteerPolicy(policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
+                                  agreement_filter=agreement_filter,
                                   sampler=sampler, background_search=background,
-                                  guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=0.4))
+                                  guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=fixed_t0))
     if retriever is not None:
         rts.retriever = retriever
         rts.set_keys()
@@ -1039,18 +1041,10 @@ def test_base_steps_during_the_search_alone_decide_mixed_batches_as_the_serial_s
     memory.extend(obs[:2].repeat_interleave(3, 0), actions, episode=torch.arange(6))
 
     def make(background, retriever=None):
-        gate = PolicyAgreementGate(low=0.15, high=0.30,
-                                   num_steps=None if fixed_t0 == 1.0 else 10,
-                                   action_transform=policy.normalize)
-        rts = RetrieveThenSteerPolicy(
-            policy, memory, k=5, gamma_sim=0.5, agreement_gate=gate,
-            agreement_filter=PolicyAgreementFilter(high=1e6, action_transform=policy.normalize),
-            sampler="prior_guided_flow", background_search=background,
-            guidance=AdaptiveGuidance(s_ref=0.5, fixed_t0=fixed_t0))
-        if retriever is not None:
-            rts.retriever = retriever
-            rts.set_keys()
-        return rts
+        return _rts_with_gate(
+            policy, memory, "flow", background, retriever, fixed_t0=fixed_t0,
+            gate_steps=None if fixed_t0 == 1.0 else 10,
+            agreement_filter=PolicyAgreementFilter(high=1e6, action_transform=policy.normalize))
 
     serial = make(False)
     recorder = ThreadRecordingRetriever(memory, k=5, gamma_sim=0.5, delay=0.05)

@@ -613,9 +613,9 @@ class TestEulerRun:
                                        atol=1e-10)
 
     def test_a_negative_zero_of_the_noise_drops_the_run_at_t0_one(self):
-        """A prior's start at t0 = 1 is (1 - 1) a + 1 eps: +0.0 where the noise holds -0.0.
-        (a prior > 0). Where the velocity there is 0, the run from the noise keeps -0.0; the
-        sampler drops it and the chunk is the one without a run, to the bit."""
+        """A prior's start at t0 = 1 is (1 - 1) a + 1 eps: +0.0 where the noise holds -0.0
+        and the prior is > 0. Where the velocity there is 0, the run from the noise keeps
+        -0.0; the sampler drops it and the chunk is the one without a run, to the bit."""
         c = torch.tensor([[-0.0, 1.0], [0.5, -0.0], [2.0, 1.0]], dtype=F64)  # v = x - c = 0
         policy = LinearFlow(c, num_steps=4)
         noise = torch.randn(1, H, A, dtype=F64)
